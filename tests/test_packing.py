@@ -1,0 +1,101 @@
+"""Packing record and file formats: round trips and the reference packing."""
+
+import numpy as np
+import pytest
+
+from xct2kg.errors import InputError
+from xct2kg.packing import (Box, Cylinder, Packing, PeriodicBox, read_lammps_dump,
+                            read_packing, read_xyzd, write_packing)
+from xct2kg.io import write_json
+from tests.conftest import REFERENCE_XYZD
+
+
+def test_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(1)
+    pos = rng.random((50, 3)) * 10
+    p = Packing(pos, rng.random(50) * 0.1 + 0.4, Cylinder((5, 5), 6, 0, 10), units="mm",
+                diameter=1.0, wall=rng.random(50) < 0.2, extras={"id": np.arange(50) + 7},
+                metadata={"seed": 3})
+    write_packing(p, tmp_path / "p.csv")
+    q = read_packing(tmp_path / "p.csv")
+    assert np.array_equal(q.positions, p.positions)  # %.17g round-trips float64 exactly
+    assert np.array_equal(q.radii, p.radii)
+    assert np.array_equal(q.wall, p.wall)
+    assert np.array_equal(q.extras["id"], p.extras["id"])
+    assert q.domain == p.domain and q.units == "mm" and q.diameter == 1.0
+    assert q.metadata["seed"] == 3
+
+
+def test_columns_read_by_name_in_any_order(tmp_path):
+    (tmp_path / "p.csv").write_text("radius,z,id,y,x\n0.5,3,1,2,1\n0.5,6,2,5,4\n")
+    write_json(tmp_path / "p.json", {"format": "xct2kg.packing/1", "units": "d",
+                                     "domain": {"kind": "box", "lower": [0, 0, 0],
+                                                "upper": [10, 10, 10]}})
+    q = read_packing(tmp_path / "p.csv")
+    assert q.positions.tolist() == [[1, 2, 3], [4, 5, 6]]
+    assert q.extras["id"].tolist() == [1, 2]
+
+
+def test_reference_xyzd_true_diameter_is_min_pair_distance():
+    p = read_xyzd(REFERENCE_XYZD)
+    assert p.n == 10000
+    assert p.domain.lengths[0] == pytest.approx(20.0823593086113, rel=1e-15)
+    # The stored d column is stale (0.99919); the true diameter is the contact distance 1.
+    assert p.radii[0] * 2 == pytest.approx(0.9991914, abs=1e-7)
+    assert p.min_pair_distance() == pytest.approx(1.0, abs=1e-12)
+
+
+def test_lammps_dump(tmp_path):
+    text = """ITEM: TIMESTEP
+0
+ITEM: NUMBER OF ATOMS
+2
+ITEM: BOX BOUNDS ff ff ff
+-1 1
+-1 1
+0 3
+ITEM: ATOMS id type x y z radius
+2 1 0.5 0.5 1.5 0.1
+1 1 -0.5 -0.5 0.5 0.1
+ITEM: TIMESTEP
+10
+ITEM: NUMBER OF ATOMS
+2
+ITEM: BOX BOUNDS ff ff ff
+-1 1
+-1 1
+0 3
+ITEM: ATOMS id type x y z radius
+1 2 -0.25 -0.5 0.5 0.1
+2 1 0.5 0.5 2.5 0.15
+"""
+    (tmp_path / "d.dump").write_text(text)
+    p = read_lammps_dump(tmp_path / "d.dump")
+    assert p.positions.tolist() == [[-0.25, -0.5, 0.5], [0.5, 0.5, 2.5]]
+    assert p.radii.tolist() == [0.1, 0.15]
+    assert p.extras["type"].tolist() == [2, 1]
+    assert isinstance(p.domain, Box) and p.domain.upper == (1.0, 1.0, 3.0)
+    first = read_lammps_dump(tmp_path / "d.dump", frame=0)
+    assert first.positions[0].tolist() == [-0.5, -0.5, 0.5]  # sorted by id
+
+
+@pytest.mark.parametrize("bad, msg", [
+    (dict(positions=[[0, 0, np.nan]]), "NaN"),
+    (dict(positions=[[0, 0, np.inf]]), "NaN or infinite"),
+    (dict(units="furlong"), "units"),
+])
+def test_bad_records_raise_input_error(bad, msg):
+    kw = dict(positions=[[0, 0, 0]], radii=[0.5], domain=PeriodicBox((2, 2, 2)))
+    kw.update(bad)
+    with pytest.raises(InputError, match=msg):
+        Packing(**kw)
+
+
+def test_check_rejects_outside_duplicates_and_too_few():
+    dom = Box((0, 0, 0), (4, 4, 4))
+    with pytest.raises(InputError, match="outside"):
+        Packing([[1, 1, 1], [5, 1, 1]], [0.5, 0.5], dom).check()
+    with pytest.raises(InputError, match="duplicate"):
+        Packing([[1, 1, 1], [1, 1, 1 + 1e-9]], [0.5, 0.5], dom, diameter=1).check()
+    with pytest.raises(InputError, match="at least 2"):
+        Packing([[1, 1, 1]], [0.5], dom).check()
