@@ -41,6 +41,7 @@ __all__ = [
     "read_xyzd",
     "read_lammps_dump",
     "sidecar_path",
+    "load_packing",
 ]
 
 FORMAT = "xct2kg.packing/1"
@@ -543,3 +544,24 @@ def read_lammps_dump(path: str | Path, frame: int = -1, units: str = "m",
                    diameter=diameter, extras=extras,
                    metadata={"source": {"format": "lammps_dump", "path": str(path),
                                         "frame": frame}})
+
+
+def load_packing(path: str | Path, *, box: tuple[float, float, float] | None = None,
+                 units: str | None = None) -> Packing:
+    """Read a packing from any supported file, chosen by its suffix.
+
+    ``.csv`` -> :func:`read_packing`; ``.xyzd`` -> :func:`read_xyzd` (``box`` or the
+    ``.nfo``); ``.dump``, ``.lammpstrj``, ``.lmp`` -> :func:`read_lammps_dump`. ``units``
+    applies to the formats that do not record it (default ``"d"`` for xyzd, ``"m"`` for
+    LAMMPS dumps).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return read_packing(path)
+    if suffix == ".xyzd":
+        return read_xyzd(path, box=box, units=units or "d")
+    if suffix in (".dump", ".lammpstrj", ".lmp"):
+        return read_lammps_dump(path, units=units or "m")
+    raise InputError(f"{path}: unknown packing format {suffix!r} "
+                     "(expected .csv, .xyzd, .dump or .lammpstrj)")

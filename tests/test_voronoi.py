@@ -1,0 +1,172 @@
+"""Voronoi / Laguerre cell volumes: invariants, known values, and independent checks."""
+
+import numpy as np
+import pytest
+
+from xct2kg import kgamma as kg
+from xct2kg.errors import InputError
+from xct2kg.packing import Box, Cylinder, Packing, PeriodicBox, read_xyzd
+from xct2kg.voronoi import cell_volumes
+from tests.conftest import REFERENCE_XYZD
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return read_xyzd(REFERENCE_XYZD, diameter=1.0)
+
+
+@pytest.fixture(scope="module")
+def reference_cells(reference):
+    return cell_volumes(reference)
+
+
+def test_periodic_volumes_sum_to_box(reference, reference_cells):
+    # Invariant of any tessellation of a periodic box (DESIGN.md: relative 1e-9).
+    assert reference_cells.volume.sum() == pytest.approx(reference.domain.volume, rel=1e-9)
+    assert reference_cells.used.all()
+
+
+def test_laguerre_equal_radii_equals_voronoi(reference, reference_cells):
+    lag = cell_volumes(reference, laguerre=True)
+    assert lag.tessellation == "laguerre"
+    np.testing.assert_allclose(lag.volume, reference_cells.volume, rtol=1e-12, atol=0)
+
+
+def test_laguerre_polydisperse_sums_to_box_and_favours_big_beads():
+    rng = np.random.default_rng(5)
+    n, L = 2000, 15.0
+    radii = rng.lognormal(np.log(0.4), 0.2, n)
+    p = Packing(rng.random((n, 3)) * L, radii, PeriodicBox((L, L, L)))
+    lag = cell_volumes(p, laguerre=True, diameter=0.8)
+    vor = cell_volumes(p, diameter=0.8)
+    assert lag.volume.sum() == pytest.approx(L**3, rel=1e-9)
+    # Radical planes move away from big beads: their cells grow relative to Voronoi.
+    big = radii > np.quantile(radii, 0.8)
+    small = radii < np.quantile(radii, 0.2)
+    assert (lag.volume - vor.volume)[big].mean() > 0 > (lag.volume - vor.volume)[small].mean()
+
+
+def test_public_pyvoro2_agrees_with_our_core_path():
+    # We call pyvoro2's compiled core directly; check it against the public API.
+    import pyvoro2
+
+    rng = np.random.default_rng(2)
+    L = 6.0
+    pts = rng.random((300, 3)) * L
+    ours = cell_volumes(Packing(pts, 0.1, PeriodicBox((L, L, L))), diameter=0.2).volume
+    res = pyvoro2.compute(pts, domain=pyvoro2.OrthorhombicCell(bounds=((0, L),) * 3,
+                                                                periodic=(True,) * 3),
+                          return_vertices=False, return_adjacency=False, return_faces=False,
+                          output="cells")
+    theirs = np.array([c["volume"] for c in sorted(res, key=lambda c: c["id"])])
+    np.testing.assert_allclose(ours, theirs, rtol=1e-12)
+
+
+def test_poisson_voronoi_reduced_variance():
+    # 3-D Poisson-Voronoi: var(V)/<V>^2 = 0.1790 (Kiang; Ferenc & Neda). N = 20,000 gives a
+    # statistical error of ~0.9 % (1 sigma, from the 4th moment), so 2 % is ~2 sigma.
+    rng = np.random.default_rng(20000)
+    n, L = 20000, 27.0
+    p = Packing(rng.random((n, 3)) * L, 0.0, PeriodicBox((L, L, L)), diameter=1.0)
+    v = cell_volumes(p).volume
+    assert v.var() / v.mean() ** 2 == pytest.approx(0.1790, rel=0.02)
+
+
+def test_fcc_lattice_cells_are_rhombic_dodecahedra():
+    # FCC with nearest-neighbour distance d = 1: cubic cell a = sqrt(2), V = d^3/sqrt(2).
+    a = np.sqrt(2.0)
+    m = 5
+    base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
+    cells = np.array([[i, j, k] for i in range(m) for j in range(m) for k in range(m)])
+    pos = ((cells[:, None, :] + base[None]) * a).reshape(-1, 3) + 0.1
+    p = Packing(pos, 0.5, PeriodicBox((m * a,) * 3))
+    v = cell_volumes(p).volume
+    np.testing.assert_allclose(v, 1 / np.sqrt(2), rtol=1e-10)
+    assert kg.k_moment(v) == np.inf  # reported as infinite, not a crash
+
+
+def _periodic_volumes_by_qhull(pos, L, pad=3.0):
+    """Independent periodic Voronoi volumes: scipy/qhull on the points plus their images."""
+    from scipy.spatial import ConvexHull, Voronoi
+
+    n = len(pos)
+    shifts = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1)
+                       for k in (-1, 0, 1)]) * L
+    allp = (pos[None] + shifts[:, None]).reshape(-1, 3)
+    keep = np.flatnonzero(np.all((allp > -pad) & (allp < L + pad), axis=1))
+    vor = Voronoi(allp[keep])
+    where = {g: i for i, g in enumerate(keep)}
+    centre = int(np.flatnonzero((shifts == 0).all(axis=1))[0]) * n
+    out = np.empty(n)
+    for i in range(n):
+        region = vor.regions[vor.point_region[where[centre + i]]]
+        out[i] = ConvexHull(vor.vertices[region]).volume
+    return out
+
+
+def test_reference_packing_phi_and_k_against_qhull(reference, reference_cells):
+    # True diameter 1 (see xct2kg/data README trap): phi = N pi/6 / L^3.
+    L = reference.domain.lengths[0]
+    v = reference_cells.volume
+    assert kg.VS_D3 / v.mean() == pytest.approx(0.64648, abs=5e-6)
+    vq = _periodic_volumes_by_qhull(np.mod(reference.positions, L), L)
+    k_ours, k_qhull = kg.k_moment(v), kg.k_moment(vq)
+    assert k_ours == pytest.approx(k_qhull, rel=5e-3)  # the issue's 0.5 %
+    assert k_ours == pytest.approx(14.792, abs=0.001)  # what both give (not 14.74, see README)
+    # The diameter trap: the stale stored d = 0.99919 changes k by ~3 %.
+    d_stale = 2 * reference.radii[0]
+    k_stale = kg.k_moment(v / d_stale**3)
+    assert k_stale / k_ours - 1 == pytest.approx(0.03, abs=0.005)
+
+
+@pytest.mark.parametrize("domain_kind", ["cylinder", "box"])
+def test_bounded_interior_cells_equal_periodic_ones(reference, reference_cells, domain_kind):
+    L = reference.domain.lengths[0]
+    pos = np.mod(reference.positions, L)
+    if domain_kind == "cylinder":
+        dom = Cylinder((L / 2, L / 2), L / 2 - 0.3, 0.3, L - 0.3)
+    else:
+        dom = Box((0.3, 0.3, 0.3), (L - 0.3, L - 0.3, L - 0.3))
+    inside = dom.distance_to_boundary(pos) > 0
+    cut = Packing(pos[inside], 0.5, dom, diameter=1.0)
+    cells = cell_volumes(cut, margin=2.0)
+    assert 0.2 * inside.sum() < cells.n_used < inside.sum()
+    ref = reference_cells.volume[inside]
+    np.testing.assert_allclose(cells.volume[cells.used], ref[cells.used], rtol=1e-9, atol=0)
+    # Every used cell is >= 2 d from the boundary; every flagged cell says why.
+    assert np.all(dom.distance_to_boundary(pos[inside][cells.used]) >= 2.0)
+    assert set(np.unique(cells.reason[~cells.used])) <= {"near_boundary",
+                                                         "cell_reaches_boundary"}
+
+
+def test_cells_reaching_the_wall_are_flagged_even_with_zero_margin():
+    # Sparse points: with margin 0, cells that reach the cylinder wall are still left out.
+    rng = np.random.default_rng(3)
+    dom = Cylinder((0, 0), 5.0, 0, 10)
+    pts = rng.uniform(-5, 5, (3000, 3)) * [1, 1, 0] + rng.uniform(0, 10, (3000, 1)) * [0, 0, 1]
+    pts = pts[dom.distance_to_boundary(pts) > 0]
+    cells = cell_volumes(Packing(pts, 0.05, dom, diameter=0.1), margin=0.0)
+    flagged = cells.reason == "cell_reaches_boundary"
+    assert flagged.any() and not (cells.reason == "near_boundary").any()
+    # A cell whose centre is farther from the wall than the largest cell size cannot reach.
+    size = 3 * (cells.volume.max()) ** (1 / 3)
+    assert not flagged[dom.distance_to_boundary(pts) > size].any()
+
+
+def test_wall_beads_tessellated_but_never_used():
+    rng = np.random.default_rng(4)
+    L = 8.0
+    pts = rng.random((500, 3)) * L
+    wall = np.zeros(500, bool)
+    wall[:50] = True
+    cells = cell_volumes(Packing(pts, 0.1, PeriodicBox((L,) * 3), wall=wall), diameter=0.5)
+    assert (cells.reason[:50] == "wall").all() and cells.used[50:].all()
+    assert cells.volume.sum() == pytest.approx(L**3, rel=1e-9)
+
+
+def test_bad_inputs():
+    dom = Box((0, 0, 0), (1, 1, 1))
+    with pytest.raises(InputError, match="outside"):
+        cell_volumes(Packing([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]], 0.1, dom))
+    with pytest.raises(InputError, match="margin"):
+        cell_volumes(Packing([[0.2, 0.5, 0.5], [0.7, 0.5, 0.5]], 0.1, dom), margin=-1)

@@ -1,0 +1,296 @@
+"""Summary tables and figures of a packing's cell volumes.
+
+:func:`summarize` turns a :class:`~xct2kg.voronoi.CellVolumes` into the ``summary.json``
+record of DESIGN.md section 5 (volumes reported in units of the bead volume ``Vs``, lengths in
+the packing's units); :func:`plot_volume_pdf` and :func:`plot_collapse` draw the paper's
+volume histogram and collapse plots. Matplotlib is imported lazily with the ``Agg`` backend.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from . import kgamma as kg
+from .io import atomic_path
+from .packing import Packing
+from .voronoi import CellVolumes
+
+__all__ = ["free_volume_reference", "summarize", "plot_volume_pdf", "plot_collapse",
+           "write_stats", "write_vtu"]
+
+
+def free_volume_reference(packing: Packing, cells: CellVolumes):
+    """Per-cell ``Vmin`` and ``Vs`` (packing units cubed) for the statistics.
+
+    Plain Voronoi uses one diameter for every bead (``cells.diameter``); a Laguerre
+    tessellation uses each bead's own diameter ``2 r_i`` (per-bead free volume
+    ``V_i - 0.694 d_i^3``).
+
+    Returns
+    -------
+    vmin, vs : (N,) float64
+    """
+    if cells.tessellation == "laguerre":
+        d3 = (2.0 * packing.radii) ** 3
+    else:
+        d3 = np.full(packing.n, cells.diameter**3)
+    return kg.VMIN_D3 * d3, kg.VS_D3 * d3
+
+
+def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
+              n_boot: int = 1000, seed: int = 0) -> dict:
+    """The ``summary.json`` record of the used cells.
+
+    Parameters
+    ----------
+    packing : Packing
+    cells : CellVolumes
+        From :func:`xct2kg.voronoi.cell_volumes` on ``packing``.
+    diameter_source : str
+        Where ``cells.diameter`` came from (``"argument"``, ``"sidecar"``,
+        ``"min_pair_distance"``), recorded so the user sees it.
+    n_boot, seed : int
+        Bootstrap resamples and their seed for ``k_ci95``.
+
+    Returns
+    -------
+    dict
+        ``n_cells, n_used, diameter, units, phi, mean_V_over_Vs, sigma_V_over_Vs, k, k_mle,
+        k_ci95, ks_statistic, dk_dlnd, tessellation`` and more (see the README).
+        Volumes are in units of ``Vs``; ``k`` is ``inf`` for a lattice.
+    """
+    used = cells.used
+    vmin_all, vs_all = free_volume_reference(packing, cells)
+    out = {
+        "n_cells": int(packing.n),
+        "n_used": int(used.sum()),
+        "counts": cells.counts(),
+        "diameter": cells.diameter,
+        "diameter_source": diameter_source,
+        "units": packing.units,
+        "tessellation": cells.tessellation,
+        "margin_d": cells.margin,
+        "vmin_d3": kg.VMIN_D3,
+        "version": __version__,
+    }
+    if used.sum() < 2:
+        out.update({"phi": None, "k": None, "note": "fewer than two usable cells"})
+        return out
+    v = cells.volume[used]
+    vmin = vmin_all[used]
+    vs = vs_all[used]
+    vs_ref = vs.mean()
+    k = kg.k_moment(v, vmin)
+    free = v - vmin
+    k_free, vmin_free = kg.k_mle_free_vmin(v / vs_ref) if np.ptp(vmin) == 0 else (None, None)
+    ks_stat, ks_p = kg.ks_statistic(v, k, vmin)
+    ci = kg.bootstrap_k(v, vmin, n_boot=n_boot, seed=seed) if np.isfinite(k) else (k, k)
+    dk = kg.dk_dlnd(k, v.mean(), vmin.mean())
+    out.update({
+        "phi": float(vs.sum() / v.sum()),
+        "mean_V_over_Vs": float(v.mean() / vs_ref),
+        "sigma_V_over_Vs": float(v.std() / vs_ref),
+        "k": k,
+        "k_mle": kg.k_mle(v, vmin),
+        "k_ci95": list(ci),
+        "bootstrap": {"n": int(n_boot), "seed": int(seed), "confidence": 0.95},
+        "k_mle_free_vmin": k_free,
+        "vmin_free_over_vs": vmin_free,
+        "ks_statistic": ks_stat,
+        "ks_pvalue_nominal": ks_p,
+        "dk_dlnd": dk,
+        "k_change_per_1pct_diameter": dk * 0.01 if np.isfinite(dk) else None,
+        "min_free_volume_over_vs": float(free.min() / vs_ref),
+    })
+    return out
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _bins(values, n):
+    lo, hi = float(np.min(values)), float(np.max(values))
+    if hi - lo <= 1e-12 * max(abs(hi), 1.0):
+        lo, hi = lo - 0.01 * abs(lo) - 1e-3, hi + 0.01 * abs(hi) + 1e-3
+    return np.linspace(lo, hi, n + 1)
+
+
+def _save(fig, path):
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+
+
+def plot_volume_pdf(v_over_vs, k, phi, path, *, title: str = "") -> None:
+    """Volume histogram ``p(V/Vs)`` with its kGamma curve, linear and semi-log panels.
+
+    Parameters
+    ----------
+    v_over_vs : (N,) array
+        Used cell volumes in units of the bead volume.
+    k, phi : float
+        Sample shape parameter and packing fraction (the curve has ``<V>/Vs = 1/phi``,
+        ``Vmin/Vs = 1/0.7547``; no fit).
+    path : path-like
+        Output PNG (written atomically).
+    """
+    plt = _plt()
+    v = np.asarray(v_over_vs, dtype=np.float64)
+    nbins = int(np.clip(np.sqrt(v.size), 10, 80))
+    bins = _bins(v, nbins)
+    hist, edges = np.histogram(v, bins=bins, density=True)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    grid = np.linspace(1.0 / kg.VARPHI_MAX, edges[-1] * 1.05, 400)
+    for ax, log in zip(axes, (False, True)):
+        ax.plot(centres, hist, "o", ms=4, label=f"cells (N={v.size})")
+        if np.isfinite(k):
+            ax.plot(grid, kg.pdf_v(grid, k, 1.0 / phi, 1.0 / kg.VARPHI_MAX), "-",
+                    label=f"kGamma, k={k:.2f} (no fit)")
+        else:
+            ax.axvline(v.mean(), color="C1", label="all cells equal (k = inf)")
+        ax.set_xlabel("V / Vs")
+        ax.set_ylabel("p(V/Vs)")
+        if log:
+            ax.set_yscale("log")
+            pos = hist[hist > 0]
+            if pos.size:
+                ax.set_ylim(pos.min() / 3, pos.max() * 3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title or f"Voronoi volume distribution, phi = {phi:.4f}")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_collapse(x, k, path, *, title: str = "") -> None:
+    """Collapse plot: ``p(x)`` with ``x = (V - Vmin)/(<V> - Vmin)`` against kGamma curves.
+
+    Reference curves: k = 13 (solid) with k = 9 and 18 (dashed), as in the paper, plus the
+    sample's own ``k``. Linear and semi-log panels.
+    """
+    plt = _plt()
+    x = np.asarray(x, dtype=np.float64)
+    nbins = int(np.clip(np.sqrt(x.size), 10, 80))
+    hist, edges = np.histogram(x, bins=_bins(x, nbins), density=True)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    grid = np.linspace(1e-3, max(3.0, edges[-1] * 1.05), 400)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, log in zip(axes, (False, True)):
+        ax.plot(centres, hist, "o", ms=4, label=f"cells (N={x.size})")
+        ax.plot(grid, kg.pdf_x(grid, 13.0), "k-", lw=1.2, label="k = 13")
+        for kk, style in ((9.0, "--"), (18.0, "-.")):
+            ax.plot(grid, kg.pdf_x(grid, kk), "k" + style, lw=0.8, label=f"k = {kk:g}")
+        if np.isfinite(k):
+            ax.plot(grid, kg.pdf_x(grid, k), "r-", lw=1, label=f"sample k = {k:.2f}")
+        ax.set_xlabel("x = (V - Vmin) / (<V> - Vmin)")
+        ax.set_ylabel("p(x)")
+        if log:
+            ax.set_yscale("log")
+            ax.set_ylim(1e-4, 5)
+        ax.legend(fontsize=8)
+    fig.suptitle(title or "Collapse on the kGamma law")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
+                laguerre: bool = False, margin: float = 2.0, vtu=None, n_boot: int = 1000,
+                seed: int = 0, progress: bool = True) -> dict:
+    """Tessellate, summarise and write ``cells.csv``, ``summary.json`` and the figures.
+
+    Parameters
+    ----------
+    packing : Packing
+    out_dir : path-like
+        Output directory; written atomically (nothing appears there on an error).
+    diameter : float, optional
+        Bead diameter in packing units; overrides the sidecar. Without either the minimum
+        pair distance is used and the summary says so.
+    laguerre, margin :
+        See :func:`xct2kg.voronoi.cell_volumes`.
+    vtu : path-like, optional
+        Also write the beads as a VTU point cloud (meshio): point data ``radius``,
+        ``volume``, ``local_phi``, ``used``.
+    n_boot, seed : int
+        Bootstrap resamples for ``k_ci95`` and their seed.
+    progress : bool
+        Show a tqdm bar over the stages on stderr.
+
+    Returns
+    -------
+    dict
+        The summary written to ``summary.json``.
+    """
+    from tqdm.auto import tqdm
+
+    from .io import atomic_dir, write_json, write_table
+    from .voronoi import cell_volumes
+
+    if diameter is not None:
+        source = "argument"
+    elif packing.diameter is not None:
+        diameter, source = packing.diameter, "sidecar"
+    else:
+        source = "min_pair_distance"
+    bar = tqdm(total=4, desc="stats", disable=not progress, leave=False)
+    bar.set_postfix_str("tessellating")
+    cells = cell_volumes(packing, laguerre=laguerre, margin=margin, diameter=diameter)
+    bar.update()
+    bar.set_postfix_str("statistics")
+    summary = summarize(packing, cells, diameter_source=source, n_boot=n_boot, seed=seed)
+    summary["input"] = packing.metadata.get("source")
+    bar.update()
+    vmin, vs = free_volume_reference(packing, cells)
+    with np.errstate(divide="ignore"):
+        local_phi = np.where(cells.volume > 0, vs / cells.volume, 0.0)
+    out_dir = Path(out_dir)
+    with atomic_dir(out_dir) as tmp:
+        write_table(tmp / "cells.csv", {
+            "index": np.arange(packing.n), "x": packing.positions[:, 0],
+            "y": packing.positions[:, 1], "z": packing.positions[:, 2],
+            "radius": packing.radii, "volume": cells.volume,
+            "volume_over_vs": cells.volume / vs, "local_phi": local_phi,
+            "used": cells.used.astype(np.int64), "reason": cells.reason})
+        write_json(tmp / "summary.json", summary)
+        bar.set_postfix_str("figures")
+        if summary["n_used"] >= 2:
+            used = cells.used
+            v_over_vs = cells.volume[used] / vs[used].mean()
+            plot_volume_pdf(v_over_vs, summary["k"], summary["phi"], tmp / "volume_pdf.png")
+            free = cells.volume[used] - vmin[used]
+            plot_collapse(free / free.mean(), summary["k"], tmp / "collapse.png")
+        bar.update()
+        if vtu is not None:
+            write_vtu(packing, cells, local_phi, vtu)
+        bar.update()
+    bar.close()
+    return summary
+
+
+def write_vtu(packing: Packing, cells: CellVolumes, local_phi, path) -> None:
+    """Write the beads as a VTU point cloud (explicit vertex cells), atomically.
+
+    Point data: ``radius`` and ``volume`` (packing units), ``local_phi``, ``used`` (0/1).
+    Opens in ParaView (Glyph filter with ``radius`` for spheres).
+    """
+    import meshio
+
+    mesh = meshio.Mesh(
+        points=np.asarray(packing.positions, dtype=np.float64),
+        cells=[("vertex", np.arange(packing.n, dtype=np.int64)[:, None])],
+        point_data={"radius": np.asarray(packing.radii), "volume": np.asarray(cells.volume),
+                    "local_phi": np.asarray(local_phi, dtype=np.float64),
+                    "used": cells.used.astype(np.int32)},
+    )
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, mesh, file_format="vtu")
