@@ -104,3 +104,18 @@ def test_console_script_exit_code_and_no_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "xct2kg", "stats", "--bogus"],
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_stats_on_a_lattice_reports_infinite_k(tmp_path):
+    a, m = np.sqrt(2.0), 4
+    base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
+    cells = np.array([[i, j, k] for i in range(m) for j in range(m) for k in range(m)])
+    pos = ((cells[:, None, :] + base[None]) * a).reshape(-1, 3) + 0.05
+    write_packing(Packing(pos, 0.5, PeriodicBox((m * a,) * 3), diameter=1.0),
+                  tmp_path / "fcc.csv")
+    assert main(["stats", str(tmp_path / "fcc.csv"), "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 0
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["k"] == "inf"  # strict JSON has no infinity
+    assert s["phi"] == pytest.approx(np.pi / (3 * np.sqrt(2)), rel=1e-9)  # FCC 0.74048
+    assert (tmp_path / "o" / "collapse.png").exists()
