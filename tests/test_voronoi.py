@@ -170,3 +170,18 @@ def test_bad_inputs():
         cell_volumes(Packing([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]], 0.1, dom))
     with pytest.raises(InputError, match="margin"):
         cell_volumes(Packing([[0.2, 0.5, 0.5], [0.7, 0.5, 0.5]], 0.1, dom), margin=-1)
+
+
+@pytest.mark.parametrize("laguerre", [False, True])
+def test_parallel_slabs_equal_serial(reference, laguerre):
+    # porespy habit: the chunked result must equal the serial one.
+    L = reference.domain.lengths[0]
+    pos = np.mod(reference.positions, L)
+    dom = Cylinder((L / 2, L / 2), L / 2 - 0.2, 0.2, L - 0.2)
+    inside = dom.distance_to_boundary(pos) > 0
+    rng = np.random.default_rng(0)
+    cut = Packing(pos[inside], 0.5 * rng.uniform(0.97, 1.0, inside.sum()), dom, diameter=1.0)
+    serial = cell_volumes(cut, laguerre=laguerre, workers=1)
+    slabs = cell_volumes(cut, laguerre=laguerre, workers=2)
+    np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-12, atol=0)
+    assert np.array_equal(slabs.reason, serial.reason)

@@ -111,8 +111,101 @@ def _wrap(points, lengths):
     return np.where(w >= lengths, w - lengths, w)
 
 
+def _bounded_cells(points, radii, bounds, domain):
+    """Cells of ``points`` in the walled box ``bounds``.
+
+    Returns
+    -------
+    volume : (n,) float64
+    mind : (n,) float64
+        Smallest distance of a cell vertex to ``domain``'s boundary (``inf`` for an empty
+        cell): ``<= 0`` means the cell reaches it.
+    zlo, zhi : (n,) float64
+        Lowest and highest z of the cell's vertices.
+    """
+    n = points.shape[0]
+    cells = _run_voro(points, radii, bounds, (False, False, False), with_vertices=True)
+    ids = np.fromiter((c["id"] for c in cells), np.int64, len(cells))
+    nvert = np.fromiter((len(c["vertices"]) for c in cells), np.int64, len(cells))
+    verts = np.fromiter(itertools.chain.from_iterable(
+        itertools.chain.from_iterable(c["vertices"] for c in cells)), np.float64,
+        3 * int(nvert.sum())).reshape(-1, 3)
+    vdist = domain.distance_to_boundary(verts)
+    starts = np.concatenate([[0], np.cumsum(nvert)[:-1]]).astype(np.int64)
+    has = nvert > 0
+    volume = np.zeros(n)
+    mind = np.full(n, np.inf)
+    zlo = np.full(n, np.inf)
+    zhi = np.full(n, -np.inf)
+    volume[ids] = np.fromiter((c["volume"] for c in cells), np.float64, len(cells))
+    sel = ids[has]
+    mind[sel] = np.minimum.reduceat(vdist, starts[has])
+    zlo[sel] = np.minimum.reduceat(verts[:, 2], starts[has])
+    zhi[sel] = np.maximum.reduceat(verts[:, 2], starts[has])
+    return volume, mind, zlo, zhi
+
+
+def _bounded(points, radii, domain, d, workers):
+    """Volumes and boundary distances of a bounded sample, serial or in z slabs."""
+    n = points.shape[0]
+    bounds = domain.bounds()
+    if workers is None:
+        workers = 2 if n >= 20_000 else 1
+    if workers > 1:
+        out = _bounded_slabs(points, radii, domain, d, int(workers))
+        if out is not None:
+            return out
+    volume, mind, _, _ = _bounded_cells(points, radii, bounds, domain)
+    return volume, mind
+
+
+def _bounded_slabs(points, radii, domain, d, workers):
+    """Tessellate z slabs (with halos) in parallel processes; None if a halo was too thin."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    bounds = domain.bounds()
+    z = points[:, 2]
+    n = points.shape[0]
+    spacing = (float(np.prod([b[1] - b[0] for b in bounds])) / n) ** (1.0 / 3.0)
+    halo = max(3.0 * d, 4.0 * spacing)
+    cuts = np.quantile(z, np.linspace(0, 1, workers + 1))
+    cuts[0], cuts[-1] = bounds[2]
+    jobs = []
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        blo, bhi = max(lo - halo, bounds[2][0]), min(hi + halo, bounds[2][1])
+        take = np.flatnonzero((z >= blo) & (z <= bhi))
+        core = (z[take] >= lo) & ((z[take] < hi) | (hi == cuts[-1]))
+        sub_bounds = (bounds[0], bounds[1], (blo, bhi))
+        jobs.append((take, core, blo, bhi, sub_bounds))
+    if any(b[4][2][1] - b[4][2][0] <= 0 for b in jobs):
+        return None
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        futures = [ex.submit(_bounded_cells, points[take],
+                             None if radii is None else radii[take], sb, domain)
+                   for take, _, _, _, sb in jobs]
+        results = [f.result() for f in futures]
+    volume = np.full(n, np.nan)
+    mind = np.full(n, np.nan)
+    tol = 1e-9 * (bounds[2][1] - bounds[2][0])
+    for (take, core, blo, bhi, _), (v, md, zlo, zhi) in zip(jobs, results):
+        c = take[core]
+        # A core cell touching an artificial slab wall would be clipped by it: refuse.
+        inner_lo = blo > bounds[2][0]
+        inner_hi = bhi < bounds[2][1]
+        if (inner_lo and np.any(zlo[core] <= blo + tol)) or \
+                (inner_hi and np.any(zhi[core] >= bhi - tol)):
+            return None
+        volume[c] = v[core]
+        mind[c] = md[core]
+    if np.isnan(volume).any():
+        return None
+    return volume, mind
+
+
 def cell_volumes(packing: Packing, *, laguerre: bool = False, margin: float = 2.0,
-                 diameter: float | None = None) -> CellVolumes:
+                 diameter: float | None = None, workers: int | None = None) -> CellVolumes:
     """Voronoi (or Laguerre) cell volume of every bead, with flags for boundary cells.
 
     Parameters
@@ -129,6 +222,10 @@ def cell_volumes(packing: Packing, *, laguerre: bool = False, margin: float = 2.
     diameter : float, optional
         Bead diameter in packing units for the margin; default ``packing.diameter``, else
         the minimum pair distance.
+    workers : int, optional
+        Bounded domains only: processes for the tessellation (slabs along z with a halo;
+        the result equals the serial one, and the code falls back to serial if a halo is
+        ever too thin). Default: 2 for 20,000 beads or more, else 1.
 
     Returns
     -------
@@ -162,22 +259,10 @@ def cell_volumes(packing: Packing, *, laguerre: bool = False, margin: float = 2.
         total = dom.volume
     elif isinstance(dom, (Box, Cylinder)):
         bounds = dom.bounds()
-        cells = _run_voro(packing.positions, radii, bounds, (False, False, False),
-                          with_vertices=True)
-        ids = np.fromiter((c["id"] for c in cells), np.int64, len(cells))
-        volume[ids] = np.fromiter((c["volume"] for c in cells), np.float64, len(cells))
-        present[ids] = True
-        nvert = np.fromiter((len(c["vertices"]) for c in cells), np.int64, len(cells))
-        verts = np.fromiter(itertools.chain.from_iterable(
-            itertools.chain.from_iterable(c["vertices"] for c in cells)), np.float64,
-            3 * int(nvert.sum())).reshape(-1, 3)
-        vdist = dom.distance_to_boundary(verts)
-        starts = np.concatenate([[0], np.cumsum(nvert)[:-1]])
-        has = nvert > 0
-        mind = np.full(len(cells), np.inf)
-        mind[has] = np.minimum.reduceat(vdist, starts[has])
+        volume, mind = _bounded(packing.positions, radii, dom, d, workers)
+        present = np.isfinite(mind)
         scale = max(b[1] - b[0] for b in bounds)
-        reach[ids] = mind <= 1e-9 * scale
+        reach = present & (mind <= 1e-9 * scale)
         near = dom.distance_to_boundary(packing.positions) < margin * d
         total = float(np.prod([b[1] - b[0] for b in bounds]))
     else:  # pragma: no cover - Packing validates the domain type
