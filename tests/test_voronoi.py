@@ -183,5 +183,7 @@ def test_parallel_slabs_equal_serial(reference, laguerre):
     cut = Packing(pos[inside], 0.5 * rng.uniform(0.97, 1.0, inside.sum()), dom, diameter=1.0)
     serial = cell_volumes(cut, laguerre=laguerre, workers=1)
     slabs = cell_volumes(cut, laguerre=laguerre, workers=2)
-    np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-12, atol=0)
+    # voro++ cuts planes in a block-dependent order: ~1e-10 relative round-off in this
+    # near-jammed packing, inside the 1e-9 that DESIGN.md asks of volumes.
+    np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-9, atol=0)
     assert np.array_equal(slabs.reason, serial.reason)
