@@ -119,3 +119,29 @@ def test_stats_on_a_lattice_reports_infinite_k(tmp_path):
     assert s["k"] == "inf"  # strict JSON has no infinity
     assert s["phi"] == pytest.approx(np.pi / (3 * np.sqrt(2)), rel=1e-9)  # FCC 0.74048
     assert (tmp_path / "o" / "collapse.png").exists()
+
+
+def test_uncertainty_budget_terms(tmp_path):
+    # A cylinder cut of the reference packing with a per-bead centre error column and a
+    # stated diameter uncertainty: every term of the budget is present and consistent.
+    ref = read_xyzd(REFERENCE_XYZD, diameter=1.0)
+    L = ref.domain.lengths[0]
+    pos = np.mod(ref.positions, L)
+    dom = Cylinder((L / 2, L / 2), L / 2 - 0.5, 0.5, L - 0.5)
+    inside = dom.distance_to_boundary(pos) > 0
+    err = np.full(inside.sum(), 0.01)
+    p = Packing(pos[inside], 0.5, dom, diameter=1.0, extras={"centre_error": err},
+                metadata={"diameter_rel_uncertainty": 0.001})
+    from xct2kg.report import write_stats
+
+    s = write_stats(p, tmp_path / "o", n_boot=200, progress=False)
+    u = s["uncertainty"]
+    assert u["centre_error"]["eps_d"] == pytest.approx(0.01)
+    # +5.5 % correction at eps = 0.01 d (c = 0.5, var_0 ~ 9e-4 d^6 at phi 0.646)
+    assert s["k_corrected_for_centre_error"] / s["k"] - 1 == pytest.approx(0.057, abs=0.01)
+    assert u["diameter"]["contribution"] == pytest.approx(abs(s["dk_dlnd"]) * 0.001)
+    assert u["margin"]["margins_d"] == [1.0, 2.0, 3.0]
+    assert u["margin"]["k"][1] == pytest.approx(s["k"], rel=1e-12)
+    terms = [u["statistical"], u["centre_error"]["contribution"], u["diameter"]["contribution"],
+             u["margin"]["contribution"]]
+    assert u["combined"] == pytest.approx(np.sqrt(np.sum(np.square(terms))), rel=1e-12)

@@ -84,3 +84,23 @@ def test_lattice_and_degenerate_inputs():
     assert np.isnan(kg.k_mle(np.array([0.5, 0.8, 0.9])))  # a volume below Vmin
     with pytest.raises(ValueError):
         kg.k_moment([1.0])
+
+
+def test_centre_noise_correction_recovers_k_on_the_reference_packing():
+    # Perturb the true centres of the reference packing by eps = 0.01 d per coordinate; the
+    # correction with c = 0.50 must bring k back within the scatter of c (+-0.02 -> +-0.2 %
+    # of k at this eps) plus sampling noise of one realisation (~0.5 %).
+    from xct2kg.packing import read_xyzd
+    from xct2kg.voronoi import cell_volumes
+    from tests.conftest import REFERENCE_XYZD
+
+    p = read_xyzd(REFERENCE_XYZD, diameter=1.0)
+    k0 = kg.k_moment(cell_volumes(p).volume)
+    rng = np.random.default_rng(12)
+    eps = 0.01
+    noisy = p.replace(positions=p.positions + rng.normal(0, eps, p.positions.shape))
+    v = cell_volumes(noisy).volume
+    k_obs = kg.k_moment(v)
+    assert k_obs / k0 - 1 == pytest.approx(-0.054, abs=0.01)  # issue 7: -5.4 % at 0.01 d
+    k_fix = kg.k_corrected_for_centre_noise(k_obs, v.var(), eps)
+    assert k_fix == pytest.approx(k0, rel=0.01)

@@ -28,6 +28,8 @@ __all__ = [
     "ks_statistic",
     "bootstrap_k",
     "dk_dlnd",
+    "CENTRE_NOISE_C",
+    "k_corrected_for_centre_noise",
 ]
 
 #: Smallest Voronoi cell of a sphere of unit diameter: 5^(5/4) / sqrt(2 (29 + 13 sqrt 5)).
@@ -244,3 +246,38 @@ def dk_dlnd(k, mean_v, vmin=VMIN_D3) -> float:
     if not np.isfinite(k):
         return float("nan")
     return float(-6.0 * k * np.mean(vmin) / (float(mean_v) - np.mean(vmin)))
+
+
+#: Variance added to V (in d^6) per unit squared centre error (per coordinate, in d), measured
+#: on jammed LS packings: var(V)_obs = var(V)_0 + c eps^2 d^6 with c = 0.50 +- 0.02
+#: (issue 7; confirmed on the Baranau N = 10000 packing: c = 0.498 +- 0.019 at eps = 0.01 d).
+CENTRE_NOISE_C = 0.50
+
+
+def k_corrected_for_centre_noise(k_obs, var_obs, eps, c=CENTRE_NOISE_C) -> float:
+    """Undo the variance that Gaussian centre errors add to the cell volumes.
+
+    ``var_obs = var_0 + c eps^2`` (volumes in ``d^3``, ``eps`` the per-coordinate RMS centre
+    error in ``d``), so ``k_0 = k_obs var_obs / var_0``, i.e. ``k_0 = k_obs (1 + c eps^2 /
+    var_0)``.
+
+    Parameters
+    ----------
+    k_obs : float
+        Moment estimate from the measured centres.
+    var_obs : float
+        ``var(V)`` of the measured cells in ``d^6``.
+    eps : float
+        Per-coordinate RMS centre error in bead diameters.
+    c : float
+        Noise coefficient (:data:`CENTRE_NOISE_C`).
+
+    Returns
+    -------
+    float
+        ``k_0``; ``nan`` if the noise term exceeds the observed variance.
+    """
+    var0 = float(var_obs) - c * float(eps) ** 2
+    if not var0 > 0:
+        return float("nan")
+    return float(k_obs) * float(var_obs) / var0

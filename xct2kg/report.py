@@ -18,7 +18,8 @@ from .io import atomic_path
 from .packing import Packing
 from .voronoi import CellVolumes
 
-__all__ = ["free_volume_reference", "summarize", "plot_volume_pdf", "plot_collapse",
+__all__ = ["free_volume_reference", "summarize", "uncertainty_budget", "plot_volume_pdf",
+           "plot_collapse",
            "write_stats", "write_vtu"]
 
 
@@ -41,7 +42,8 @@ def free_volume_reference(packing: Packing, cells: CellVolumes):
 
 
 def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
-              n_boot: int = 1000, seed: int = 0) -> dict:
+              n_boot: int = 1000, seed: int = 0,
+              diameter_rel_uncertainty: float | None = None) -> dict:
     """The ``summary.json`` record of the used cells.
 
     Parameters
@@ -54,6 +56,9 @@ def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
         ``"min_pair_distance"``), recorded so the user sees it.
     n_boot, seed : int
         Bootstrap resamples and their seed for ``k_ci95``.
+    diameter_rel_uncertainty : float, optional
+        Relative standard uncertainty of the diameter (e.g. from ``--diameter auto``), for
+        the uncertainty budget; default ``packing.metadata["diameter_rel_uncertainty"]``.
 
     Returns
     -------
@@ -105,7 +110,72 @@ def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
         "k_change_per_1pct_diameter": dk * 0.01 if np.isfinite(dk) else None,
         "min_free_volume_over_vs": float(free.min() / vs_ref),
     })
+    if diameter_rel_uncertainty is None:
+        diameter_rel_uncertainty = packing.metadata.get("diameter_rel_uncertainty")
+    out["uncertainty"] = uncertainty_budget(packing, cells, k, ci, dk,
+                                            diameter_rel_uncertainty)
+    if out["uncertainty"]["centre_error"] is not None:
+        out["k_corrected_for_centre_error"] = out["uncertainty"]["centre_error"]["k_corrected"]
     return out
+
+
+def uncertainty_budget(packing: Packing, cells: CellVolumes, k: float, ci, dk: float,
+                       diameter_rel_uncertainty: float | None) -> dict:
+    """Uncertainty budget of the moment estimate ``k``.
+
+    Terms (each an absolute uncertainty of ``k``; ``None`` where it does not apply):
+
+    - ``statistical``: half-width of the 95 % bootstrap interval;
+    - ``centre_error``: from a per-bead ``centre_error`` column (per-coordinate standard
+      error of the centre, packing units, as the detector writes it): its RMS ``eps`` in
+      ``d`` gives the centre-noise corrected ``k`` (:func:`kgamma.k_corrected_for_centre_noise`);
+      the contribution is ``|k_corrected - k|``;
+    - ``diameter``: ``|dk/dlnd| * diameter_rel_uncertainty``;
+    - ``margin`` (bounded samples): the largest change of ``k`` when the boundary margin
+      moves by +-1 d (volumes unchanged, only the selection);
+    - ``combined``: the quadrature sum of the terms present (a budget of independent terms;
+      the centre-error term is a bias, included as its own size).
+    """
+    budget = {"statistical": None, "centre_error": None, "diameter": None, "margin": None}
+    if np.isfinite(k):
+        budget["statistical"] = 0.5 * (ci[1] - ci[0])
+    used = cells.used
+    vmin_all, _ = free_volume_reference(packing, cells)
+    d = cells.diameter
+    if "centre_error" in packing.extras and np.isfinite(k):
+        err = np.asarray(packing.extras["centre_error"], dtype=np.float64)[used]
+        eps = float(np.sqrt(np.mean(err**2)) / d)
+        var_d6 = float(np.var(cells.volume[used] - vmin_all[used]) / d**6)
+        k0 = kg.k_corrected_for_centre_noise(k, var_d6, eps)
+        budget["centre_error"] = {"eps_d": eps, "k_corrected": k0,
+                                  "contribution": abs(k0 - k) if np.isfinite(k0) else None}
+    if np.isfinite(dk):
+        budget["diameter"] = {
+            "rel_uncertainty": diameter_rel_uncertainty,
+            "k_change_per_1pct": abs(dk) * 0.01,
+            "contribution": (abs(dk) * float(diameter_rel_uncertainty)
+                             if diameter_rel_uncertainty is not None else None)}
+    if not packing.periodic and np.isfinite(k):
+        dist = packing.domain.distance_to_boundary(packing.positions) / d
+        other = (cells.reason != "") & (cells.reason != "near_boundary")
+        ms, ks = [], []
+        for m in (cells.margin - 1.0, cells.margin, cells.margin + 1.0):
+            if m < 0:
+                continue
+            sel = ~other & (dist >= m)
+            if sel.sum() >= 2:
+                ms.append(m)
+                ks.append(kg.k_moment(cells.volume[sel], vmin_all[sel]))
+        if len(ks) > 1:
+            budget["margin"] = {"margins_d": ms, "k": ks,
+                                "contribution": float(np.max(np.abs(np.subtract(ks, k))))}
+    terms = [budget["statistical"]]
+    for key in ("centre_error", "diameter", "margin"):
+        if budget[key] is not None:
+            terms.append(budget[key].get("contribution"))
+    terms = [t for t in terms if t is not None and np.isfinite(t)]
+    budget["combined"] = float(np.sqrt(np.sum(np.square(terms)))) if terms else None
+    return budget
 
 
 def _plt():
