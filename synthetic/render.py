@@ -504,8 +504,14 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
         else:
             lo = np.asarray(dom.lower, dtype=np.float64)
             hi = np.asarray(dom.upper, dtype=np.float64)
-        # bounded packings: the volume also holds every bead whole
         if packing.n:
+            dist = dom.distance_to_boundary(pos)
+            if np.any(dist < -1e-9 * d):
+                b = int(np.argmin(dist))
+                raise InputError(f"bead {b} at {pos[b].tolist()} lies outside the {dom.kind} "
+                                 f"domain by {-dist[b]:.4g} {packing.units}, so outside the "
+                                 f"volume (crop to render a part)")
+            # the volume also holds every bead whole (beads may poke into the wall)
             lo = np.minimum(lo, (pos - rad[:, None]).min(axis=0))
             hi = np.maximum(hi, (pos + rad[:, None]).max(axis=0))
         lo = lo - margin * s

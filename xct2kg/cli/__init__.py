@@ -23,6 +23,7 @@ __all__ = ["main", "build_parser"]
 
 # (module of this package) -- one line per sub-command module, in --help order.
 COMMAND_MODULES = [
+    "render",
     "stats",
     "synth",
 ]

@@ -1,0 +1,131 @@
+"""Lazy reading of TIFF image stacks (``STACK.tif``) with their voxel size and metadata.
+
+A stack written by ``xct2kg render`` has ``STACK.json`` beside it (format
+``xct2kg.stack/1``: shape, dtype, voxel size, grey levels, affine map, imaging parameters,
+seed) and ``STACK.truth.csv`` + ``.json``. Other TIFF stacks (ImageJ hyperstacks, plain
+multi-page TIFF) are read too; the voxel size then comes from the ImageJ ``spacing`` and the
+resolution tags.
+
+Arrays are ``(z, y, x)``; voxel ``i`` covers ``[i - 0.5, i + 0.5)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from .errors import InputError
+from .io import read_json
+
+__all__ = ["Stack", "read_stack", "stack_sidecar_path", "truth_path"]
+
+
+class Stack(NamedTuple):
+    """A lazily read image stack.
+
+    Attributes
+    ----------
+    data : (nz, ny, nx) array
+        A read-only ``numpy.memmap`` for uncompressed contiguous stacks (no data read until
+        indexed), else the array read into memory.
+    voxel_size : (dz, dy, dx) tuple of float or None
+        In ``metadata["units"]`` (physical units of the source packing for rendered stacks).
+    metadata : dict
+        The ``STACK.json`` sidecar when present, else what the TIFF tags say (``units``,
+        ``source``).
+    """
+
+    data: Any
+    voxel_size: tuple[float, float, float] | None
+    metadata: dict
+
+
+def stack_sidecar_path(path: str | Path) -> Path:
+    """``STACK.tif`` -> ``STACK.json``."""
+    path = Path(path)
+    return path.with_suffix(".json")
+
+
+def truth_path(path: str | Path) -> Path:
+    """``STACK.tif`` -> ``STACK.truth.csv`` (read it with :func:`xct2kg.packing.read_packing`)."""
+    path = Path(path)
+    return path.with_name(path.with_suffix("").name + ".truth.csv")
+
+
+def _tag_voxel_size(tif) -> tuple[tuple[float, float, float] | None, str | None]:
+    page = tif.pages[0]
+    ij = tif.imagej_metadata or {}
+    dx = dy = None
+    try:
+        xr = page.tags["XResolution"].value
+        yr = page.tags["YResolution"].value
+        dx = xr[1] / xr[0] if xr[0] else None
+        dy = yr[1] / yr[0] if yr[0] else None
+    except KeyError:
+        pass
+    dz = ij.get("spacing")
+    unit = ij.get("unit")
+    if dx is None or dy is None:
+        return None, unit
+    if dz is None:
+        dz = dx
+    return (float(dz), float(dy), float(dx)), unit
+
+
+def read_stack(path: str | Path, sidecar: str | Path | None = None) -> Stack:
+    """Open a TIFF stack lazily.
+
+    Parameters
+    ----------
+    path : path-like
+        ``STACK.tif``.
+    sidecar : path-like, optional
+        Metadata JSON (default ``STACK.json`` beside it, used when present).
+
+    Returns
+    -------
+    Stack
+        ``(data, voxel_size, metadata)``; ``data`` is a read-only memmap when the file
+        allows it.
+
+    Raises
+    ------
+    InputError
+        Missing file, not a TIFF, not a 3-D single-channel stack, sidecar shape mismatch.
+    """
+    import tifffile
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    try:
+        tif = tifffile.TiffFile(path)
+    except (tifffile.TiffFileError, ValueError, OSError) as exc:
+        raise InputError(f"{path}: not a readable TIFF ({exc})") from None
+    with tif:
+        series = tif.series[0]
+        shape = tuple(series.shape)
+        tag_vs, unit = _tag_voxel_size(tif)
+    try:
+        data = tifffile.memmap(path, mode="r")
+    except (ValueError, OSError):
+        data = tifffile.imread(path)
+    data = np.squeeze(data) if data.ndim > 3 else data
+    if data.ndim == 2:
+        data = data[None]
+    if data.ndim != 3:
+        raise InputError(f"{path}: expected a 3-D (z, y, x) stack, got shape {shape}")
+    side = Path(sidecar) if sidecar is not None else stack_sidecar_path(path)
+    if side.exists():
+        meta = read_json(side)
+        if tuple(meta.get("shape_zyx", data.shape)) != tuple(data.shape):
+            raise InputError(f"{side}: shape {meta.get('shape_zyx')} does not match the "
+                             f"stack's {list(data.shape)}")
+        vs = meta.get("voxel_size")
+        voxel_size = tuple(float(v) for v in vs) if vs is not None else tag_vs
+    else:
+        meta = {"units": unit, "source": {"kind": "tiff", "path": str(path)}}
+        voxel_size = tag_vs
+    return Stack(data, voxel_size, meta)
