@@ -1,0 +1,697 @@
+"""Numba kernels of the Lubachevsky-Stillinger event-driven MD (see :mod:`synthetic.ls`).
+
+Everything here sees plain contiguous float64 / int64 arrays. Lengths are in units of the
+periodic box side ``L`` (the public module uses ``L = 1``), time in units where the held
+r.m.s. speed is ``v_rms``.
+
+Scheme
+------
+Each sphere holds exactly one scheduled event (its earliest predicted collision or cell
+crossing); a binary min-heap over the N spheres orders them. A predicted collision stores the
+partner's collision counter at prediction time; when the event comes up and the partner has
+collided since, the event is stale and the sphere is simply re-predicted (a "check"). A
+sphere re-predicts after every change of its own trajectory, which keeps the invariant that
+for every pair the earlier of the two scheduled events is no later than their true next
+collision.
+
+Radii grow linearly, ``r_i(t) = rad_i + gr_i t``, with ``t`` measured from the last
+synchronisation (cycle start, or a cell-grid rebuild). Cells have side ``w = L / nc`` no
+smaller than the largest diameter; when the largest diameter reaches ``w`` all spheres are
+synchronised and the grid is rebuilt with fewer cells (as in the Skoge-Donev code).
+
+Collision rule for growing spheres (Skoge et al. 2006): with ``u`` the separating normal speed
+and ``a = gr_i + gr_j`` the growth speed of the contact distance, the pair leaves with
+``u' = 4a - u``, so ``u' - a >= 2a``: it separates faster than it grows. At ``a = 0`` this is
+the elastic collision of equal unit masses.
+
+The reduced pressure of a cycle is ``p = 1 + sum(sigma J) / (3 N kT dt)`` with ``J`` the
+impulse of each collision, ``sigma`` the contact distance and ``kT`` the mean of the kinetic
+temperature at the start and end of the cycle (unit masses).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+INF = np.inf
+
+# run() status codes (stop reasons); keep in sync with synthetic.ls.STOP_REASONS
+ST_CHUNK = 0        # ran the requested number of cycles
+ST_PRESSURE = 1     # reduced pressure reached the target
+ST_PHI = 2          # packing fraction reached the target (exactly, mid-cycle)
+ST_EVENTS = 3       # event budget spent
+ST_COLLISIONS = 4   # collision budget spent
+ST_BOX = 5          # the largest sphere reached the box side: cannot grow further
+
+# counters layout (int64 array)
+C_EVENTS, C_COLL, C_TRANSFER, C_CHECK, C_CYCLES, C_REBUILD = 0, 1, 2, 3, 4, 5
+N_COUNTERS = 6
+
+# per-cycle log columns (float64)
+L_PHI, L_P, L_DT, L_VIRIAL, L_KT, L_NCOLL, L_TIME = 0, 1, 2, 3, 4, 5, 6
+N_LOG = 7
+
+
+# ----------------------------------------------------------------------------- heap
+@njit(cache=True, inline="always")
+def _less(ev_t, a, b):
+    return ev_t[a] < ev_t[b]
+
+
+@njit(cache=True)
+def _sift_up(heap, hpos, ev_t, k):
+    i = heap[k]
+    ti = ev_t[i]
+    while k > 0:
+        parent = (k - 1) >> 1
+        j = heap[parent]
+        if ev_t[j] <= ti:
+            break
+        heap[k] = j
+        hpos[j] = k
+        k = parent
+    heap[k] = i
+    hpos[i] = k
+
+
+@njit(cache=True)
+def _sift_down(heap, hpos, ev_t, k):
+    n = heap.shape[0]
+    i = heap[k]
+    ti = ev_t[i]
+    while True:
+        c = 2 * k + 1
+        if c >= n:
+            break
+        if c + 1 < n and ev_t[heap[c + 1]] < ev_t[heap[c]]:
+            c += 1
+        j = heap[c]
+        if ev_t[j] >= ti:
+            break
+        heap[k] = j
+        hpos[j] = k
+        k = c
+    heap[k] = i
+    hpos[i] = k
+
+
+@njit(cache=True)
+def _update(heap, hpos, ev_t, i):
+    k = hpos[i]
+    if k > 0 and ev_t[heap[(k - 1) >> 1]] > ev_t[i]:
+        _sift_up(heap, hpos, ev_t, k)
+    else:
+        _sift_down(heap, hpos, ev_t, k)
+
+
+@njit(cache=True)
+def _heapify(heap, hpos, ev_t):
+    n = heap.shape[0]
+    for k in range(n):
+        heap[k] = k
+        hpos[k] = k
+    for k in range((n >> 1) - 1, -1, -1):
+        _sift_down(heap, hpos, ev_t, k)
+
+
+# ----------------------------------------------------------------------------- cells
+@njit(cache=True)
+def _build_cells(pos, nc, w, cellc, head, nxt, prv):
+    n = pos.shape[0]
+    head[:] = -1
+    for i in range(n):
+        c = 0
+        for a in range(3):
+            ci = int(pos[i, a] / w)
+            if ci < 0:
+                ci = 0
+            elif ci >= nc:
+                ci = nc - 1
+            cellc[i, a] = ci
+        c = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
+        nxt[i] = head[c]
+        prv[i] = -1
+        if head[c] >= 0:
+            prv[head[c]] = i
+        head[c] = i
+
+
+@njit(cache=True, inline="always")
+def _cell_remove(i, c, head, nxt, prv):
+    p = prv[i]
+    q = nxt[i]
+    if p >= 0:
+        nxt[p] = q
+    else:
+        head[c] = q
+    if q >= 0:
+        prv[q] = p
+
+
+@njit(cache=True, inline="always")
+def _cell_insert(i, c, head, nxt, prv):
+    q = head[c]
+    nxt[i] = q
+    prv[i] = -1
+    if q >= 0:
+        prv[q] = i
+    head[c] = i
+
+
+# ----------------------------------------------------------------------------- prediction
+@njit(cache=True, inline="always")
+def _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a):
+    """Earliest ``dt >= 0`` with ``|dr + dv dt| = sig + a dt``; ``inf`` if none."""
+    B = dx * dvx + dy * dvy + dz * dvz - sig * a
+    A = dvx * dvx + dvy * dvy + dvz * dvz - a * a
+    if B >= 0.0 and A >= 0.0:
+        return INF
+    C = dx * dx + dy * dy + dz * dz - sig * sig
+    if B < 0.0:
+        if C <= 0.0:
+            return 0.0          # touching (round-off) and approaching: collide now
+        disc = B * B - A * C
+        if disc < 0.0:
+            return INF
+        return C / (-B + np.sqrt(disc))
+    # B >= 0 (separating faster than growing), A < 0: growth catches up later
+    disc = B * B - A * C
+    if disc < 0.0:
+        disc = 0.0
+    return (B + np.sqrt(disc)) / (-A)
+
+
+@njit(cache=True)
+def _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
+               ev_t, ev_p, heap, hpos):
+    """Schedule the earliest event of sphere ``i`` at or after time ``t`` (Skoge-Donev).
+
+    A collision partner ``j`` is taken only if the collision comes before ``j``'s own
+    scheduled event; the event is then made symmetric (``j`` gets it too) and ``j``'s former
+    partner, if any, is left with a *check* at its old time. Writes ``ev_t[i]``,
+    ``ev_p[i]`` but does not reposition ``i`` in the heap (the caller does).
+    """
+    dti = t - tl[i]
+    xi = pos[i, 0] + vel[i, 0] * dti
+    yi = pos[i, 1] + vel[i, 1] * dti
+    zi = pos[i, 2] + vel[i, 2] * dti
+    vxi = vel[i, 0]
+    vyi = vel[i, 1]
+    vzi = vel[i, 2]
+    # cell crossing (transfer): code -2 - (2 axis + (1 if rightwards))
+    tt_best = INF
+    tp = -1
+    for a in range(3):
+        v = vel[i, a]
+        xa = xi if a == 0 else (yi if a == 1 else zi)
+        if v > 0.0:
+            tt = ((cellc[i, a] + 1) * w - xa) / v
+            if tt < tt_best:
+                tt_best = tt
+                tp = -2 - (2 * a + 1)
+        elif v < 0.0:
+            tt = (cellc[i, a] * w - xa) / v
+            if tt < tt_best:
+                tt_best = tt
+                tp = -2 - 2 * a
+    if tt_best < 0.0:
+        tt_best = 0.0
+    t_tr = t + tt_best
+    best = INF
+    bp = -1
+    ri = rad[i] + gr[i] * t
+    gri = gr[i]
+    cx0 = cellc[i, 0]
+    cy0 = cellc[i, 1]
+    cz0 = cellc[i, 2]
+    for oz in range(-1, 2):
+        cz = cz0 + oz
+        sz = 0.0
+        if cz < 0:
+            cz += nc
+            sz = -L
+        elif cz >= nc:
+            cz -= nc
+            sz = L
+        for oy in range(-1, 2):
+            cy = cy0 + oy
+            sy = 0.0
+            if cy < 0:
+                cy += nc
+                sy = -L
+            elif cy >= nc:
+                cy -= nc
+                sy = L
+            for ox in range(-1, 2):
+                cx = cx0 + ox
+                sx = 0.0
+                if cx < 0:
+                    cx += nc
+                    sx = -L
+                elif cx >= nc:
+                    cx -= nc
+                    sx = L
+                j = head[(cz * nc + cy) * nc + cx]
+                while j >= 0:
+                    if j != i:
+                        dtj = t - tl[j]
+                        dvx = vel[j, 0] - vxi
+                        dvy = vel[j, 1] - vyi
+                        dvz = vel[j, 2] - vzi
+                        dx = pos[j, 0] + vel[j, 0] * dtj + sx - xi
+                        dy = pos[j, 1] + vel[j, 1] * dtj + sy - yi
+                        dz = pos[j, 2] + vel[j, 2] * dtj + sz - zi
+                        a = gri + gr[j]
+                        sig = ri + rad[j] + gr[j] * t
+                        tc = t + _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a)
+                        if tc < best and tc < ev_t[j]:
+                            best = tc
+                            bp = j
+                    j = nxt[j]
+    if bp >= 0 and best < t_tr:
+        k = ev_p[bp]
+        if k >= 0 and k != i:
+            ev_p[k] = -1            # k's collision with bp is off: k re-checks at that time
+        ev_t[bp] = best
+        ev_p[bp] = i
+        _sift_up(heap, hpos, ev_t, hpos[bp])
+        ev_t[i] = best
+        ev_p[i] = bp
+    else:
+        ev_t[i] = t_tr
+        ev_p[i] = tp
+
+
+# ----------------------------------------------------------------------------- helpers
+@njit(cache=True)
+def _sync(t, pos, vel, tl, rad, gr, L):
+    """Move every sphere to time ``t``, wrap into the box, fold the growth; clock -> 0."""
+    n = pos.shape[0]
+    for i in range(n):
+        dt = t - tl[i]
+        for a in range(3):
+            x = pos[i, a] + vel[i, a] * dt
+            if x < 0.0 or x >= L:
+                x = x % L
+                if x >= L:
+                    x = 0.0
+            pos[i, a] = x
+        tl[i] = 0.0
+        rad[i] += gr[i] * t
+
+
+@njit(cache=True)
+def _kinetic(vel):
+    s = 0.0
+    for i in range(vel.shape[0]):
+        s += vel[i, 0] ** 2 + vel[i, 1] ** 2 + vel[i, 2] ** 2
+    return 0.5 * s
+
+
+@njit(cache=True)
+def _phi(rad, L):
+    s = 0.0
+    for i in range(rad.shape[0]):
+        s += rad[i] ** 3
+    return 4.0 / 3.0 * np.pi * s / L ** 3
+
+
+@njit(cache=True)
+def _grid(rad, gr, L):
+    """Cells per side and the time until the largest diameter outgrows a cell."""
+    rmax = 0.0
+    for i in range(rad.shape[0]):
+        if rad[i] > rmax:
+            rmax = rad[i]
+    grmax = 0.0
+    for i in range(rad.shape[0]):
+        if gr[i] > grmax:
+            grmax = gr[i]
+    nc = int(L / (2.0 * rmax))
+    if nc < 1:
+        nc = 1
+    # keep a hair of margin so that the grid is valid at t = 0
+    while nc > 1 and 2.0 * rmax >= L / nc:
+        nc -= 1
+    w = L / nc
+    if grmax > 0.0:
+        # largest pair sum grows at most at 2 grmax (same sphere: 2 gr_i of the largest)
+        tlim = (0.5 * w - rmax) / grmax
+    else:
+        tlim = INF
+    return nc, w, tlim, rmax
+
+
+@njit(cache=True)
+def _time_to_phi(rad, gr, L, phi_target):
+    """Time at which the packing fraction reaches ``phi_target`` (radii grow in proportion)."""
+    phi = _phi(rad, L)
+    if phi >= phi_target:
+        return 0.0
+    # r_i(t) = rad_i (1 + k t) with k = gr_i / rad_i, the same for all spheres
+    k = gr[0] / rad[0]
+    if k <= 0.0:
+        return INF
+    return ((phi_target / phi) ** (1.0 / 3.0) - 1.0) / k
+
+
+# ----------------------------------------------------------------------------- one cycle
+@njit(cache=True)
+def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
+    """Run ``n_target`` events (one cycle). Spheres are synchronised on entry and exit.
+
+    Events are counted as in the Skoge-Donev code: a collision is two events (the collision
+    and the partner's check), a cell transfer one, a check one. The ``N`` checks that set up
+    the calendar after a (re)build are not counted.
+
+    Returns (status, dt, virial, ncoll) where status is ST_CHUNK normally, ST_PHI if the
+    packing fraction target was hit (then the cycle is cut there) or ST_BOX.
+    """
+    n = pos.shape[0]
+    tl = np.zeros(n)
+    cellc = np.empty((n, 3), np.int64)
+    nxt = np.empty(n, np.int64)
+    prv = np.empty(n, np.int64)
+    ev_t = np.empty(n)
+    ev_p = np.empty(n, np.int64)
+    heap = np.empty(n, np.int64)
+    hpos = np.empty(n, np.int64)
+    status = ST_CHUNK
+    done = 0
+    dt_total = 0.0
+    virial = 0.0
+    ncoll = 0
+    t_phi = _time_to_phi(rad, gr, L, phi_target) if phi_target > 0.0 else INF
+    if t_phi == 0.0:
+        return ST_PHI, 0.0, 0.0, 0
+    while done < n_target:
+        nc, w, tlim, rmax = _grid(rad, gr, L)
+        if nc == 1 and 2.0 * rmax >= L:
+            status = ST_BOX
+            break
+        head = np.empty(nc * nc * nc, np.int64)
+        _build_cells(pos, nc, w, cellc, head, nxt, prv)
+        counters[C_REBUILD] += 1
+        t = 0.0
+        ev_t[:] = 0.0
+        ev_p[:] = -1
+        _heapify(heap, hpos, ev_t)
+        setup = n                    # the N set-up checks are not counted
+        t_stop = tlim if tlim < t_phi else t_phi
+        hit_limit = False
+        while done < n_target:
+            i = heap[0]
+            te = ev_t[i]
+            if te > t_stop:
+                hit_limit = True
+                break
+            t = te
+            p = ev_p[i]
+            if setup > 0:
+                setup -= 1
+            else:
+                done += 1
+            if p >= 0:
+                # collision of i and p at time t
+                j = p
+                dti = t - tl[i]
+                dtj = t - tl[j]
+                for a in range(3):
+                    pos[i, a] += vel[i, a] * dti
+                    pos[j, a] += vel[j, a] * dtj
+                tl[i] = t
+                tl[j] = t
+                dx = pos[j, 0] - pos[i, 0]
+                dy = pos[j, 1] - pos[i, 1]
+                dz = pos[j, 2] - pos[i, 2]
+                dx -= L * np.round(dx / L)
+                dy -= L * np.round(dy / L)
+                dz -= L * np.round(dz / L)
+                dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+                nx = dx / dist
+                ny = dy / dist
+                nz = dz / dist
+                u = ((vel[j, 0] - vel[i, 0]) * nx + (vel[j, 1] - vel[i, 1]) * ny
+                     + (vel[j, 2] - vel[i, 2]) * nz)
+                a = gr[i] + gr[j]
+                J = 2.0 * a - u          # u' = 4a - u (Skoge et al.); impulse J, unit masses
+                vel[i, 0] -= J * nx
+                vel[i, 1] -= J * ny
+                vel[i, 2] -= J * nz
+                vel[j, 0] += J * nx
+                vel[j, 1] += J * ny
+                vel[j, 2] += J * nz
+                sig = rad[i] + rad[j] + a * t
+                virial += sig * J
+                ncoll += 1
+                counters[C_COLL] += 1
+                # j still holds the event at time t, so i cannot pick j again here
+                _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
+                           ev_t, ev_p, heap, hpos)
+                _update(heap, hpos, ev_t, i)
+                ev_p[j] = -1             # j: check at time t (comes up next)
+            else:
+                if p == -1:
+                    counters[C_CHECK] += 1
+                else:
+                    # transfer to the neighbouring cell along axis ax
+                    code = -2 - p
+                    ax = code >> 1
+                    right = code & 1
+                    dti = t - tl[i]
+                    for a in range(3):
+                        pos[i, a] += vel[i, a] * dti
+                    tl[i] = t
+                    c_old = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
+                    ci = cellc[i, ax]
+                    if right == 1:
+                        ci += 1
+                        if ci >= nc:
+                            ci = 0
+                            pos[i, ax] -= L
+                    else:
+                        ci -= 1
+                        if ci < 0:
+                            ci = nc - 1
+                            pos[i, ax] += L
+                    if nc > 1:
+                        _cell_remove(i, c_old, head, nxt, prv)
+                        cellc[i, ax] = ci
+                        c_new = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
+                        _cell_insert(i, c_new, head, nxt, prv)
+                    else:
+                        cellc[i, ax] = ci
+                    counters[C_TRANSFER] += 1
+                _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
+                           ev_t, ev_p, heap, hpos)
+                _update(heap, hpos, ev_t, i)
+        if hit_limit:
+            t = t_stop
+        _sync(t, pos, vel, tl, rad, gr, L)
+        dt_total += t
+        if hit_limit and t_stop == t_phi:
+            status = ST_PHI
+            break
+        t_phi = t_phi - t
+    counters[C_EVENTS] += done
+    return status, dt_total, virial, ncoll
+
+
+@njit(cache=True)
+def run(pos, vel, rad, gr, L, events_per_cycle, n_cycles, rescale, v_rms,
+        p_target, phi_target, max_events, max_collisions, counters, clock, log):
+    """Run up to ``n_cycles`` cycles of ``events_per_cycle * N`` events each.
+
+    Parameters
+    ----------
+    pos, vel : (N, 3) float64
+        Positions (box side ``L``) and velocities, synchronised; modified in place.
+    rad, gr : (N,) float64
+        Radii now and their growth rates (length per unit time); ``rad`` modified in place.
+    rescale : bool
+        Rescale velocities to ``v_rms`` (r.m.s. speed) after each cycle.
+    p_target, phi_target : float
+        Stop once a cycle's reduced pressure reaches ``p_target`` (``<= 0``: never) or when the
+        packing fraction reaches ``phi_target`` exactly (``<= 0``: never).
+    max_events, max_collisions : int
+        Budgets on the totals in ``counters`` (``<= 0``: none), checked after each cycle.
+    counters : (N_COUNTERS,) int64, updated in place.
+    clock : (1,) float64, total simulated time, updated in place.
+    log : (n_cycles, N_LOG) float64, one row per cycle run.
+
+    Returns
+    -------
+    (status, cycles_run)
+    """
+    n = pos.shape[0]
+    n_target = events_per_cycle * n
+    status = ST_CHUNK
+    k = 0
+    while k < n_cycles:
+        ke0 = _kinetic(vel)
+        st, dt, virial, ncoll = _cycle(pos, vel, rad, gr, L, n_target, phi_target,
+                                       counters)
+        ke1 = _kinetic(vel)
+        kt = (ke0 + ke1) / (3.0 * n)       # (2/3) KE / N, mean of start and end
+        clock[0] += dt
+        p = 1.0 + virial / (3.0 * n * kt * dt) if dt > 0.0 else np.nan
+        log[k, L_PHI] = _phi(rad, L)
+        log[k, L_P] = p
+        log[k, L_DT] = dt
+        log[k, L_VIRIAL] = virial
+        log[k, L_KT] = kt
+        log[k, L_NCOLL] = ncoll
+        log[k, L_TIME] = clock[0]
+        counters[C_CYCLES] += 1
+        k += 1
+        if rescale and ke1 > 0.0:
+            f = v_rms / np.sqrt(2.0 * ke1 / n)
+            for i in range(n):
+                for a in range(3):
+                    vel[i, a] *= f
+        if st != ST_CHUNK:
+            status = st
+            break
+        if p_target > 0.0 and p >= p_target:
+            status = ST_PRESSURE
+            break
+        if max_events > 0 and counters[C_EVENTS] >= max_events:
+            status = ST_EVENTS
+            break
+        if max_collisions > 0 and counters[C_COLL] >= max_collisions:
+            status = ST_COLLISIONS
+            break
+    return status, k
+
+
+# ----------------------------------------------------------------------------- set-up / checks
+@njit(cache=True)
+def rsa(cand, rad, L, placed_pos, n_placed):
+    """Random sequential addition: try candidates in order for spheres ``n_placed..N-1``.
+
+    ``cand`` is (M, 3) uniform in the box; ``placed_pos`` (N, 3) receives accepted centres.
+    Returns (n_placed, candidates used). Uses a cell grid of side >= the largest diameter.
+    """
+    n = rad.shape[0]
+    rmax = rad.max()
+    nc = int(L / (2.0 * rmax))
+    if nc < 1:
+        nc = 1
+    w = L / nc
+    head = -np.ones(nc * nc * nc, np.int64)
+    nxt = -np.ones(n, np.int64)
+    for i in range(n_placed):
+        cx = min(int(placed_pos[i, 0] / w), nc - 1)
+        cy = min(int(placed_pos[i, 1] / w), nc - 1)
+        cz = min(int(placed_pos[i, 2] / w), nc - 1)
+        c = (cz * nc + cy) * nc + cx
+        nxt[i] = head[c]
+        head[c] = i
+    used = 0
+    m = cand.shape[0]
+    while n_placed < n and used < m:
+        x = cand[used, 0]
+        y = cand[used, 1]
+        z = cand[used, 2]
+        used += 1
+        ri = rad[n_placed]
+        cx0 = min(int(x / w), nc - 1)
+        cy0 = min(int(y / w), nc - 1)
+        cz0 = min(int(z / w), nc - 1)
+        ok = True
+        for oz in range(-1, 2):
+            if not ok:
+                break
+            cz = (cz0 + oz) % nc
+            for oy in range(-1, 2):
+                if not ok:
+                    break
+                cy = (cy0 + oy) % nc
+                for ox in range(-1, 2):
+                    cx = (cx0 + ox) % nc
+                    j = head[(cz * nc + cy) * nc + cx]
+                    while j >= 0:
+                        dx = placed_pos[j, 0] - x
+                        dy = placed_pos[j, 1] - y
+                        dz = placed_pos[j, 2] - z
+                        dx -= L * np.round(dx / L)
+                        dy -= L * np.round(dy / L)
+                        dz -= L * np.round(dz / L)
+                        s = ri + rad[j]
+                        if dx * dx + dy * dy + dz * dz <= s * s:
+                            ok = False
+                            break
+                        j = nxt[j]
+                    if not ok:
+                        break
+        if ok:
+            placed_pos[n_placed, 0] = x
+            placed_pos[n_placed, 1] = y
+            placed_pos[n_placed, 2] = z
+            c = (cz0 * nc + cy0) * nc + cx0
+            nxt[n_placed] = head[c]
+            head[c] = n_placed
+            n_placed += 1
+    return n_placed, used
+
+
+@njit(cache=True)
+def min_gap_ratio(pos, rad, L):
+    """Smallest ``|r_ij| / (r_i + r_j)`` over all pairs (periodic box side ``L``).
+
+    Pairs farther apart than ``2 max(r)`` (one cell) are not examined; returns ``inf`` when no
+    pair is that close. For ``L < 3 * 2 max(r)`` all pairs and 27 images are examined.
+    """
+    n = pos.shape[0]
+    rmax = rad.max()
+    nc = int(L / (2.0 * rmax))
+    best = INF
+    if nc < 3:
+        for i in range(n):
+            for j in range(i + 1, n):
+                for sx in range(-1, 2):
+                    for sy in range(-1, 2):
+                        for sz in range(-1, 2):
+                            dx = pos[j, 0] - pos[i, 0] + sx * L
+                            dy = pos[j, 1] - pos[i, 1] + sy * L
+                            dz = pos[j, 2] - pos[i, 2] + sz * L
+                            r = np.sqrt(dx * dx + dy * dy + dz * dz) / (rad[i] + rad[j])
+                            if r < best:
+                                best = r
+        return best
+    w = L / nc
+    head = -np.ones(nc * nc * nc, np.int64)
+    nxt = -np.ones(n, np.int64)
+    cells = np.empty((n, 3), np.int64)
+    for i in range(n):
+        for a in range(3):
+            x = pos[i, a] % L
+            ci = int(x / w)
+            if ci >= nc:
+                ci = nc - 1
+            cells[i, a] = ci
+        c = (cells[i, 2] * nc + cells[i, 1]) * nc + cells[i, 0]
+        nxt[i] = head[c]
+        head[c] = i
+    for i in range(n):
+        for oz in range(-1, 2):
+            cz = (cells[i, 2] + oz) % nc
+            for oy in range(-1, 2):
+                cy = (cells[i, 1] + oy) % nc
+                for ox in range(-1, 2):
+                    cx = (cells[i, 0] + ox) % nc
+                    j = head[(cz * nc + cy) * nc + cx]
+                    while j >= 0:
+                        if j > i:
+                            dx = pos[j, 0] - pos[i, 0]
+                            dy = pos[j, 1] - pos[i, 1]
+                            dz = pos[j, 2] - pos[i, 2]
+                            dx -= L * np.round(dx / L)
+                            dy -= L * np.round(dy / L)
+                            dz -= L * np.round(dz / L)
+                            r = np.sqrt(dx * dx + dy * dy + dz * dz) / (rad[i] + rad[j])
+                            if r < best:
+                                best = r
+                        j = nxt[j]
+    return best
