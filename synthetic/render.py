@@ -62,6 +62,7 @@ __all__ = [
 STACK_FORMAT = "xct2kg.stack/1"
 DTYPES = ("uint8", "uint16", "float32")
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes
+IMAGEJ_MAX_BYTES = (4 << 30) - (64 << 20)  # larger stacks are written as BigTIFF
 
 
 # ============================================================================ forward model
@@ -827,12 +828,21 @@ def write_stack(packing_or_plan, path, voxels_per_diameter: float | None = None,
                 yield block[k:k + 1]
 
     ij_unit = {"voxel": "pixel"}.get(units, units)
+    imagej = nz * ny * nx * dtype.itemsize <= IMAGEJ_MAX_BYTES
+    meta["tiff"] = "imagej" if imagej else "bigtiff"
     with atomic_path(paths["tif"]) as tmp:
-        with tifffile.TiffWriter(tmp, imagej=True) as tw:
-            tw.write(pages(), shape=(nz, ny, nx), dtype=dtype, resolution=(1.0 / s, 1.0 / s),
-                     metadata={"spacing": s, "unit": ij_unit, "axes": "ZYX",
-                               "min": float(min(im.grey.values())),
-                               "max": float(max(im.grey.values()))})
+        if imagej:
+            with tifffile.TiffWriter(tmp, imagej=True) as tw:
+                tw.write(pages(), shape=(nz, ny, nx), dtype=dtype,
+                         resolution=(1.0 / s, 1.0 / s),
+                         metadata={"spacing": s, "unit": ij_unit, "axes": "ZYX",
+                                   "min": float(min(im.grey.values())),
+                                   "max": float(max(im.grey.values()))})
+        else:  # past ImageJ's 4 GiB: BigTIFF, voxel size in the tags and the description
+            with tifffile.TiffWriter(tmp, bigtiff=True) as tw:
+                tw.write(pages(), shape=(nz, ny, nx), dtype=dtype,
+                         resolution=(1.0 / s, 1.0 / s), contiguous=True,
+                         metadata={"axes": "ZYX", "spacing": s, "unit": units})
     write_packing(truth_packing(plan), paths["truth_csv"])
     write_json(paths["json"], meta)
     return meta

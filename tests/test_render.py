@@ -363,6 +363,16 @@ def test_write_stack_equals_render(tmp_path, reference):
         assert tif.is_imagej and tif.imagej_metadata["spacing"] == pytest.approx(plan.voxel_size)
 
 
+def test_bigtiff_past_imagej_limit(tmp_path, monkeypatch):
+    monkeypatch.setattr(R, "IMAGEJ_MAX_BYTES", 0)  # force the > 4 GiB path on a tiny stack
+    p = Packing([[5.0, 5.0, 5.0]], 3.0, Box((0, 0, 0), (10, 10, 10)), units="mm")
+    meta = R.write_stack(p, tmp_path / "b.tif", 3.0, progress=False, chunk_slices=3)
+    assert meta["tiff"] == "bigtiff"
+    st = read_stack(tmp_path / "b.tif", sidecar=tmp_path / "missing.json")
+    assert isinstance(st.data, np.memmap) and st.voxel_size == pytest.approx((2.0, 2.0, 2.0))
+    assert np.array_equal(st.data, R.render(R.plan_render(p, 3.0)))
+
+
 # --------------------------------------------------------------------------- bad input
 
 def test_bad_input(reference, flat_plan):

@@ -65,8 +65,11 @@ def _tag_voxel_size(tif) -> tuple[tuple[float, float, float] | None, str | None]
         dy = yr[1] / yr[0] if yr[0] else None
     except KeyError:
         pass
-    dz = ij.get("spacing")
-    unit = ij.get("unit")
+    shaped = {}
+    if not ij and getattr(tif, "shaped_metadata", None):
+        shaped = tif.shaped_metadata[0] or {}
+    dz = ij.get("spacing", shaped.get("spacing"))
+    unit = ij.get("unit", shaped.get("unit"))
     if dx is None or dy is None:
         return None, unit
     if dz is None:
