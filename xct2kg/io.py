@@ -25,6 +25,7 @@ __all__ = [
     "read_json",
     "write_table",
     "read_table",
+    "jsonable",
 ]
 
 
@@ -96,13 +97,14 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-def _to_jsonable(obj):
+def jsonable(obj):
+    """numpy values -> plain JSON values (NaN -> None, +-inf -> "inf"/"-inf")."""
     if isinstance(obj, Mapping):
-        return {str(k): _to_jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_to_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _to_jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, np.bool_):
         return bool(obj)
     if isinstance(obj, np.integer):
@@ -126,7 +128,7 @@ def write_json(path: str | os.PathLike, obj: Mapping) -> None:
     ``"inf"`` / ``"-inf"`` (strict JSON has no infinities).
     """
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(_to_jsonable(obj), indent=2) + "\n")
+        tmp.write_text(json.dumps(jsonable(obj), indent=2) + "\n")
 
 
 def read_json(path: str | os.PathLike) -> dict:

@@ -30,6 +30,7 @@ __all__ = [
     "dk_dlnd",
     "CENTRE_NOISE_C",
     "k_corrected_for_centre_noise",
+    "centre_noise_coefficient",
 ]
 
 #: Smallest Voronoi cell of a sphere of unit diameter: 5^(5/4) / sqrt(2 (29 + 13 sqrt 5)).
@@ -252,6 +253,18 @@ def dk_dlnd(k, mean_v, vmin=VMIN_D3) -> float:
 #: on jammed LS packings: var(V)_obs = var(V)_0 + c eps^2 d^6 with c = 0.50 +- 0.02
 #: (issue 7; confirmed on the Baranau N = 10000 packing: c = 0.498 +- 0.019 at eps = 0.01 d).
 CENTRE_NOISE_C = 0.50
+
+
+def centre_noise_coefficient(phi) -> float:
+    """Noise coefficient ``c`` at packing fraction ``phi``, from our LS measurements.
+
+    ``c = 0.493 - 1.63 (phi - 0.646)``: a weighted straight line through c measured on jammed
+    LS packings (N = 2000, 2 seeds each at phi = 0.597, 0.622, 0.645, eps = 0.002-0.05 d;
+    ``pipelines/accuracy_centre_noise.py``). ``phi`` is clipped to the measured range
+    0.59-0.65; outside it use :data:`CENTRE_NOISE_C` or measure.
+    """
+    phi = float(np.clip(phi, 0.59, 0.65))
+    return 0.493 - 1.63 * (phi - 0.646)
 
 
 def k_corrected_for_centre_noise(k_obs, var_obs, eps, c=CENTRE_NOISE_C) -> float:

@@ -128,7 +128,8 @@ def uncertainty_budget(packing: Packing, cells: CellVolumes, k: float, ci, dk: f
     - ``statistical``: half-width of the 95 % bootstrap interval;
     - ``centre_error``: from a per-bead ``centre_error`` column (per-coordinate standard
       error of the centre, packing units, as the detector writes it): its RMS ``eps`` in
-      ``d`` gives the centre-noise corrected ``k`` (:func:`kgamma.k_corrected_for_centre_noise`);
+      ``d`` gives the centre-noise corrected ``k`` (:func:`kgamma.k_corrected_for_centre_noise`
+      with ``c`` from :func:`kgamma.centre_noise_coefficient` at the sample's phi);
       the contribution is ``|k_corrected - k|``;
     - ``diameter``: ``|dk/dlnd| * diameter_rel_uncertainty``;
     - ``margin`` (bounded samples): the largest change of ``k`` when the boundary margin
@@ -146,8 +147,11 @@ def uncertainty_budget(packing: Packing, cells: CellVolumes, k: float, ci, dk: f
         err = np.asarray(packing.extras["centre_error"], dtype=np.float64)[used]
         eps = float(np.sqrt(np.mean(err**2)) / d)
         var_d6 = float(np.var(cells.volume[used] - vmin_all[used]) / d**6)
-        k0 = kg.k_corrected_for_centre_noise(k, var_d6, eps)
-        budget["centre_error"] = {"eps_d": eps, "k_corrected": k0,
+        phi = float(np.sum(kg.VS_D3 * (vmin_all[used] / kg.VMIN_D3))
+                    / np.sum(cells.volume[used]))
+        c = kg.centre_noise_coefficient(phi)
+        k0 = kg.k_corrected_for_centre_noise(k, var_d6, eps, c=c)
+        budget["centre_error"] = {"eps_d": eps, "c": c, "k_corrected": k0,
                                   "contribution": abs(k0 - k) if np.isfinite(k0) else None}
     if np.isfinite(dk):
         budget["diameter"] = {

@@ -38,6 +38,7 @@ def run(args) -> int:
     import json
 
     from ..errors import InputError
+    from ..io import jsonable
     from ..packing import load_packing
     from ..report import write_stats
 
@@ -57,6 +58,6 @@ def run(args) -> int:
                           seed=args.seed, progress=not args.quiet)
     keys = ("n_cells", "n_used", "diameter", "diameter_source", "phi", "k", "k_ci95",
             "k_mle", "ks_statistic", "dk_dlnd")
-    print(json.dumps({k: summary.get(k) for k in keys}))
+    print(json.dumps(jsonable({k: summary.get(k) for k in keys})))
     print(f"wrote {args.out}/cells.csv, summary.json, volume_pdf.png, collapse.png")
     return 0
