@@ -87,7 +87,7 @@ def case(name: str, spam_path: str | None) -> dict:
         with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_TMP")) as tmp:
             R.write_stack(plan, Path(tmp) / "S.tif",
                           imaging=R.Imaging(blur=1.0, snr=5.0, dtype="uint16"), seed=1,
-                          memory_budget=256 << 20, progress=name == "stack-150k")
+                          memory_budget=1 << 30, progress=name == "stack-150k")
             size = (Path(tmp) / "S.tif").stat().st_size
     elif name.startswith("kalisphera"):
         if spam_path:

@@ -30,7 +30,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["ball_corner_volume", "add_spheres", "disc_pixel_area", "add_cylinder_shell"]
+__all__ = ["ball_corner_volume", "add_spheres", "sphere_box_fraction", "disc_pixel_area",
+           "add_cylinder_shell"]
 
 _PI = math.pi
 
@@ -122,6 +123,53 @@ def ball_corner_volume(x, y, z):
     ay, sy = _clamp_signed(y)
     az, sz = _clamp_signed(z)
     return sx * sy * sz * _v_unit(ax, ay, az)
+
+
+@njit(cache=True)
+def sphere_box_fraction(centres, radii, lo, hi):
+    """Exact fraction of each sphere's volume inside the box ``[lo, hi]`` (any units).
+
+    Parameters
+    ----------
+    centres : (N, 3) float64
+        Centres, columns in the same axis order as ``lo`` and ``hi``.
+    radii : (N,) float64
+    lo, hi : (3,) float64
+        Box corners.
+
+    Returns
+    -------
+    (N,) float64 in [0, 1] (1 for a zero radius centre inside the box).
+    """
+    n = centres.shape[0]
+    out = np.empty(n)
+    for p in range(n):
+        r = radii[p]
+        if r <= 0.0:
+            inside = True
+            for a in range(3):
+                if not lo[a] <= centres[p, a] <= hi[a]:
+                    inside = False
+            out[p] = 1.0 if inside else 0.0
+            continue
+        u0 = np.empty(3)
+        u1 = np.empty(3)
+        for a in range(3):
+            u0[a] = (lo[a] - centres[p, a]) / r
+            u1[a] = (hi[a] - centres[p, a]) / r
+        v = 0.0
+        for m in range(8):
+            x = u1[0] if m & 1 else u0[0]
+            y = u1[1] if m & 2 else u0[1]
+            z = u1[2] if m & 4 else u0[2]
+            sgn = 1.0
+            for b in range(3):
+                if not (m >> b) & 1:
+                    sgn = -sgn
+            v += sgn * ball_corner_volume(x, y, z)
+        f = v / (4.0 * _PI / 3.0)
+        out[p] = min(max(f, 0.0), 1.0)
+    return out
 
 
 @njit(cache=True)
@@ -306,7 +354,7 @@ def add_spheres(out, offset, centres, radii, clip=True, n_slabs=None):
     clip : bool
         Clip the summed field to 1 (union of overlapping spheres).
     n_slabs : int, optional
-        Number of z slabs processed in parallel (default: 4 x numba threads). The result
+        Number of z slabs processed in parallel (default: the numba threads). The result
         does not depend on it: each voxel sums the beads in input order.
 
     Returns
@@ -314,7 +362,8 @@ def add_spheres(out, offset, centres, radii, clip=True, n_slabs=None):
     out
     """
     if n_slabs is None:
-        n_slabs = 4 * numba.get_num_threads()
+        # one slab per thread: a bead cut by a slab boundary has its tables built twice
+        n_slabs = numba.get_num_threads()
     n_slabs = max(1, min(int(n_slabs), out.shape[0]))
     centres = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
     radii = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
@@ -324,6 +373,20 @@ def add_spheres(out, offset, centres, radii, clip=True, n_slabs=None):
     if clip and out.size:
         _clip_unit(out)
     return out
+
+
+@njit(cache=True, parallel=True)
+def quantise_into(src, dst, lo, hi):
+    """``dst[...] = clip(rint(src), lo, hi)`` in one parallel pass (same shapes)."""
+    s = src.reshape(-1)
+    d = dst.reshape(-1)
+    for i in prange(s.shape[0]):
+        v = np.rint(s[i])
+        if v < lo:
+            v = lo
+        elif v > hi:
+            v = hi
+        d[i] = v
 
 
 # ----------------------------------------------------------------------- 2-D discs (walls)

@@ -36,7 +36,8 @@ from xct2kg.errors import InputError
 from xct2kg.io import atomic_path, write_json
 from xct2kg.packing import Box, Cylinder, Packing, PeriodicBox, write_packing
 
-from ._render_kernels import add_cylinder_shell, add_spheres
+from ._render_kernels import (add_cylinder_shell, add_spheres, quantise_into,
+                              sphere_box_fraction)
 
 __all__ = [
     "sphere_field",
@@ -238,7 +239,12 @@ def quantise(block: np.ndarray, dtype) -> np.ndarray:
     if dtype.kind == "f":
         return block.astype(dtype, copy=False)
     info = np.iinfo(dtype)
-    return np.clip(np.rint(block), info.min, info.max).astype(dtype)
+    src = np.ascontiguousarray(block)
+    if src.dtype not in (np.float32, np.float64):
+        src = src.astype(np.float64)
+    out = np.empty(src.shape, dtype=dtype)
+    quantise_into(src, out, float(info.min), float(info.max))
+    return out
 
 
 def default_grey_levels(dtype) -> dict:
@@ -587,9 +593,11 @@ def truth_packing(plan: RenderPlan) -> Packing:
     """The packing in voxel units of the stack: one row per input bead, in input order.
 
     Columns x, y, z are the stack's x (fastest axis), y and z voxel coordinates of the true
-    centres; radii in voxels; ``wall`` and extras carried. Domain: a periodic box in voxels
-    when the whole periodic box is rendered exactly, else the domain mapped to voxels (a
-    crop becomes the cropped box).
+    centres; radii in voxels; ``wall`` and extras carried, plus ``in_volume``: the exact
+    fraction of the sphere at that centre inside the rendered volume (periodic packings:
+    the rest of a bead cut by a face is drawn as its image across the box). Domain: a
+    periodic box in voxels when the whole periodic box is rendered exactly, else the domain
+    mapped to voxels (a crop becomes the cropped box).
     """
     p = plan.packing
     s = plan.voxel_size
@@ -609,13 +617,19 @@ def truth_packing(plan: RenderPlan) -> Packing:
         domain = Cylinder(c, dom.radius / s, (dom.z_min - o[2]) / s, (dom.z_max - o[2]) / s)
     else:
         domain = Box((np.asarray(dom.lower) - o) / s, (np.asarray(dom.upper) - o) / s)
+    extras = dict(p.extras)
+    # fraction of each bead (at its truth centre) inside the rendered volume
+    extras["in_volume"] = sphere_box_fraction(
+        np.ascontiguousarray(plan.truth_xyz, dtype=np.float64),
+        np.ascontiguousarray(plan.truth_radii, dtype=np.float64),
+        -0.5 * np.ones(3), n_xyz - 0.5)
     meta = {"source": {"kind": "render_truth", "units_in": p.units},
             "affine": plan.affine(), "version": __version__}
     if "seed" in p.metadata:
         meta["packing_seed"] = p.metadata["seed"]
     return Packing(positions=plan.truth_xyz, radii=plan.truth_radii, domain=domain,
                    units="voxel", diameter=plan.voxels_per_diameter, wall=p.wall,
-                   extras=dict(p.extras), metadata=meta)
+                   extras=extras, metadata=meta)
 
 
 # ============================================================================ rendering
@@ -702,8 +716,9 @@ def render_block(plan: RenderPlan, imaging: Imaging | None = None, seed: int = 0
 
 
 def _bytes_per_slice(plan: RenderPlan) -> int:
-    # grain field, container field, blur output, noise temporaries: ~24 bytes per voxel
-    return 24 * plan.shape[1] * plan.shape[2]
+    # grain field, container field or blur output, quantised copy: ~16 bytes per voxel
+    # (noise and ring temporaries are per slice)
+    return 16 * plan.shape[1] * plan.shape[2]
 
 
 def chunk_slices_for(plan: RenderPlan, imaging: Imaging, memory_budget: int) -> int:

@@ -252,6 +252,7 @@ def test_cylinder_container_and_truth(tmp_path):
     np.testing.assert_allclose(truth.positions, (p.positions - plan.origin_xyz) / s, atol=1e-12)
     np.testing.assert_allclose(truth.radii, 0.5 / s)
     assert isinstance(truth.domain, Cylinder) and truth.domain.radius == pytest.approx(3 / s)
+    np.testing.assert_allclose(truth.extras["in_volume"], 1.0)
     stack = read_stack(out)
     assert isinstance(stack.data, np.memmap) and stack.data.shape == plan.shape
     assert stack.voxel_size == (s, s, s)
@@ -278,6 +279,18 @@ def test_periodic_truth_file(tmp_path, reference):
     np.testing.assert_allclose(t.domain.lengths, plan.shape[::-1])
     np.testing.assert_allclose(t.positions, np.mod(p.positions, p.domain.lengths) / plan.voxel_size
                                - 0.5, atol=1e-9)
+    # beads cut by the faces: in_volume < 1, matching the exact cap volume of one bead
+    f = t.extras["in_volume"]
+    assert np.all((f > 0) & (f <= 1)) and (f < 1).any()
+    n = np.array(plan.shape[::-1])
+    gaps = np.c_[t.positions + 0.5, n - 0.5 - t.positions]  # distance to the 6 faces
+    r = t.radii[:, None]
+    one = (gaps < r).sum(axis=1) == 1
+    assert one.sum() > 10
+    h = (r - gaps).max(axis=1)[one]  # cap height beyond the face
+    rr = t.radii[one]
+    np.testing.assert_allclose(f[one], 1 - np.pi * h**2 * (3 * rr - h) / 3 / (4 / 3 * np.pi * rr**3),
+                               rtol=1e-9)
 
 
 # --------------------------------------------------------------------------- imaging model
