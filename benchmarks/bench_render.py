@@ -125,7 +125,8 @@ def case(name: str, spam_path: str | None) -> dict:
                 "peak_rss_MiB": _peak_rss_mib()}
     dt = time.perf_counter() - t
     cpu = time.process_time() - cpu
-    out = {"case": name, "seconds": dt, "cpu_seconds": cpu, "shape": list(plan.shape), "voxels": nvox,
+    out = {"case": name, "seconds": dt, "cpu_seconds": cpu, "shape": list(plan.shape),
+           "voxels": nvox,
            "spheres": int(plan.radii.size), "Mvox_per_s": nvox / dt / 1e6,
            "beads_per_s": plan.radii.size / dt, "peak_rss_MiB": _peak_rss_mib(),
            "rss_before_MiB": rss0}

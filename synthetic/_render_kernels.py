@@ -403,8 +403,9 @@ def _disc_quadrant(x, y, rho):
         xa = 0.0
     else:
         xa = min(math.sqrt(rho * rho - y * y), xb)
-    hb = 0.5 * (xb * math.sqrt(max(rho * rho - xb * xb, 0.0)) + rho * rho * math.asin(min(xb / rho, 1.0)))
-    ha = 0.5 * (xa * math.sqrt(max(rho * rho - xa * xa, 0.0)) + rho * rho * math.asin(min(xa / rho, 1.0)))
+    r2 = rho * rho
+    hb = 0.5 * (xb * math.sqrt(max(r2 - xb * xb, 0.0)) + r2 * math.asin(min(xb / rho, 1.0)))
+    ha = 0.5 * (xa * math.sqrt(max(r2 - xa * xa, 0.0)) + r2 * math.asin(min(xa / rho, 1.0)))
     return y * xa + hb - ha
 
 

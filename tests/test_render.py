@@ -277,8 +277,8 @@ def test_periodic_truth_file(tmp_path, reference):
     t = read_packing(truth_path(out))
     assert isinstance(t.domain, PeriodicBox)
     np.testing.assert_allclose(t.domain.lengths, plan.shape[::-1])
-    np.testing.assert_allclose(t.positions, np.mod(p.positions, p.domain.lengths) / plan.voxel_size
-                               - 0.5, atol=1e-9)
+    expect = np.mod(p.positions, p.domain.lengths) / plan.voxel_size - 0.5
+    np.testing.assert_allclose(t.positions, expect, atol=1e-9)
     # beads cut by the faces: in_volume < 1, matching the exact cap volume of one bead
     f = t.extras["in_volume"]
     assert np.all((f > 0) & (f <= 1)) and (f < 1).any()
@@ -289,8 +289,8 @@ def test_periodic_truth_file(tmp_path, reference):
     assert one.sum() > 10
     h = (r - gaps).max(axis=1)[one]  # cap height beyond the face
     rr = t.radii[one]
-    np.testing.assert_allclose(f[one], 1 - np.pi * h**2 * (3 * rr - h) / 3 / (4 / 3 * np.pi * rr**3),
-                               rtol=1e-9)
+    cap = np.pi * h**2 * (3 * rr - h) / 3
+    np.testing.assert_allclose(f[one], 1 - cap / (4 / 3 * np.pi * rr**3), rtol=1e-9)
 
 
 # --------------------------------------------------------------------------- imaging model
