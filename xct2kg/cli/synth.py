@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-SYNTH_MODULES: list[str] = ["synth_ls"]
+SYNTH_MODULES: list[str] = ["synth_ls", "synth_dem"]
 
 
 def add_parser(subparsers):
