@@ -250,21 +250,11 @@ def _one_sphere(out, oz, oy, ox, cz, cy, cx, r, z_lo, z_hi):
             else:  # corner column outside the ball: z1 = 0, every primitive is 0 there
                 z1t[a, b] = 0.0
                 base[a, b] = 0.0
-    # corner grid of signed cumulative volumes (unit-ball units)
-    vg = np.empty((mz + 1, my + 1, mx + 1))
-    for c in range(mz + 1):
-        zz = uz[c]
-        for a in range(my + 1):
-            yy = uy[a]
-            for b in range(mx + 1):
-                xx = ux[b]
-                if xx <= 0.0 or yy <= 0.0 or zz <= 0.0:
-                    v = 0.0
-                elif zz <= z1t[a, b]:
-                    v = xx * yy * zz
-                else:
-                    v = base[a, b] + pz[c] + tx[b, c] + ty[a, c]
-                vg[c, a, b] = sz[c] * sy[a] * sx[b] * v
+    # corner planes of signed cumulative volumes (unit-ball units), two z planes at a time
+    # so the scratch memory is O(r^2), not O(r^3)
+    v_lo = np.empty((my + 1, mx + 1))
+    v_hi = np.empty((my + 1, mx + 1))
+    _corner_plane(v_lo, 0, ux, sx, uy, sy, uz, sz, pz, tx, ty, z1t, base)
     # voxels
     for c in range(mz):
         fz = max(dz[c] * dz[c], dz[c + 1] * dz[c + 1])
@@ -275,6 +265,7 @@ def _one_sphere(out, oz, oy, ox, cz, cy, cx, r, z_lo, z_hi):
         else:
             nzd = 0.0
         kk = k0 + c - oz
+        _corner_plane(v_hi, c + 1, ux, sx, uy, sy, uz, sz, pz, tx, ty, z1t, base)
         for a in range(my):
             fy = max(dy[a] * dy[a], dy[a + 1] * dy[a + 1])
             if dy[a] >= 0.0:
@@ -300,14 +291,32 @@ def _one_sphere(out, oz, oy, ox, cz, cy, cx, r, z_lo, z_hi):
                 if fz + fy + fx <= r2:
                     out[kk, jj, ii] += 1.0
                     continue
-                f = (vg[c + 1, a + 1, b + 1] - vg[c + 1, a + 1, b] - vg[c + 1, a, b + 1]
-                     + vg[c + 1, a, b] - vg[c, a + 1, b + 1] + vg[c, a + 1, b]
-                     + vg[c, a, b + 1] - vg[c, a, b]) * r3
+                f = (v_hi[a + 1, b + 1] - v_hi[a + 1, b] - v_hi[a, b + 1]
+                     + v_hi[a, b] - v_lo[a + 1, b + 1] + v_lo[a + 1, b]
+                     + v_lo[a, b + 1] - v_lo[a, b]) * r3
                 if f > 1.0:
                     f = 1.0
                 elif f < 0.0:
                     f = 0.0
                 out[kk, jj, ii] += f
+        v_lo, v_hi = v_hi, v_lo
+
+
+@njit(cache=True)
+def _corner_plane(v, c, ux, sx, uy, sy, uz, sz, pz, tx, ty, z1t, base):
+    """Signed cumulative unit-ball volumes at the corners of z plane ``c`` of a bead."""
+    zz = uz[c]
+    for a in range(uy.shape[0]):
+        yy = uy[a]
+        for b in range(ux.shape[0]):
+            xx = ux[b]
+            if xx <= 0.0 or yy <= 0.0 or zz <= 0.0:
+                w = 0.0
+            elif zz <= z1t[a, b]:
+                w = xx * yy * zz
+            else:
+                w = base[a, b] + pz[c] + tx[b, c] + ty[a, c]
+            v[a, b] = sz[c] * sy[a] * sx[b] * w
 
 
 @njit(cache=True, parallel=True)
