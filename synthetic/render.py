@@ -14,8 +14,10 @@ and its centre is at ``i``. The affine map from packing units to voxel coordinat
 Public pieces, usable without files (the detector reuses the forward model):
 
 - :func:`sphere_field` -- exact partial-volume field of spheres (voxel units) in a block;
+  :func:`sphere_template` -- one (blurred) sphere in a cube;
 - :func:`blur`, :func:`gaussian_noise`, :func:`poisson_noise`, :func:`cupping_map`,
-  :func:`ring_map`, :func:`quantise` -- the imaging model, one function per effect;
+  :func:`ring_map`, :func:`quantise` -- the imaging model, one function per effect, and
+  :func:`apply_imaging` -- all of it on an in-memory field;
 - :func:`plan_render` -> :class:`RenderPlan` (geometry), :class:`Imaging` (parameters),
   :func:`render_block` (any z range of the final image), :func:`render` (in memory),
   :func:`write_stack` (chunk by chunk into ``STACK.tif`` + truth + metadata).
@@ -24,6 +26,7 @@ Public pieces, usable without files (the detector reuses the forward model):
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -47,6 +50,8 @@ __all__ = [
     "cupping_map",
     "ring_map",
     "quantise",
+    "apply_imaging",
+    "sphere_template",
     "default_grey_levels",
     "Imaging",
     "RenderPlan",
@@ -700,6 +705,13 @@ def render_block(plan: RenderPlan, imaging: Imaging | None = None, seed: int = 0
     grey = np.ascontiguousarray(grey[z0 - za:z1 - za])
     if clean:
         return grey
+    return _after_blur(grey, im, seed, z0)
+
+
+def _after_blur(grey: np.ndarray, im: Imaging, seed: int, z0: int) -> np.ndarray:
+    """Cupping, rings, Poisson, Gaussian noise, quantisation (in this order), in place."""
+    _, ny, nx = grey.shape
+    g = im.grey
     if im.cupping:
         m = cupping_map(ny, nx, im.cupping)
         grey -= np.float32(g["void"])
@@ -712,6 +724,70 @@ def render_block(plan: RenderPlan, imaging: Imaging | None = None, seed: int = 0
     if im.snr:
         gaussian_noise(grey, im.noise_std, seed, z0)
     return quantise(grey, im.dtype)
+
+
+def apply_imaging(fraction: np.ndarray, imaging: Imaging | None = None, seed: int = 0,
+                  z0: int = 0, wall: np.ndarray | None = None) -> np.ndarray:
+    """Apply the whole imaging model to a partial-volume field held in memory.
+
+    Parameters
+    ----------
+    fraction : (nz, ny, nx) array
+        Grain fraction in [0, 1] (e.g. from :func:`sphere_field`).
+    imaging : Imaging, optional
+        Parameters (default: clean float32, void 0, grain 1).
+    seed : int
+        Seed of noise and rings.
+    z0 : int
+        Global index of slice 0 (selects the per-slice noise streams, so a block gets the
+        noise it has inside a larger render). Cupping and rings are centred on this
+        array's slice centre.
+    wall : (nz, ny, nx) array, optional
+        Container fraction (drawn at the wall grey level).
+
+    Returns
+    -------
+    Array of ``imaging.dtype``: grey levels, blurred over this array (reflect boundary),
+    then cupping, rings, Poisson and Gaussian noise, quantisation.
+    """
+    im = imaging or Imaging()
+    g = im.grey
+    grey = np.asarray(fraction, dtype=np.float32) * np.float32(g["grain"] - g["void"])
+    if wall is not None:
+        grey += np.float32(g["wall"] - g["void"]) * np.asarray(wall, dtype=np.float32)
+    grey += np.float32(g["void"])
+    if any(im.blur):
+        grey = blur(grey, im.blur)
+    return _after_blur(np.ascontiguousarray(grey), im, seed, z0)
+
+
+def sphere_template(radius: float, sigma=0.0, offset=(0.0, 0.0, 0.0), size: int | None = None,
+                    dtype=np.float32) -> np.ndarray:
+    """A cube holding one sphere, optionally blurred: a detection template.
+
+    Parameters
+    ----------
+    radius : float
+        Sphere radius in voxels.
+    sigma : float or (sz, sy, sx)
+        Gaussian PSF in voxels (0: the exact partial-volume field).
+    offset : (dz, dy, dx)
+        Sub-voxel shift of the centre from the cube's central voxel.
+    size : int, optional
+        Cube edge in voxels (odd); default ``2 ceil(radius + 4 max(sigma)) + 3``.
+
+    Returns
+    -------
+    (size, size, size) array; the sphere's centre is at ``size // 2 + offset`` per axis.
+    """
+    s = _sigma3(sigma)
+    if size is None:
+        size = 2 * int(math.ceil(radius + 4 * max(s))) + 3
+    c = np.asarray([size // 2] * 3, dtype=np.float64) + np.asarray(offset, dtype=np.float64)
+    f = sphere_field(c[None], [float(radius)], (size,) * 3, dtype=np.float32)
+    if any(s):
+        f = blur(f, s)
+    return f.astype(dtype, copy=False)
 
 
 def _bytes_per_slice(plan: RenderPlan) -> int:

@@ -361,6 +361,20 @@ def test_seed_reproducible_and_chunked_equals_whole(reference):
         assert np.array_equal(np.concatenate(parts), whole)
 
 
+def test_apply_imaging_and_template(reference):
+    p = Packing(reference.positions[:300], reference.radii[:300], reference.domain)
+    plan = R.plan_render(p, 5, crop=((0, 0, 0), (5, 5, 5)))
+    im = R.Imaging(blur=0.9, snr=6, rings=2, cupping=0.1, dtype="uint16")
+    f = R.render(plan, clean=True)
+    assert np.array_equal(R.apply_imaging(f, im, seed=4), R.render(plan, imaging=im, seed=4))
+    t = R.sphere_template(4.0, sigma=1.0, offset=(0.2, -0.3, 0.1))
+    assert t.shape[0] % 2 == 1 and t.sum() == pytest.approx(4 / 3 * np.pi * 64, rel=1e-5)
+    idx = np.indices(t.shape)
+    cen = [(t * idx[a]).sum() / t.sum() for a in range(3)]
+    np.testing.assert_allclose(cen, np.array([t.shape[0] // 2] * 3) + [0.2, -0.3, 0.1],
+                               atol=5e-3)
+
+
 def test_write_stack_equals_render(tmp_path, reference):
     p = Packing(reference.positions[:500], reference.radii[:500], reference.domain)
     plan = R.plan_render(p, 5, crop=((0, 0, 0), (6, 6, 4)))
