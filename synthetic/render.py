@@ -379,7 +379,8 @@ class RenderPlan:
         One row per packing bead, in its order (voxels): the bead's centre (wrapped into
         the box for periodic packings) and radius.
     container : dict or None
-        Cylinder wall in voxels: ``center_yx, r_in, r_out, z_floor, z_in, z_top``.
+        Container in voxels: ``{"kind": "cylinder", center_yx, r_in, r_out, z_floor, z_in,
+        z_top}`` or ``{"kind": "box", lower_xyz, upper_xyz, thickness}``.
     packing : Packing
     crop : tuple or None
     """
@@ -433,7 +434,8 @@ def _diameter(packing: Packing) -> float:
 def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
                 voxel_size: float | None = None, *, crop=None, periodic_images: bool = True,
                 snap_periodic: bool = True, margin: float = 2.0,
-                container: bool = True, wall_thickness: float | None = None) -> RenderPlan:
+                container: bool = True, box_walls: bool = False,
+                wall_thickness: float | None = None) -> RenderPlan:
     """Place a packing in a voxel volume.
 
     Parameters
@@ -458,6 +460,10 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
         Bounded packings: empty voxels added around the domain (and container), per side.
     container : bool
         Cylinder domains: render the container (side wall and floor) as its own phase.
+    box_walls : bool
+        Box domains: render four side walls and a floor (open top) around the box, of
+        thickness ``wall_thickness``, as the container phase (default off: a box is often
+        a cut-out of a larger sample).
     wall_thickness : float, optional
         Container wall and floor thickness in packing units (default 0.25 diameter).
 
@@ -513,8 +519,12 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
             lo = np.array([cx - dom.radius - t, cy - dom.radius - t, dom.z_min - t])
             hi = np.array([cx + dom.radius + t, cy + dom.radius + t, dom.z_max])
         else:
-            lo = np.asarray(dom.lower, dtype=np.float64)
-            hi = np.asarray(dom.upper, dtype=np.float64)
+            t = 0.25 * d if wall_thickness is None else float(wall_thickness)
+            if not t >= 0:
+                raise InputError(f"wall thickness must be >= 0, got {wall_thickness}")
+            t = t if box_walls else 0.0
+            lo = np.asarray(dom.lower, dtype=np.float64) - np.array([t, t, t])
+            hi = np.asarray(dom.upper, dtype=np.float64) + np.array([t, t, 0.0])
         if packing.n:
             dist = dom.distance_to_boundary(pos)
             if np.any(dist < -1e-9 * d):
@@ -529,8 +539,13 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
         hi = hi + margin * s
         n = np.maximum(1, np.ceil((hi - lo) / s - 1e-9)).astype(np.int64)
         origin = lo + 0.5 * s
+        if isinstance(dom, Box) and box_walls and t > 0:
+            bl = (np.asarray(dom.lower) - origin) / s
+            bu = (np.asarray(dom.upper) - origin) / s
+            cont = {"kind": "box", "lower_xyz": [float(v) for v in bl],
+                    "upper_xyz": [float(v) for v in bu], "thickness": float(t / s)}
         if isinstance(dom, Cylinder) and container and t > 0:
-            cont = {"center_yx": [float((cy - origin[1]) / s), float((cx - origin[0]) / s)],
+            cont = {"kind": "cylinder", "center_yx": [float((cy - origin[1]) / s), float((cx - origin[0]) / s)],
                     "r_in": float(dom.radius / s), "r_out": float((dom.radius + t) / s),
                     "z_floor": float((dom.z_min - t - origin[2]) / s),
                     "z_in": float((dom.z_min - origin[2]) / s),
@@ -638,6 +653,21 @@ def truth_packing(plan: RenderPlan) -> Packing:
 
 # ============================================================================ rendering
 
+def _box_shell(za, shape, lower_xyz, upper_xyz, t) -> np.ndarray:
+    """Exact partial volume of an open-top box container (walls and floor of thickness t)."""
+    from ._render_kernels import _interval_overlap
+
+    nz, ny, nx = shape
+    (x0, y0, z0), (x1, y1, z1) = lower_xyz, upper_xyz
+    fo = [_interval_overlap(za, nz, z0 - t, z1), _interval_overlap(0, ny, y0 - t, y1 + t),
+          _interval_overlap(0, nx, x0 - t, x1 + t)]
+    fi = [_interval_overlap(za, nz, z0, z1), _interval_overlap(0, ny, y0, y1),
+          _interval_overlap(0, nx, x0, x1)]
+    outer = fo[0][:, None, None] * fo[1][None, :, None] * fo[2][None, None, :]
+    inner = fi[0][:, None, None] * fi[1][None, :, None] * fi[2][None, None, :]
+    return np.clip(outer - inner, 0.0, 1.0).astype(np.float32)
+
+
 def _occupancy(plan: RenderPlan, za: int, zb: int) -> tuple[np.ndarray, np.ndarray | None]:
     """Grain field and container field (float32) for global slices [za, zb)."""
     _, ny, nx = plan.shape
@@ -653,8 +683,11 @@ def _occupancy(plan: RenderPlan, za: int, zb: int) -> tuple[np.ndarray, np.ndarr
     if plan.container is not None:
         k = plan.container
         w = np.zeros(shape, np.float32)
-        add_cylinder_shell(w, (za, 0, 0), k["center_yx"], k["r_in"], k["r_out"],
-                           k["z_floor"], k["z_in"], k["z_top"])
+        if k["kind"] == "box":
+            w += _box_shell(za, shape, k["lower_xyz"], k["upper_xyz"], k["thickness"])
+        else:
+            add_cylinder_shell(w, (za, 0, 0), k["center_yx"], k["r_in"], k["r_out"],
+                               k["z_floor"], k["z_in"], k["z_top"])
         # union with the beads: the container takes what the beads leave, clipped to 1
         np.minimum(w, 1.0 - f, out=w)
         np.maximum(w, 0.0, out=w)

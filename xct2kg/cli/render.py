@@ -36,6 +36,8 @@ def add_parser(subparsers):
                    help="periodic packings: do not draw periodic images across the faces")
     p.add_argument("--no-container", action="store_true",
                    help="cylinder packings: do not draw the container wall and floor")
+    p.add_argument("--box-walls", action="store_true",
+                   help="box packings: draw four side walls and a floor as the container")
     p.add_argument("--wall-thickness", type=float,
                    help="container wall thickness, packing units (default 0.25 d)")
     p.add_argument("--margin", type=float, default=2.0,
@@ -76,7 +78,8 @@ def run(args) -> int:
     crop = (tuple(args.crop[:3]), tuple(args.crop[3:])) if args.crop else None
     plan = plan_render(packing, args.voxels_per_diameter, args.voxel_size, crop=crop,
                        periodic_images=not args.no_images, margin=args.margin,
-                       container=not args.no_container, wall_thickness=args.wall_thickness)
+                       container=not args.no_container, box_walls=args.box_walls,
+                       wall_thickness=args.wall_thickness)
     meta = write_stack(plan, args.out, imaging=imaging, seed=args.seed,
                        chunk_slices=args.chunk_slices,
                        memory_budget=int(args.memory_budget * 2**20),
