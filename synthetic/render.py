@@ -646,6 +646,10 @@ def truth_packing(plan: RenderPlan) -> Packing:
             "affine": plan.affine(), "version": __version__}
     if "seed" in p.metadata:
         meta["packing_seed"] = p.metadata["seed"]
+    if isinstance(dom, PeriodicBox):
+        # rows hold the primary (wrapped) copy; in a crop a bead may show as its images,
+        # at the row's position plus integer multiples of these lengths (voxels, x, y, z)
+        meta["periodic_lengths"] = [float(v) for v in np.asarray(dom.lengths) / s]
     return Packing(positions=plan.truth_xyz, radii=plan.truth_radii, domain=domain,
                    units="voxel", diameter=plan.voxels_per_diameter, wall=p.wall,
                    extras=extras, metadata=meta)
