@@ -60,7 +60,15 @@ def _seg_primitive(a, z):
         # at (or within 1e-6 of) the tangency z = sqrt(1 - a^2): closed form of the full
         # integral; the remainder is O(q^5). Avoids the ill-conditioned sqrt of a rounded 0.
         return _seg_full(a)
-    q = math.sqrt(q2)
+    return _seg_primitive_q(a, z, math.sqrt(q2))
+
+
+@njit(cache=True)
+def _seg_primitive_q(a, z, q):
+    """:func:`_seg_primitive` with ``q = sqrt(1 - a^2 - z^2)`` given (``0 < a``, ``0 < z``)."""
+    if q <= 1e-6:
+        return _seg_full(a)
+    c2 = 1.0 - a * a
     at = math.atan2(a, q)       # asin(a / rho), well conditioned
     au = math.atan2(z, q)       # asin(z / c)
     v = z - z * z * z / 3.0
@@ -245,8 +253,11 @@ def _one_sphere(out, oz, oy, ox, cz, cy, cx, r, z_lo, z_hi):
             if s > 0.0:
                 z1 = math.sqrt(s)
                 z1t[a, b] = z1
-                base[a, b] = ux[b] * uy[a] * z1 - _quarter_primitive(z1) \
-                    - _seg_primitive(ux[b], z1) - _seg_primitive(uy[a], z1)
+                # at z1 the chord half-widths are exact: q(x = ux) = uy and q(y = uy) = ux
+                base[a, b] = ux[b] * uy[a] * z1 - _quarter_primitive(z1)
+                if ux[b] > 0.0 and uy[a] > 0.0:
+                    base[a, b] -= _seg_primitive_q(ux[b], z1, uy[a]) \
+                        + _seg_primitive_q(uy[a], z1, ux[b])
             else:  # corner column outside the ball: z1 = 0, every primitive is 0 there
                 z1t[a, b] = 0.0
                 base[a, b] = 0.0

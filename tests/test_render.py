@@ -130,6 +130,21 @@ def test_partial_volume_per_voxel(r, c):
     assert f.min() >= 0 and f.max() <= 1
 
 
+def test_tabulated_kernel_equals_direct_corner_sums():
+    """The per-bead tables reproduce the direct 8-corner sums of the closed form."""
+    rng = np.random.default_rng(8)
+    for r in (2.2, 6.7):
+        c = 9.0 + rng.uniform(-0.5, 0.5, 3)
+        f = _one_sphere(c, r, (19, 19, 19))
+        idx = np.argwhere((f > 0) & (f < 1))
+        for k in idx[rng.choice(len(idx), min(150, len(idx)), replace=False)]:
+            lo = (k - 0.5 - c) / r
+            hi = (k + 0.5 - c) / r
+            v = sum((-1) ** (3 - sum(m)) * ball_corner_volume(*np.where(np.array(m), hi, lo))
+                    for m in np.ndindex(2, 2, 2))
+            assert f[tuple(k)] == pytest.approx(v * r**3, abs=1e-12)
+
+
 @pytest.mark.parametrize("r", [3.0, 3.5, 4.7, 10.0, 17.3])
 def test_sphere_volume(r):
     rng = np.random.default_rng(int(r * 10))
