@@ -54,12 +54,12 @@ N_LOG = 7
 
 
 # ----------------------------------------------------------------------------- heap
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _less(ev_t, a, b):
     return ev_t[a] < ev_t[b]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _sift_up(heap, hpos, ev_t, k):
     i = heap[k]
     ti = ev_t[i]
@@ -75,7 +75,7 @@ def _sift_up(heap, hpos, ev_t, k):
     hpos[i] = k
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _sift_down(heap, hpos, ev_t, k):
     n = heap.shape[0]
     i = heap[k]
@@ -96,7 +96,7 @@ def _sift_down(heap, hpos, ev_t, k):
     hpos[i] = k
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _update(heap, hpos, ev_t, i):
     k = hpos[i]
     if k > 0 and ev_t[heap[(k - 1) >> 1]] > ev_t[i]:
@@ -105,7 +105,7 @@ def _update(heap, hpos, ev_t, i):
         _sift_down(heap, hpos, ev_t, k)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _heapify(heap, hpos, ev_t):
     n = heap.shape[0]
     for k in range(n):
@@ -116,7 +116,7 @@ def _heapify(heap, hpos, ev_t):
 
 
 # ----------------------------------------------------------------------------- cells
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _build_cells(pos, nc, w, cellc, head, nxt, prv):
     n = pos.shape[0]
     head[:] = -1
@@ -137,7 +137,7 @@ def _build_cells(pos, nc, w, cellc, head, nxt, prv):
         head[c] = i
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _cell_remove(i, c, head, nxt, prv):
     p = prv[i]
     q = nxt[i]
@@ -149,7 +149,7 @@ def _cell_remove(i, c, head, nxt, prv):
         prv[q] = p
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _cell_insert(i, c, head, nxt, prv):
     q = head[c]
     nxt[i] = q
@@ -160,7 +160,7 @@ def _cell_insert(i, c, head, nxt, prv):
 
 
 # ----------------------------------------------------------------------------- prediction
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a):
     """Earliest ``dt >= 0`` with ``|dr + dv dt| = sig + a dt``; ``inf`` if none."""
     B = dx * dvx + dy * dvy + dz * dvz - sig * a
@@ -182,46 +182,59 @@ def _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a):
     return (B + np.sqrt(disc)) / (-A)
 
 
-@njit(cache=True)
-def _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
-               ev_t, ev_p, heap, hpos):
+# Per-sphere record of the event loop, one 64-byte row per sphere (cache locality):
+P_X, P_Y, P_Z, P_VX, P_VY, P_VZ, P_TL, P_R = 0, 1, 2, 3, 4, 5, 6, 7
+N_P = 8
+
+
+@njit(cache=True, error_model="numpy")
+def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos):
     """Schedule the earliest event of sphere ``i`` at or after time ``t`` (Skoge-Donev).
 
-    A collision partner ``j`` is taken only if the collision comes before ``j``'s own
-    scheduled event; the event is then made symmetric (``j`` gets it too) and ``j``'s former
-    partner, if any, is left with a *check* at its old time. Writes ``ev_t[i]``,
-    ``ev_p[i]`` but does not reposition ``i`` in the heap (the caller does).
+    ``P`` rows hold position at local time ``tl``, velocity, ``tl`` and the radius at the
+    segment start ``r0``; radii grow as ``r0 (1 + kg t)``. A collision partner ``j`` is taken
+    only if the collision comes before ``j``'s own scheduled event; the event is then made
+    symmetric (``j`` gets it too) and ``j``'s former partner, if any, is left with a *check*
+    at its old time. Writes ``ev_t[i]``, ``ev_p[i]``; the caller repositions ``i`` in the
+    heap.
     """
-    dti = t - tl[i]
-    xi = pos[i, 0] + vel[i, 0] * dti
-    yi = pos[i, 1] + vel[i, 1] * dti
-    zi = pos[i, 2] + vel[i, 2] * dti
-    vxi = vel[i, 0]
-    vyi = vel[i, 1]
-    vzi = vel[i, 2]
+    dti = t - P[i, P_TL]
+    vxi = P[i, P_VX]
+    vyi = P[i, P_VY]
+    vzi = P[i, P_VZ]
+    xi = P[i, P_X] + vxi * dti
+    yi = P[i, P_Y] + vyi * dti
+    zi = P[i, P_Z] + vzi * dti
     # cell crossing (transfer): code -2 - (2 axis + (1 if rightwards))
     tt_best = INF
     tp = -1
-    for a in range(3):
-        v = vel[i, a]
-        xa = xi if a == 0 else (yi if a == 1 else zi)
+    for ax in range(3):
+        if ax == 0:
+            v = vxi
+            xa = xi
+        elif ax == 1:
+            v = vyi
+            xa = yi
+        else:
+            v = vzi
+            xa = zi
         if v > 0.0:
-            tt = ((cellc[i, a] + 1) * w - xa) / v
+            tt = ((cellc[i, ax] + 1) * w - xa) / v
             if tt < tt_best:
                 tt_best = tt
-                tp = -2 - (2 * a + 1)
+                tp = -2 - (2 * ax + 1)
         elif v < 0.0:
-            tt = (cellc[i, a] * w - xa) / v
+            tt = (cellc[i, ax] * w - xa) / v
             if tt < tt_best:
                 tt_best = tt
-                tp = -2 - 2 * a
+                tp = -2 - 2 * ax
     if tt_best < 0.0:
         tt_best = 0.0
     t_tr = t + tt_best
     best = INF
     bp = -1
-    ri = rad[i] + gr[i] * t
-    gri = gr[i]
+    ri0 = P[i, P_R]
+    g = 1.0 + kg * t
     cx0 = cellc[i, 0]
     cy0 = cellc[i, 1]
     cz0 = cellc[i, 2]
@@ -243,6 +256,7 @@ def _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
             elif cy >= nc:
                 cy -= nc
                 sy = L
+            base = (cz * nc + cy) * nc
             for ox in range(-1, 2):
                 cx = cx0 + ox
                 sx = 0.0
@@ -252,19 +266,21 @@ def _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
                 elif cx >= nc:
                     cx -= nc
                     sx = L
-                j = head[(cz * nc + cy) * nc + cx]
+                j = head[base + cx]
                 while j >= 0:
                     if j != i:
-                        dtj = t - tl[j]
-                        dvx = vel[j, 0] - vxi
-                        dvy = vel[j, 1] - vyi
-                        dvz = vel[j, 2] - vzi
-                        dx = pos[j, 0] + vel[j, 0] * dtj + sx - xi
-                        dy = pos[j, 1] + vel[j, 1] * dtj + sy - yi
-                        dz = pos[j, 2] + vel[j, 2] * dtj + sz - zi
-                        a = gri + gr[j]
-                        sig = ri + rad[j] + gr[j] * t
-                        tc = t + _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a)
+                        dtj = t - P[j, P_TL]
+                        vxj = P[j, P_VX]
+                        vyj = P[j, P_VY]
+                        vzj = P[j, P_VZ]
+                        dvx = vxj - vxi
+                        dvy = vyj - vyi
+                        dvz = vzj - vzi
+                        dx = P[j, P_X] + vxj * dtj + sx - xi
+                        dy = P[j, P_Y] + vyj * dtj + sy - yi
+                        dz = P[j, P_Z] + vzj * dtj + sz - zi
+                        s0 = ri0 + P[j, P_R]
+                        tc = t + _pair_time(dx, dy, dz, dvx, dvy, dvz, s0 * g, s0 * kg)
                         if tc < best and tc < ev_t[j]:
                             best = tc
                             bp = j
@@ -283,25 +299,7 @@ def _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
         ev_p[i] = tp
 
 
-# ----------------------------------------------------------------------------- helpers
-@njit(cache=True)
-def _sync(t, pos, vel, tl, rad, gr, L):
-    """Move every sphere to time ``t``, wrap into the box, fold the growth; clock -> 0."""
-    n = pos.shape[0]
-    for i in range(n):
-        dt = t - tl[i]
-        for a in range(3):
-            x = pos[i, a] + vel[i, a] * dt
-            if x < 0.0 or x >= L:
-                x = x % L
-                if x >= L:
-                    x = 0.0
-            pos[i, a] = x
-        tl[i] = 0.0
-        rad[i] += gr[i] * t
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _kinetic(vel):
     s = 0.0
     for i in range(vel.shape[0]):
@@ -309,7 +307,7 @@ def _kinetic(vel):
     return 0.5 * s
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _phi(rad, L):
     s = 0.0
     for i in range(rad.shape[0]):
@@ -317,60 +315,65 @@ def _phi(rad, L):
     return 4.0 / 3.0 * np.pi * s / L ** 3
 
 
-@njit(cache=True)
-def _grid(rad, gr, L):
+@njit(cache=True, error_model="numpy")
+def _growth_k(rad, gr):
+    """Relative growth rate ``kg`` with ``r_i(t) = r_i (1 + kg t)`` (``gr_i = kg r_i``)."""
+    sr = 0.0
+    sg = 0.0
+    for i in range(rad.shape[0]):
+        sr += rad[i]
+        sg += gr[i]
+    return sg / sr
+
+
+@njit(cache=True, error_model="numpy")
+def _grid(rad, kg, L):
     """Cells per side and the time until the largest diameter outgrows a cell."""
     rmax = 0.0
     for i in range(rad.shape[0]):
         if rad[i] > rmax:
             rmax = rad[i]
-    grmax = 0.0
-    for i in range(rad.shape[0]):
-        if gr[i] > grmax:
-            grmax = gr[i]
     nc = int(L / (2.0 * rmax))
     if nc < 1:
         nc = 1
-    # keep a hair of margin so that the grid is valid at t = 0
-    while nc > 1 and 2.0 * rmax >= L / nc:
+    # a margin so that a rebuild right at the outgrow time makes progress
+    while nc > 1 and 2.0 * rmax * (1.0 + 1e-9) >= L / nc:
         nc -= 1
     w = L / nc
-    if grmax > 0.0:
-        # largest pair sum grows at most at 2 grmax (same sphere: 2 gr_i of the largest)
-        tlim = (0.5 * w - rmax) / grmax
+    if kg > 0.0:
+        tlim = (0.5 * w - rmax) / (kg * rmax)
     else:
         tlim = INF
     return nc, w, tlim, rmax
 
 
-@njit(cache=True)
-def _time_to_phi(rad, gr, L, phi_target):
+@njit(cache=True, error_model="numpy")
+def _time_to_phi(rad, kg, L, phi_target):
     """Time at which the packing fraction reaches ``phi_target`` (radii grow in proportion)."""
     phi = _phi(rad, L)
     if phi >= phi_target:
         return 0.0
-    # r_i(t) = rad_i (1 + k t) with k = gr_i / rad_i, the same for all spheres
-    k = gr[0] / rad[0]
-    if k <= 0.0:
+    if kg <= 0.0:
         return INF
-    return ((phi_target / phi) ** (1.0 / 3.0) - 1.0) / k
+    return ((phi_target / phi) ** (1.0 / 3.0) - 1.0) / kg
 
 
-# ----------------------------------------------------------------------------- one cycle
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     """Run ``n_target`` events (one cycle). Spheres are synchronised on entry and exit.
 
     Events are counted as in the Skoge-Donev code: a collision is two events (the collision
     and the partner's check), a cell transfer one, a check one. The ``N`` checks that set up
-    the calendar after a (re)build are not counted.
+    the calendar after a (re)build are not counted. At each (re)build the spheres are copied
+    into ``P`` in cell order (memory locality) and copied back at the end of the segment.
 
     Returns (status, dt, virial, ncoll) where status is ST_CHUNK normally, ST_PHI if the
     packing fraction target was hit (then the cycle is cut there) or ST_BOX.
     """
     n = pos.shape[0]
-    tl = np.zeros(n)
+    P = np.empty((n, N_P))
     cellc = np.empty((n, 3), np.int64)
+    cidx = np.empty(n, np.int64)
     nxt = np.empty(n, np.int64)
     prv = np.empty(n, np.int64)
     ev_t = np.empty(n)
@@ -382,16 +385,34 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     dt_total = 0.0
     virial = 0.0
     ncoll = 0
-    t_phi = _time_to_phi(rad, gr, L, phi_target) if phi_target > 0.0 else INF
+    kg = _growth_k(rad, gr)
+    t_phi = _time_to_phi(rad, kg, L, phi_target) if phi_target > 0.0 else INF
     if t_phi == 0.0:
         return ST_PHI, 0.0, 0.0, 0
     while done < n_target:
-        nc, w, tlim, rmax = _grid(rad, gr, L)
+        nc, w, tlim, rmax = _grid(rad, kg, L)
         if nc == 1 and 2.0 * rmax >= L:
             status = ST_BOX
             break
+        # sort spheres by cell, copy into P
+        for i in range(n):
+            cz = min(max(int(pos[i, 2] / w), 0), nc - 1)
+            cy = min(max(int(pos[i, 1] / w), 0), nc - 1)
+            cx = min(max(int(pos[i, 0] / w), 0), nc - 1)
+            cidx[i] = (cz * nc + cy) * nc + cx
+        perm = np.argsort(cidx, kind="mergesort")
+        for k in range(n):
+            i = perm[k]
+            P[k, P_X] = pos[i, 0]
+            P[k, P_Y] = pos[i, 1]
+            P[k, P_Z] = pos[i, 2]
+            P[k, P_VX] = vel[i, 0]
+            P[k, P_VY] = vel[i, 1]
+            P[k, P_VZ] = vel[i, 2]
+            P[k, P_TL] = 0.0
+            P[k, P_R] = rad[i]
         head = np.empty(nc * nc * nc, np.int64)
-        _build_cells(pos, nc, w, cellc, head, nxt, prv)
+        _build_cells(P, nc, w, cellc, head, nxt, prv)
         counters[C_REBUILD] += 1
         t = 0.0
         ev_t[:] = 0.0
@@ -415,16 +436,16 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
             if p >= 0:
                 # collision of i and p at time t
                 j = p
-                dti = t - tl[i]
-                dtj = t - tl[j]
-                for a in range(3):
-                    pos[i, a] += vel[i, a] * dti
-                    pos[j, a] += vel[j, a] * dtj
-                tl[i] = t
-                tl[j] = t
-                dx = pos[j, 0] - pos[i, 0]
-                dy = pos[j, 1] - pos[i, 1]
-                dz = pos[j, 2] - pos[i, 2]
+                dti = t - P[i, P_TL]
+                dtj = t - P[j, P_TL]
+                for ax in range(3):
+                    P[i, ax] += P[i, 3 + ax] * dti
+                    P[j, ax] += P[j, 3 + ax] * dtj
+                P[i, P_TL] = t
+                P[j, P_TL] = t
+                dx = P[j, P_X] - P[i, P_X]
+                dy = P[j, P_Y] - P[i, P_Y]
+                dz = P[j, P_Z] - P[i, P_Z]
                 dx -= L * np.round(dx / L)
                 dy -= L * np.round(dy / L)
                 dz -= L * np.round(dz / L)
@@ -432,23 +453,22 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                 nx = dx / dist
                 ny = dy / dist
                 nz = dz / dist
-                u = ((vel[j, 0] - vel[i, 0]) * nx + (vel[j, 1] - vel[i, 1]) * ny
-                     + (vel[j, 2] - vel[i, 2]) * nz)
-                a = gr[i] + gr[j]
+                u = ((P[j, P_VX] - P[i, P_VX]) * nx + (P[j, P_VY] - P[i, P_VY]) * ny
+                     + (P[j, P_VZ] - P[i, P_VZ]) * nz)
+                s0 = P[i, P_R] + P[j, P_R]
+                a = kg * s0
                 J = 2.0 * a - u          # u' = 4a - u (Skoge et al.); impulse J, unit masses
-                vel[i, 0] -= J * nx
-                vel[i, 1] -= J * ny
-                vel[i, 2] -= J * nz
-                vel[j, 0] += J * nx
-                vel[j, 1] += J * ny
-                vel[j, 2] += J * nz
-                sig = rad[i] + rad[j] + a * t
-                virial += sig * J
+                P[i, P_VX] -= J * nx
+                P[i, P_VY] -= J * ny
+                P[i, P_VZ] -= J * nz
+                P[j, P_VX] += J * nx
+                P[j, P_VY] += J * ny
+                P[j, P_VZ] += J * nz
+                virial += s0 * (1.0 + kg * t) * J
                 ncoll += 1
                 counters[C_COLL] += 1
                 # j still holds the event at time t, so i cannot pick j again here
-                _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
-                           ev_t, ev_p, heap, hpos)
+                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos)
                 _update(heap, hpos, ev_t, i)
                 ev_p[j] = -1             # j: check at time t (comes up next)
             else:
@@ -459,36 +479,47 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                     code = -2 - p
                     ax = code >> 1
                     right = code & 1
-                    dti = t - tl[i]
-                    for a in range(3):
-                        pos[i, a] += vel[i, a] * dti
-                    tl[i] = t
+                    dti = t - P[i, P_TL]
+                    for b in range(3):
+                        P[i, b] += P[i, 3 + b] * dti
+                    P[i, P_TL] = t
                     c_old = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
                     ci = cellc[i, ax]
                     if right == 1:
                         ci += 1
                         if ci >= nc:
                             ci = 0
-                            pos[i, ax] -= L
+                            P[i, ax] -= L
                     else:
                         ci -= 1
                         if ci < 0:
                             ci = nc - 1
-                            pos[i, ax] += L
+                            P[i, ax] += L
+                    cellc[i, ax] = ci
                     if nc > 1:
                         _cell_remove(i, c_old, head, nxt, prv)
-                        cellc[i, ax] = ci
                         c_new = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
                         _cell_insert(i, c_new, head, nxt, prv)
-                    else:
-                        cellc[i, ax] = ci
                     counters[C_TRANSFER] += 1
-                _find_next(i, t, pos, vel, tl, rad, gr, L, w, nc, cellc, head, nxt,
-                           ev_t, ev_p, heap, hpos)
+                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos)
                 _update(heap, hpos, ev_t, i)
         if hit_limit:
             t = t_stop
-        _sync(t, pos, vel, tl, rad, gr, L)
+        # synchronise to t, fold the growth, copy back in the caller's order
+        g = 1.0 + kg * t
+        for k in range(n):
+            i = perm[k]
+            dt = t - P[k, P_TL]
+            for ax in range(3):
+                x = P[k, ax] + P[k, 3 + ax] * dt
+                if x < 0.0 or x >= L:
+                    x = x % L
+                    if x >= L:
+                        x = 0.0
+                pos[i, ax] = x
+                vel[i, ax] = P[k, 3 + ax]
+            rad[i] = P[k, P_R] * g
+        kg = kg / g                          # same absolute rates gr, larger radii
         dt_total += t
         if hit_limit and t_stop == t_phi:
             status = ST_PHI
@@ -498,7 +529,7 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     return status, dt_total, virial, ncoll
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def run(pos, vel, rad, gr, L, events_per_cycle, n_cycles, rescale, v_rms,
         p_target, phi_target, max_events, max_collisions, counters, clock, log):
     """Run up to ``n_cycles`` cycles of ``events_per_cycle * N`` events each.
@@ -566,7 +597,7 @@ def run(pos, vel, rad, gr, L, events_per_cycle, n_cycles, rescale, v_rms,
 
 
 # ----------------------------------------------------------------------------- set-up / checks
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rsa(cand, rad, L, placed_pos, n_placed):
     """Random sequential addition: try candidates in order for spheres ``n_placed..N-1``.
 
@@ -636,7 +667,7 @@ def rsa(cand, rad, L, placed_pos, n_placed):
     return n_placed, used
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def min_gap_ratio(pos, rad, L):
     """Smallest ``|r_ij| / (r_i + r_j)`` over all pairs (periodic box side ``L``).
 
