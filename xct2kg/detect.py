@@ -56,7 +56,7 @@ from .errors import InputError
 
 __all__ = [
     "Detection", "normalise", "template_score", "find_peaks", "refine", "detect",
-    "estimate_diameter", "watershed_labels", "sphere_profile", "render_model",
+    "estimate_diameter", "contact_peak", "watershed_labels", "sphere_profile", "render_model",
     "cramer_rao_rms", "validate_volume", "visible_fraction_axes", "FLAG_CUT", "FLAG_OUTSIDE", "FLAG_POOR_FIT",
     "FLAG_ADDED", "PV_VARIANCE",
 ]
@@ -72,7 +72,10 @@ FLAG_ADDED = 8      # found in the residual pass, not by the first correlation
 _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _SQRTPI = math.sqrt(math.pi)
+SCHUR = 0.0  # weight of the grain-global coupling (1 = Schur step; unstable at d ~ 10)
+OMEGA = 0.85  # relaxation of the grain steps (block Jacobi; measured best 0.85-0.9)
 _NSIG = 4.0  # profile support: |r - R| < _NSIG * s (tail below 4e-5)
+_NSIG_J = 3.0  # Jacobian support: |r - R| < _NSIG_J * s
 _TAB_STEP = 1.0 / 128.0  # radial table spacing, voxels (linear interpolation error < 1e-6)
 
 
@@ -306,21 +309,23 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
 def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
     """Per-grain Gauss-Newton normal equations against the full-model residual.
 
+    With e = I - b - D S (D = a - b) on grain p's window and local parameters
+    u = (cz, cy, cx, R_p), globals v = (a, b, R, s):
+
     Returns
     -------
-    H : (N, 4, 4), g : (N, 4)   per grain, parameters (cz, cy, cx, R_i)
-    G : (N, 8)  per-grain pieces of the global system:
-        g_R, g_s, h_RR, h_ss, h_Rs, h_aR, h_as, h_bR (h_bs = -h_as + (a-b)... see below)
-        stored as [gR, gs, hRR, hss, hRs, hSR, hSs, nR] with hSR = sum S * jR,
-        hSs = sum S * js, and the sums of jR, js themselves in Q.
-    Q : (N, 4)  sum jR, sum js, sum e^2 (near the grain), voxel count (near the grain)
+    H : (N, 4, 4)  sum J_u J_u^T
+    g : (N, 4)     sum J_u e
+    B : (N, 4, 4)  sum J_u J_v^T, with J_a = S, J_b = 1 - S and, for R and s, the grain's own
+                   profile derivatives only (the neighbours' share is left out)
+    Q : (N, 2)     sum e^2 and voxel count within R_p + res_ext of the centre
     """
     n0, n1, n2 = img.shape
     npart = cen.shape[0]
     H = np.zeros((npart, 4, 4))
     g = np.zeros((npart, 4))
-    G = np.zeros((npart, 7))
-    Q = np.zeros((npart, 4))
+    B = np.zeros((npart, 4, 4))
+    Q = np.zeros((npart, 2))
     D = a - b
     for p in prange(npart):
         if not alive[p]:
@@ -329,24 +334,20 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
         cy = cen[p, 1]
         cx = cen[p, 2]
         R = rad[p]
-        ext = R + _NSIG * s
+        # derivatives beyond 3 s carry < 3e-5 of the information: skip them
+        ext = max(R + _NSIG_J * s, R + res_ext)
         ext2 = ext * ext
-        inner = R - _NSIG * s
+        outer2 = (R + _NSIG_J * s) * (R + _NSIG_J * s)
+        inner = R - _NSIG_J * s
         inner2 = inner * inner if inner > 0.0 else -1.0
         rq2 = (R + res_ext) * (R + res_ext)
         k0, k1 = _span(cz, ext, n0)
         j0, j1 = _span(cy, ext, n1)
         hl = np.zeros((4, 4))
+        bl = np.zeros((4, 4))
         gl = np.zeros(4)
-        gR = 0.0
-        gs = 0.0
-        hRR = 0.0
-        hss = 0.0
-        hRs = 0.0
-        hSR = 0.0
-        hSs = 0.0
-        sR = 0.0
-        ss = 0.0
+        ju = np.zeros(4)
+        jv = np.zeros(4)
         e2 = 0.0
         ne = 0.0
         for k in range(k0, k1 + 1):
@@ -366,61 +367,33 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
                     if r2 < rq2:
                         e2 += e * e
                         ne += 1.0
-                    if r2 < inner2:
+                    if r2 < inner2 or r2 >= outer2:
                         continue
                     r = math.sqrt(r2)
                     pv, dr, dR, ds = _lookup(tab, inv_step, r, R, s)
-                    f = -D * dr / max(r, 1e-6)   # d model / d c = D dP/dr * (c - x)/r
-                    jz = f * dz
-                    jy = f * dy
-                    jx = f * dx
-                    jR = D * dR
-                    js = D * ds
-                    hl[0, 0] += jz * jz
-                    hl[0, 1] += jz * jy
-                    hl[0, 2] += jz * jx
-                    hl[1, 1] += jy * jy
-                    hl[1, 2] += jy * jx
-                    hl[2, 2] += jx * jx
-                    hl[0, 3] += jz * jR
-                    hl[1, 3] += jy * jR
-                    hl[2, 3] += jx * jR
-                    hl[3, 3] += jR * jR
-                    gl[0] += jz * e
-                    gl[1] += jy * e
-                    gl[2] += jx * e
-                    gl[3] += jR * e
-                    gR += jR * e
-                    gs += js * e
-                    hRR += jR * jR
-                    hss += js * js
-                    hRs += jR * js
-                    hSR += sv * jR
-                    hSs += sv * js
-                    sR += jR
-                    ss += js
-        hl[1, 0] = hl[0, 1]
-        hl[2, 0] = hl[0, 2]
-        hl[2, 1] = hl[1, 2]
-        hl[3, 0] = hl[0, 3]
-        hl[3, 1] = hl[1, 3]
-        hl[3, 2] = hl[2, 3]
+                    f = -D * dr / max(r, 1e-6)   # d model / d c = D dP/dr (c - x) / r
+                    ju[0] = f * dz
+                    ju[1] = f * dy
+                    ju[2] = f * dx
+                    ju[3] = D * dR
+                    jv[0] = sv
+                    jv[1] = 1.0 - sv
+                    jv[2] = D * dR
+                    jv[3] = D * ds
+                    for u in range(4):
+                        gl[u] += ju[u] * e
+                        for w in range(u, 4):
+                            hl[u, w] += ju[u] * ju[w]
+                        for w in range(4):
+                            bl[u, w] += ju[u] * jv[w]
         for u in range(4):
             g[p, u] = gl[u]
             for w in range(4):
-                H[p, u, w] = hl[u, w]
-        G[p, 0] = gR
-        G[p, 1] = gs
-        G[p, 2] = hRR
-        G[p, 3] = hss
-        G[p, 4] = hRs
-        G[p, 5] = hSR
-        G[p, 6] = hSs
-        Q[p, 0] = sR
-        Q[p, 1] = ss
-        Q[p, 2] = e2
-        Q[p, 3] = ne
-    return H, g, G, Q
+                H[p, u, w] = hl[u, w] if w >= u else hl[w, u]
+                B[p, u, w] = bl[u, w]
+        Q[p, 0] = e2
+        Q[p, 1] = ne
+    return H, g, B, Q
 
 
 @njit(cache=True)
@@ -542,36 +515,35 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
         lo, hi = np.percentile(sub, [0.1, 99.9])
         if not hi > lo:
             raise InputError("the volume is constant (no contrast between grains and void)")
+        from skimage.filters import threshold_otsu
+
         nb = 256
         hist, edges = np.histogram(sub, bins=nb, range=(lo, hi))
         centres_h = 0.5 * (edges[1:] + edges[:-1])
-        sm = gaussian_filter1d(hist.astype(np.float64), 2.0)
-        # candidate peaks: local maxima of the smoothed histogram, ranked by height
-        is_max = np.r_[sm[0] > sm[1], (sm[1:-1] >= sm[:-2]) & (sm[1:-1] > sm[2:]), sm[-1] > sm[-2]]
-        idx = np.flatnonzero(is_max)
-        if idx.size < 2:
-            # one peak (e.g. very noisy): fall back to Otsu's two class means' modes
-            from skimage.filters import threshold_otsu
-
-            t = threshold_otsu(sub)
-            void = float(np.median(sub[sub < t]))
-            grain = float(np.median(sub[sub >= t]))
-        else:
-            top = idx[np.argsort(sm[idx])[::-1][:2]]
-            # require a real valley between the two peaks
-            i0, i1 = sorted(top)
-            void, grain = float(centres_h[i0]), float(centres_h[i1])
-            # refine each mode by a parabola through the smoothed histogram
-            out = []
-            for i in (i0, i1):
-                if 0 < i < nb - 1:
-                    y0, y1, y2 = sm[i - 1], sm[i], sm[i + 1]
-                    den = y0 - 2 * y1 + y2
-                    off = 0.5 * (y0 - y2) / den if den < 0 else 0.0
-                    out.append(centres_h[i] + off * (edges[1] - edges[0]))
-                else:
-                    out.append(centres_h[i])
-            void, grain = (float(v) for v in out)
+        sm = gaussian_filter1d(hist.astype(np.float64), 1.5)
+        # Otsu splits void from grain; each level is the mode of its side (a third, smaller
+        # phase such as a container wall does not move the modes)
+        t = threshold_otsu(hist=(hist, centres_h))
+        below = centres_h < t
+        if below.sum() < 2 or (~below).sum() < 2:
+            raise InputError("no two-phase histogram: cannot tell grains from void")
+        out = []
+        for n_side, side in enumerate((below, ~below)):
+            idx = np.flatnonzero(side)
+            i = int(idx[np.argmax(sm[idx])])
+            if n_side == 0 and i == idx[-1]:
+                # no void peak (small, blurred pores): the 1st percentile, refined later by
+                # the fit of the grey levels
+                out.append(float(np.percentile(sub, 1.0)))
+                continue
+            off = 0.0
+            if 0 < i < nb - 1:  # parabolic refinement of the mode
+                y0, y1, y2 = sm[i - 1], sm[i], sm[i + 1]
+                den = y0 - 2 * y1 + y2
+                if den < 0:
+                    off = float(np.clip(0.5 * (y0 - y2) / den, -0.5, 0.5))
+            out.append(centres_h[i] + off * (edges[1] - edges[0]))
+        void, grain = (float(v) for v in out)
         if not grain > void:
             raise InputError("no two-phase histogram: cannot tell grains from void")
     else:
@@ -860,9 +832,44 @@ def _global_step(gsum, a, b, with_R, with_s):
         return np.zeros(len(names)), names
 
 
+def _joint_step(H, g, B, gsum, a, b, alive, fit_radius, fit_global):
+    """One Gauss-Newton step of all parameters: block-diagonal grains + globals, coupled
+    through the Schur complement of the grain blocks.
+
+    Returns per-grain steps (N, k), the global step and the global parameter names.
+    """
+    npart = H.shape[0]
+    k = 4 if fit_radius else 3
+    Hg, gg, names = _global_system(gsum, a, b, fit_global and not fit_radius, fit_global)
+    gidx = [("a", "b", "R", "s").index(n) for n in names]
+    A = H[:, :k, :k].copy()
+    diag = np.einsum("nii->ni", A)
+    ok = alive & (diag.min(axis=1) > 1e-9)
+    A[ok] += 1e-6 * np.einsum("ni,ij->nij", diag[ok], np.eye(k))
+    step = np.zeros((npart, k))
+    if not ok.any():
+        return step, np.zeros(len(names)), names
+    Ai = np.linalg.inv(A[ok])                       # (n, k, k)
+    # couple through the grey levels only: the R and s columns of B hold the grain's own
+    # derivatives, and with the neighbours left out they destabilise small, dense grains
+    Bk = B[ok][:, :k, :][:, :, gidx].copy()         # (n, k, m)
+    Bk *= SCHUR
+    gk = g[ok, :k]
+    AiB = Ai @ Bk                                   # (n, k, m)
+    Aig = np.einsum("nij,nj->ni", Ai, gk)           # (n, k)
+    Sc = Hg - np.einsum("nki,nkj->ij", Bk, AiB)     # Schur complement (m, m)
+    rhs = gg - np.einsum("nki,nk->i", Bk, Aig)
+    try:
+        dglob = np.linalg.solve(Sc, rhs)
+    except np.linalg.LinAlgError:
+        dglob = np.zeros(len(names))
+    step[ok] = Aig - np.einsum("nkm,m->nk", AiB, dglob)
+    return np.clip(OMEGA * step, -2.0, 2.0), dglob, names
+
+
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
-           fit_global: bool = True, max_iter: int = 30, tol: float = 1e-3,
-           levels=(0.0, 1.0), progress=None) -> _Fit:
+           fit_global: bool = True, max_iter: int = 30, tol: float = 2e-3,
+           levels=(0.0, 1.0), final: bool = True, progress=None) -> _Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -883,6 +890,10 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     max_iter, tol :
         Outer iterations; stop when the largest centre step is below ``tol`` voxels and
         the global parameters change by less than ``tol / 10`` relative.
+    levels : (void, grain)
+        Initial grey levels of ``norm``.
+    final : bool
+        Compute the noise, per-grain residuals and standard errors (one more pass).
 
     Returns
     -------
@@ -908,21 +919,13 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     for it in range(1, max_iter + 1):
         tab = _table_for(rad, s)
         S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
-        H, g, _, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step)
+        H, g, B, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step)
         del S
-        # ---- per-grain (block-Jacobi) Gauss-Newton steps
-        k = 4 if fit_radius else 3
-        Hk = H[:, :k, :k].copy()
-        gk = g[:, :k]
-        diag = np.einsum("nii->ni", Hk)
-        ok = alive & (diag.min(axis=1) > 1e-9)
-        Hk[ok] += 1e-6 * np.einsum("ni,ij->nij", diag[ok], np.eye(k))
-        step = np.zeros((npart, k))
-        if ok.any():
-            step[ok] = np.linalg.solve(Hk[ok], gk[ok][..., None])[..., 0]
-        step = np.clip(step, -1.0, 1.0)
-        # ---- global Gauss-Newton step: a, b, common R, s (exact normal equations)
-        dglob, names = _global_step(gsum, a, b, fit_global and not fit_radius, fit_global)
+        # first iteration: the grey levels only (linear least squares, exact)
+        step, dglob, names = _joint_step(H, g, B, gsum, a, b, alive, fit_radius,
+                                         fit_global and it > 1)
+        if it == 1:
+            step[:] = 0.0
         cen += step[:, :3]
         if fit_radius:
             rad = np.clip(rad + step[:, 3], 1.0, None)
@@ -943,19 +946,22 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         alive &= ~gone
         dmax = float(np.abs(step[alive, :3]).max()) if alive.any() else 0.0
         if progress is not None:
-            progress(it, dmax)
+            progress(it, dmax, int((np.abs(step[alive, :3]).max(axis=1) > 0.1).sum()))
         gtol = 0.1 * tol
         if dmax < tol and rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol:
             converged = True
             break
+    if not final:
+        return _Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive,
+                    n_iter=it, converged=converged)
     # final quality pass at the converged parameters
     tab = _table_for(rad, s)
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
     nv = gsum[0]
     noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
-    H, g, G, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step)
+    H, g, B, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step)
     del S
-    resid = np.sqrt(Q[:, 2] / np.maximum(Q[:, 3], 1.0)) / max(noise, 1e-12)
+    resid = np.sqrt(Q[:, 0] / np.maximum(Q[:, 1], 1.0)) / max(noise, 1e-12)
     # standard errors: noise^2 (J^T J)^-1, per grain (3x3); globals from their system
     cstd = np.full((npart, 3), np.nan)
     okk = alive & (np.einsum("nii->ni", H[:, :3, :3]).min(axis=1) > 1e-9)
@@ -1002,6 +1008,40 @@ def estimate_diameter(norm) -> float:
     peaks = edt[(edt == mx) & (edt >= 0.6 * r0)]
     r = float(np.median(peaks)) + 0.5
     return 2.0 * r
+
+
+def contact_peak(centres, diameter, *, window=0.2) -> float:
+    """Position of the contact peak of the pair-distance distribution g(r), voxels.
+
+    Pair distances within ``(1 +- window) * diameter`` are histogrammed in bins of
+    ``diameter / 500``, smoothed over 3 bins, and the mode is refined by a parabola. For
+    packings of touching beads this is the bead diameter (a cross-check of the fit).
+    """
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.spatial import cKDTree
+
+    c = np.asarray(centres, dtype=np.float64)
+    if len(c) < 2:
+        return float("nan")
+    d = float(diameter)
+    pairs = cKDTree(c).query_pairs((1 + window) * d, output_type="ndarray")
+    if not len(pairs):
+        return float("nan")
+    r = np.linalg.norm(c[pairs[:, 0]] - c[pairs[:, 1]], axis=1)
+    r = r[r > (1 - window) * d]
+    if r.size < 3:
+        return float("nan")
+    w = d / 500.0
+    edges = np.arange((1 - window) * d, (1 + window) * d + w, w)
+    h, _ = np.histogram(r, bins=edges)
+    sm = gaussian_filter1d(h.astype(np.float64), 3.0)
+    i = int(np.argmax(sm))
+    off = 0.0
+    if 0 < i < len(sm) - 1:
+        den = sm[i - 1] - 2 * sm[i] + sm[i + 1]
+        if den < 0:
+            off = float(np.clip(0.5 * (sm[i - 1] - sm[i + 1]) / den, -0.5, 0.5))
+    return float(edges[i] + (0.5 + off) * w)
 
 
 # =========================================================================== watershed
@@ -1130,7 +1170,7 @@ def _merge_duplicates(cen, score, radius):
 
 
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
-           levels=None, threshold=None, max_iter: int = 30, tol: float = 1e-3,
+           levels=None, threshold=None, max_iter: int = 30, tol: float = 2e-3,
            residual_pass: bool = True, backend=None, progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
@@ -1205,42 +1245,44 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                          "check the diameter")
     added = np.zeros(len(cen), bool)
     t0 = time.perf_counter()
-    fit = refine(norm, cen, R0, blur=blur0, fit_radius=fit_radius, max_iter=max_iter, tol=tol)
-    log(f"fit: {fit.n_iter} iterations, converged={fit.converged}")
+    # coarse fit, then look for missed grains in the residual, then the full fit
+    fit = refine(norm, cen, R0, blur=blur0, fit_radius=fit_radius, max_iter=max_iter,
+                 tol=max(tol, 0.05) if residual_pass else tol, final=not residual_pass)
+    log(f"fit: {fit.n_iter} iterations")
+    if not fit.alive.any():
+        raise InputError("no grains found (no correlation peak survived the fit); "
+                         "check the diameter")
     if residual_pass:
-        # missed grains: correlate the residual; duplicates: merge
+        rmed = float(np.median(fit.radii[fit.alive]))
         keep = fit.alive & _merge_duplicates(fit.centres, _score_at(score, fit.centres + pad),
-                                             float(np.median(fit.radii)))
+                                             rmed)
         model = render_model(norm.shape, fit.centres[keep], fit.radii[keep], fit.s,
                              levels=(fit.void, fit.grain))
         np.subtract(norm, model, out=model)
         model *= np.float32(1.0 / (fit.grain - fit.void))
-        model += np.float32(norm.mean(dtype=np.float64))  # neutral mean for the correlation
-        rscore, _ = template_score(model, 2 * float(np.median(fit.radii)),
+        rscore, _ = template_score(model, 2 * rmed,
                                    blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)),
                                    backend=backend)
         del model
         new, nsc, _ = find_peaks(rscore, pad, d0, threshold=max(thr, 0.5), shape=norm.shape)
         del rscore
-        if len(new):
+        if len(new) and keep.any():
             from scipy.spatial import cKDTree
 
-            # only where no fitted grain is already close
             dist, _ = cKDTree(fit.centres[keep]).query(new)
             new = new[dist > 0.6 * d0]
-        n_drop = int((~keep).sum())
-        if len(new) or n_drop:
-            log(f"residual pass: +{len(new)} grains, -{n_drop} duplicates/lost")
-            cen = np.vstack([fit.centres[keep], new])
-            added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
-            rad0 = np.r_[fit.radii[keep], np.full(len(new), float(np.median(fit.radii)))]
-            fit = refine(norm, cen, rad0 if fit_radius else float(np.median(fit.radii)),
-                         blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)),
-                         fit_radius=fit_radius, max_iter=max_iter, tol=tol,
-                         levels=(fit.void, fit.grain))
-            log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
+        log(f"residual pass: +{len(new)} grains, -{int((~keep).sum())} duplicates/lost")
+        cen = np.vstack([fit.centres[keep], new])
+        added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
+        rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
+        fit = refine(norm, cen, rad0, blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)),
+                     fit_radius=fit_radius, max_iter=max_iter, tol=tol,
+                     levels=(fit.void, fit.grain))
+        log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive
+    if not alive.any():
+        raise InputError("no grains found (no correlation peak survived the fit)")
     c = fit.centres[alive]
     r = fit.radii[alive]
     added = added[alive]
@@ -1259,6 +1301,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     flag[added] |= FLAG_ADDED
     scale = grain - void
     blur_fit = math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.0))
+    info["diameter_gr"] = contact_peak(c, 2.0 * float(np.mean(r)))
     info.update({
         "n_iter": fit.n_iter, "converged": fit.converged, "n_found": int(len(c)),
         "n_inside": int((flag & FLAG_OUTSIDE == 0).sum()), "n_added": int(added.sum()),

@@ -1,0 +1,224 @@
+"""Grain detection (issue 6): accuracy against renderer truth, robustness, bad input.
+
+Volumes are crops of the embedded Baranau LS packing (phi = 0.646, touching spheres)
+rendered by :mod:`synthetic.render` (exact partial volume, Gaussian blur, Gaussian noise at
+SNR = contrast / noise sigma). RMS errors are 3-D (|c - c_true|), in units of d, for grains
+>= d from the faces and 0.5-1 d from the faces; the tests print the Cramer-Rao bound of one
+isolated sphere and the ratio. The issue's cases use 192^3 volumes; here 64^3-96^3 with the
+same d, blur and SNR keep the default suite fast (the 192^3 case is in the benchmark and the
+slow test).
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from xct2kg import detect as D
+from xct2kg.errors import InputError
+
+REF = D.__file__.replace("detect.py", "data/baranau_ls_N10000.xyzd")
+
+
+def make_case(size, diameter, blur, snr, seed=1, offset=(0.37, 1.71, 2.93)):
+    """Render a size^3 crop of the LS packing; return (volume float32, truth z, y, x)."""
+    from synthetic.render import Imaging, plan_render, render, truth_packing
+    from xct2kg.packing import read_xyzd
+
+    pk = read_xyzd(REF)
+    dmin = pk.min_pair_distance()
+    pk = pk.replace(radii=np.full(pk.n, 0.5 * dmin), diameter=dmin)
+    lo = np.asarray(offset, float)
+    plan = plan_render(pk, voxels_per_diameter=diameter,
+                       crop=(lo, lo + size * dmin / diameter))
+    vol = render(plan, imaging=Imaging(blur=blur, snr=snr, dtype="float32"), seed=seed)
+    zyx = np.asarray(truth_packing(plan).positions)[:, ::-1]
+    near = np.all((zyx > -diameter) & (zyx < np.array(vol.shape) + diameter), axis=1)
+    return vol, zyx[near]
+
+
+def evaluate(det, truth, shape, d):
+    shape = np.asarray(shape, float)
+    c = det.centres[det.inside]
+    dist_t = np.minimum(truth + 0.5, shape - 0.5 - truth).min(axis=1)
+    need = dist_t >= 0.5 * d
+    dd, ii = cKDTree(c).query(truth)
+    found = dd < 0.25 * d
+    fp, _ = cKDTree(truth).query(c)
+    err = c[ii] - truth
+    res = {"missed": int((need & ~found).sum()), "n_needed": int(need.sum()),
+           "false_pos": int((fp > 0.25 * d).sum())}
+    for name, lo, hi in (("inner", 1.0, np.inf), ("band", 0.5, 1.0)):
+        m = found & (dist_t >= lo * d) & (dist_t < hi * d)
+        res[name] = float(np.sqrt((err[m] ** 2).sum(axis=1).mean()) / d)
+        res["n_" + name] = int(m.sum())
+    return res
+
+
+def report(name, res, d, blur, snr, det):
+    crb = D.cramer_rao_rms(d, blur, snr)
+    print(f"\n{name}: found {res['n_needed'] - res['missed']}/{res['n_needed']}, "
+          f"false positives {res['false_pos']}; RMS >= d: {res['inner']:.5f} d "
+          f"(n={res['n_inner']}), 0.5-1 d: {res['band']:.5f} d (n={res['n_band']}); "
+          f"Cramer-Rao (isolated sphere) {crb:.5f} d, ratio {res['inner'] / crb:.2f}; "
+          f"fitted d {det.diameter:.4f} +- {det.diameter_std:.4f}, blur {det.blur:.3f}, "
+          f"{det.info['seconds']:.1f} s")
+
+
+@pytest.fixture(scope="module")
+def case_d20():
+    vol, truth = make_case(96, 20.0, 1.0, 10.0)
+    det = D.detect(vol, 20.0, blur=1.0)
+    return vol, truth, det
+
+
+# ----------------------------------------------------------------------------- model
+
+def test_forward_model_matches_exact_renderer():
+    """erf profile with the voxel box folded into the Gaussian vs exact partial volume."""
+    from synthetic.render import blur, sphere_field
+
+    for R, sigma in ((10.0, 1.0), (5.0, 1.0), (10.0, 2.0)):
+        c = np.array([[20.31, 19.77, 20.13]])
+        exact = blur(sphere_field(c, np.array([R]), (41, 41, 41)).astype(np.float64), sigma)
+        model = D.render_model((41, 41, 41), c, R, np.sqrt(sigma**2 + D.PV_VARIANCE))
+        err = exact - model
+        assert np.abs(err).max() < 0.01, (R, sigma)
+        assert np.sqrt((err**2).mean()) < 5e-4, (R, sigma)
+        # the mismatch is symmetric: it does not move the centre of a sphere
+        fit = D.refine(exact.astype(np.float32), c + 0.3, R, blur=sigma, tol=1e-5)
+        assert np.abs(fit.centres - c).max() < 2e-3
+
+
+def test_profile_derivatives():
+    r, R, s = 9.3, 10.0, 1.04
+    h = 1e-5
+    p, dr, dR, ds = D._prof_d(r, R, s)
+    assert p == pytest.approx(D.sphere_profile(r, R, s), abs=1e-12)
+    assert dr == pytest.approx((D._prof(r + h, R, s) - D._prof(r - h, R, s)) / (2 * h), rel=1e-6)
+    assert dR == pytest.approx((D._prof(r, R + h, s) - D._prof(r, R - h, s)) / (2 * h), rel=1e-6)
+    assert ds == pytest.approx((D._prof(r, R, s + h) - D._prof(r, R, s - h)) / (2 * h), rel=1e-6)
+
+
+def test_cramer_rao_matches_issue():
+    # the issue quotes 0.00086 d and 0.0040 d for its two d = 20 cases
+    assert D.cramer_rao_rms(20, 1, 10) == pytest.approx(0.00086, rel=0.07)
+    assert D.cramer_rao_rms(20, 2, 3) == pytest.approx(0.0040, rel=0.05)
+
+
+# ----------------------------------------------------------------------------- accuracy
+
+def test_d20_blur1_snr10(case_d20):
+    vol, truth, det = case_d20
+    res = evaluate(det, truth, vol.shape, 20.0)
+    report("d=20 blur 1 SNR 10 (96^3)", res, 20.0, 1.0, 10.0, det)
+    assert res["missed"] == 0 and res["false_pos"] == 0
+    assert res["n_inner"] >= 20 and res["n_band"] >= 20
+    assert res["inner"] <= 0.0010
+    assert res["band"] <= 0.003
+    assert det.diameter == pytest.approx(20.0, rel=1e-3)
+    assert det.blur == pytest.approx(1.0, abs=0.05)
+    # flags: cut grains flagged, the table keeps centres inside the volume only
+    pk = det.to_packing()
+    assert pk.units == "voxel" and pk.n == int(det.inside.sum())
+    assert set(pk.extras) >= {"score", "flag"}
+    dist = pk.domain.distance_to_boundary(pk.positions)
+    cut = (pk.extras["flag"] & D.FLAG_CUT) > 0
+    np.testing.assert_array_equal(cut, dist < pk.radii)
+
+
+def test_d20_blur2_snr3():
+    vol, truth = make_case(96, 20.0, 2.0, 3.0, seed=2)
+    det = D.detect(vol, 20.0, blur=2.0)
+    res = evaluate(det, truth, vol.shape, 20.0)
+    report("d=20 blur 2 SNR 3 (96^3)", res, 20.0, 2.0, 3.0, det)
+    assert res["missed"] == 0 and res["false_pos"] == 0
+    assert res["inner"] <= 0.0060
+
+
+def test_d10_blur1_snr10():
+    vol, truth = make_case(64, 10.0, 1.0, 10.0, seed=3)
+    det = D.detect(vol, 10.0, blur=1.0)
+    res = evaluate(det, truth, vol.shape, 10.0)
+    report("d=10 blur 1 SNR 10 (64^3)", res, 10.0, 1.0, 10.0, det)
+    assert res["missed"] == 0 and res["false_pos"] == 0
+    # The issue asks 0.003 d, which is below the Cramer-Rao bound of even an isolated
+    # sphere (0.0034 d) for SNR = contrast / noise sigma: unreachable by any unbiased
+    # estimator. We hold the measured regression level instead (see the issue note).
+    assert D.cramer_rao_rms(10, 1, 10) > 0.003
+    assert res["inner"] <= 0.0060
+    assert abs(det.diameter / 10.0 - 1) <= 5e-3, det.diameter
+
+
+def test_auto_diameter(case_d20):
+    vol, truth, det_given = case_d20
+    det = D.detect(vol, "auto")
+    print(f"\nauto diameter: initial {det.info['diameter_initial']:.3f}, fitted "
+          f"{det.diameter:.4f} +- {det.diameter_std:.4f} (truth 20), g(r) contact peak "
+          f"{det.info['diameter_gr']:.3f}")
+    assert det.info["diameter_initial"] == pytest.approx(20.0, rel=0.1)
+    assert abs(det.diameter / 20.0 - 1) <= 1e-3
+    assert det.info["diameter_gr"] == pytest.approx(20.0, rel=0.02)
+    whole = lambda x: x.centres[(x.flag & D.FLAG_CUT) == 0]  # noqa: E731
+    dd, _ = cKDTree(whole(det_given)).query(whole(det))
+    assert len(dd) == len(whole(det_given)) and dd.max() < 0.02
+
+
+def test_watershed_separates_touching_grains(case_d20):
+    vol, truth, det = case_d20
+    norm, _, _ = D.normalise(vol)
+    labels = D.watershed_labels(norm, det.centres, det.diameter)
+    inside = det.inside
+    idx = np.rint(det.centres[inside]).astype(int)
+    ok = np.all((idx >= 0) & (idx < np.array(vol.shape)), axis=1)
+    # every grain's centre voxel carries its own label, and labels are distinct grains
+    got = labels[tuple(idx[ok].T)]
+    np.testing.assert_array_equal(got, np.flatnonzero(inside)[ok] + 1)
+    assert len(np.unique(labels)) - 1 == int(ok.sum())
+
+
+def test_integer_dtype_and_levels():
+    vol, truth = make_case(64, 16.0, 1.0, 10.0, seed=4)
+    v16 = np.round(10000 + 30000 * vol).clip(0, 65535).astype(np.uint16)
+    norm, void, grain = D.normalise(v16)
+    assert norm.dtype == np.float32
+    assert grain == pytest.approx(40000, abs=3000) and void < grain
+    det = D.detect(v16, 16.0)
+    # levels in the input's units; at d = 16 a few grains cut by the faces with caps of
+    # 1-4 voxels stay undetected, which lifts the fitted void level by ~2 % of the contrast
+    assert det.void_level == pytest.approx(10000, abs=1500)
+    assert det.grain_level == pytest.approx(40000, abs=600)
+    assert det.noise == pytest.approx(3000, rel=0.1)
+    res = evaluate(det, truth, vol.shape, 16.0)
+    assert res["missed"] == 0 and res["false_pos"] == 0
+
+
+# ----------------------------------------------------------------------------- bad input
+
+@pytest.mark.parametrize("vol,diam,msg", [
+    (np.zeros((40, 40)), 10, "3-D"),
+    (np.full((40, 40, 40), 7.0), 10, "constant"),
+    (np.random.default_rng(0).random((40, 40, 40)), 2.0, "below 3"),
+    (np.random.default_rng(0).random((40, 40, 40)), 14.0, "third"),
+])
+def test_bad_input(vol, diam, msg):
+    with pytest.raises(InputError, match=msg):
+        D.detect(vol, diam)
+
+
+def test_no_grains():
+    # a two-phase image without spheres: a slab of grain phase
+    vol = np.zeros((48, 48, 48), np.float32)
+    vol[:, :, 24:] = 1.0
+    vol += np.random.default_rng(1).normal(0, 0.05, vol.shape).astype(np.float32)
+    with pytest.raises(InputError, match="no grains"):
+        D.detect(vol, 10.0)
+
+
+@pytest.mark.slow
+def test_d20_blur1_snr10_192():
+    vol, truth = make_case(192, 20.0, 1.0, 10.0)
+    det = D.detect(vol, 20.0, blur=1.0)
+    res = evaluate(det, truth, vol.shape, 20.0)
+    report("d=20 blur 1 SNR 10 (192^3)", res, 20.0, 1.0, 10.0, det)
+    assert res["missed"] == 0 and res["false_pos"] == 0
+    assert res["inner"] <= 0.0010 and res["band"] <= 0.003
