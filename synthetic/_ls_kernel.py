@@ -19,10 +19,14 @@ synchronisation (cycle start, or a cell-grid rebuild). Cells have side ``w = L /
 smaller than the largest diameter; when the largest diameter reaches ``w`` all spheres are
 synchronised and the grid is rebuilt with fewer cells (as in the Skoge-Donev code).
 
-Collision rule for growing spheres (Skoge et al. 2006): with ``u`` the separating normal speed
-and ``a = gr_i + gr_j`` the growth speed of the contact distance, the pair leaves with
-``u' = 4a - u``, so ``u' - a >= 2a``: it separates faster than it grows. At ``a = 0`` this is
-the elastic collision of equal unit masses.
+Collision rule for growing spheres: with ``u`` the separating normal speed and
+``a = gr_i + gr_j`` the growth speed of the contact distance, the pair leaves with
+``u' = 2a - u`` -- the elastic reflection in the frame of the growing surfaces, so that
+``u' - a = a - u > 0``: the pair separates at least at the growth speed. This is the rule of
+the original (2006) Skoge-Donev code, whose jamming densities the tests reproduce; the 2009
+polydisperse revision of that code adds ``4a`` instead, which heats fast runs and jams them
+denser (N = 1000, G = 0.5: 0.572 instead of 0.535). At ``a = 0`` it is the elastic collision
+of equal unit masses.
 
 The reduced pressure of a cycle is ``p = 1 + sum(sigma J) / (3 N kT dt)`` with ``J`` the
 impulse of each collision, ``sigma`` the contact distance and ``kT`` the mean of the kinetic
@@ -457,7 +461,7 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                      + (P[j, P_VZ] - P[i, P_VZ]) * nz)
                 s0 = P[i, P_R] + P[j, P_R]
                 a = kg * s0
-                J = 2.0 * a - u          # u' = 4a - u (Skoge et al.); impulse J, unit masses
+                J = a - u                # u' = 2a - u: elastic in the growing frame; unit masses
                 P[i, P_VX] -= J * nx
                 P[i, P_VY] -= J * ny
                 P[i, P_VZ] -= J * nz

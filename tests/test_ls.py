@@ -129,39 +129,29 @@ def test_equation_of_state_carnahan_starling(phi):
 
 
 # ----------------------------------------------------------------------------- jamming
-@pytest.mark.xfail(strict=True, reason="G = 0.5 jams at phi 0.572 here vs the reference "
-                   "0.529 (see the closing note of issue 3): at this rate the collision "
-                   "kicks 4a dominate the velocities and the result hinges on protocol "
-                   "details of the reference run not reproduced yet")
 def test_jamming_fast_matches_reference(jam_fast):
-    assert jam_fast.stop_reason == "pressure"
-    assert jam_fast.phi == pytest.approx(0.529, abs=0.02)
-
-
-def test_jamming_fast_regression(jam_fast):
-    # our own value at G = 0.5 (measured 0.5719), pinned loosely until the reference
-    # discrepancy is understood; looser than phi at G = 0.05 in any case
+    # measured 0.5345 (reference 0.529); the 2009 rule u' = 4a - u would give 0.572 here
     assert jam_fast.stop_reason == "pressure" and jam_fast.pressure >= 1e12
-    assert 0.54 < jam_fast.phi < 0.60
+    assert jam_fast.phi == pytest.approx(0.529, abs=0.02)
     assert jam_fast.packing.min_pair_distance() >= 1 - 1e-12
 
 
 def test_jamming_mid_matches_reference(jam_mid):
-    # measured 0.6142 (reference 0.614)
+    # measured 0.6141 (seed 2: 0.6103; reference 0.614)
     assert jam_mid.stop_reason == "pressure" and jam_mid.pressure >= 1e12
     assert jam_mid.phi == pytest.approx(0.614, abs=0.01)
 
 
 def test_jamming_slow_matches_reference(jam_slow):
-    # measured 0.642 (reference 0.641)
+    # measured 0.6423 (seed 2: 0.6419; reference 0.641)
     assert jam_slow.stop_reason == "pressure" and jam_slow.pressure >= 1e12
     assert jam_slow.phi == pytest.approx(0.641, abs=0.01)
 
 
 def test_k_gamma_of_jammed_packings(jam_slow):
-    # k of one N = 1000 packing scatters by about +-1 between seeds (measured at G = 0.05:
-    # 15.1, 14.0, 16.3 for seeds 1-3), so the mid rate is checked at N = 10^4 (k = 14.4,
-    # phi 0.615, ~16 CPU-s) and the slow rate at N = 1000 (k = 13.5 at phi 0.642)
+    # k of one N = 1000 packing scatters by about +-0.6 between seeds (measured at G = 0.05:
+    # 14.55, 14.24, 13.44 for seeds 1-3), so the mid rate is checked at N = 10^4 (k = 13.99,
+    # phi 0.6117, ~13 CPU-s) and the slow rate at N = 1000 (k = 14.68 at phi 0.6423)
     big = lubachevsky_stillinger(10000, 0.05, 1, events_per_cycle=10)
     for res in (big, jam_slow):
         assert res.stop_reason == "pressure"
