@@ -465,3 +465,14 @@ def test_cli(tmp_path, capsys, reference):
         err = capsys.readouterr().err
         assert rc == 2 and len(err.strip().splitlines()) == 1 and "error" in err
         assert not (tmp_path / "b.tif").exists()
+
+
+@pytest.mark.slow
+def test_big_chunked_stack_equals_whole(tmp_path, reference):
+    """10^4 beads at d = 20 voxels (402^3), blur + noise, uint16: chunked file == in memory."""
+    plan = R.plan_render(reference, 20)
+    im = R.Imaging(blur=1.0, snr=5.0, dtype="uint16")
+    R.write_stack(plan, tmp_path / "big.tif", imaging=im, seed=2, chunk_slices=37,
+                  progress=False)
+    whole = R.render(plan, imaging=im, seed=2, memory_budget=1 << 33)
+    assert np.array_equal(np.asarray(read_stack(tmp_path / "big.tif").data), whole)
