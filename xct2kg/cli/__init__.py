@@ -23,6 +23,9 @@ __all__ = ["main", "build_parser"]
 
 # (module of this package) -- one line per sub-command module, in --help order.
 COMMAND_MODULES = [
+    "demo",
+    "detect",
+    "analyse",
     "render",
     "stats",
     "synth",

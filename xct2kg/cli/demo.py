@@ -1,0 +1,125 @@
+"""``xct2kg demo``: LS packing -> synthetic tomogram -> detection -> kGamma, in about a minute."""
+
+from __future__ import annotations
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser(
+        "demo", help="synthesise, render, detect and analyse a small packing (~1 min)",
+        description="End-to-end demonstration: a Lubachevsky-Stillinger packing of N beads "
+                    "(periodic cube), rendered as a noisy, blurred uint16 XCT stack with "
+                    "exact partial volume, then 'xct2kg analyse' on that stack. Prints k "
+                    "with its 95 %% interval and the centre error against the known truth.")
+    p.add_argument("--out", default="xct2kg-demo", help="output directory (xct2kg-demo)")
+    p.add_argument("--n", type=int, default=500, help="number of beads (500)")
+    p.add_argument("--voxels-per-diameter", type=float, default=14.0,
+                   help="voxels across a bead (14)")
+    p.add_argument("--blur", type=float, default=1.0, help="PSF sigma, voxels (1)")
+    p.add_argument("--snr", type=float, default=10.0, help="contrast / noise sigma (10)")
+    p.add_argument("--growth-rate", type=float, default=0.05, help="LS growth rate (0.05)")
+    p.add_argument("--margin", type=float, default=1.0,
+                   help="statistics: leave out cells within this many diameters of the "
+                        "volume faces (default 1 for the small demo volume)")
+    p.add_argument("--seed", type=int, default=1, help="seed of packing and noise (1)")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args) -> int:
+    import argparse
+    import json
+    import sys
+    import time
+    from pathlib import Path
+
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from ..errors import InputError
+    from ..io import atomic_dir, write_json
+    from .analyse import analyse
+    from .detect import run_detection
+
+    if not 20 <= args.n <= 20000:
+        raise InputError(f"--n must be between 20 and 20000, got {args.n}")
+    say = (lambda m: None) if args.quiet else (lambda m: print(f"demo: {m}", file=sys.stderr))
+    t_all = time.perf_counter()
+    with atomic_dir(args.out) as tmp:
+        tmp = Path(tmp)
+        # 1. packing
+        t0 = time.perf_counter()
+        from synthetic.ls import lubachevsky_stillinger
+
+        ls = lubachevsky_stillinger(args.n, growth_rate=args.growth_rate, seed=args.seed)
+        packing = ls.packing
+        say(f"LS packing of {packing.n} beads, phi = {ls.phi:.4f} "
+            f"({ls.stop_reason}, {time.perf_counter() - t0:.1f} s)")
+        # 2. tomogram (uint16, blur, noise) with truth
+        t0 = time.perf_counter()
+        from synthetic.render import Imaging, plan_render, write_stack
+
+        plan = plan_render(packing, voxels_per_diameter=args.voxels_per_diameter)
+        imaging = Imaging(blur=args.blur, snr=args.snr, dtype="uint16")
+        stack = tmp / "stack.tif"
+        write_stack(plan, stack, imaging=imaging, seed=args.seed, progress=False)
+        say(f"rendered {'x'.join(map(str, plan.shape))} voxels, d = "
+            f"{plan.voxels_per_diameter:.3f} voxels, blur {args.blur}, SNR {args.snr} "
+            f"({time.perf_counter() - t0:.1f} s)")
+        # 3. detect + stats, exactly as 'xct2kg analyse stack.tif --diameter auto'
+        t0 = time.perf_counter()
+        ns = argparse.Namespace(stack=str(stack), stack_label=str(Path(args.out) / "stack.tif"),
+                                diameter="auto", blur=None,
+                                fit_radius=False, crop=None, threshold=None, fft="auto",
+                                quiet=True, margin=args.margin, laguerre=False,
+                                bootstrap=1000, seed=args.seed)
+        det, pk, volume = run_detection(ns)
+        t_det = time.perf_counter() - t0
+        summary = analyse(ns, det, pk, volume, tmp / "analysis", progress=False)
+        # 4. compare with the truth (every rendered sphere, periodic images included)
+        d = plan.voxels_per_diameter
+        truth = plan.centres_zyx
+        shape = np.array(volume.shape, float)
+        c = det.centres[det.inside]
+        dist_t = np.minimum(truth + 0.5, shape - 0.5 - truth).min(axis=1)
+        need = dist_t >= 0.5 * d
+        dd, ii = cKDTree(c).query(truth)
+        found = dd < 0.25 * d
+        fp, _ = cKDTree(truth).query(c)
+        inner = found & (dist_t >= d)
+        rms = float(np.sqrt(((c[ii[inner]] - truth[inner]) ** 2).sum(axis=1).mean()) / d)
+        from ..detect import cramer_rao_rms
+
+        res = {
+            "n_beads": int(packing.n), "phi_truth": float(ls.phi),
+            "stack_shape_zyx": list(plan.shape), "d_true_voxels": d,
+            "d_fitted_voxels": det.diameter, "d_fitted_std": det.diameter_std,
+            "d_contact_peak_voxels": det.info.get("diameter_gr"),
+            "found": int((found & need).sum()), "needed": int(need.sum()),
+            "false_positives": int((fp > 0.25 * d).sum()),
+            "rms_centre_error_d": rms, "n_rms": int(inner.sum()),
+            "cramer_rao_isolated_d": cramer_rao_rms(d, args.blur, args.snr),
+            "detect_seconds": t_det,
+            "k": summary.get("k"), "k_ci95": summary.get("k_ci95"),
+            "k_mle": summary.get("k_mle"), "phi_detected": summary.get("phi"),
+            "n_cells_used": summary.get("n_used"),
+        }
+        write_json(tmp / "demo.json", res)
+    res["seconds"] = time.perf_counter() - t_all
+    ci = res["k_ci95"] or [float("nan")] * 2
+    print(f"xct2kg demo: {res['n_beads']} LS beads (phi {res['phi_truth']:.3f}) rendered "
+          f"at d = {d:.2f} voxels, blur {args.blur}, SNR {args.snr}")
+    print(f"  detection: {res['found']}/{res['needed']} grains found, "
+          f"{res['false_positives']} false positives, d fitted {det.diameter:.3f} "
+          f"+- {det.diameter_std:.3f} voxels (true {d:.3f}), in {t_det:.1f} s")
+    print(f"  centre error: RMS {rms:.5f} d over {res['n_rms']} grains >= d from the faces "
+          f"(Cramer-Rao bound of an isolated sphere {res['cramer_rao_isolated_d']:.5f} d)")
+    k = res["k"]
+    print(f"  kGamma: k = {k:.2f} (95 % bootstrap interval {ci[0]:.2f} - {ci[1]:.2f}), "
+          f"k_mle = {res['k_mle']:.2f}, phi = {res['phi_detected']:.4f}, "
+          f"{res['n_cells_used']} cells used (margin {args.margin} d)" if k is not None else
+          "  kGamma: too few cells for statistics")
+    print(f"  wrote {args.out}/ (stack.tif + truth, analysis/, demo.json) in "
+          f"{res['seconds']:.0f} s")
+    print(json.dumps({k_: res[k_] for k_ in ("rms_centre_error_d", "k", "k_ci95")}))
+    return 0

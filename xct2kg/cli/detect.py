@@ -1,0 +1,191 @@
+"""``xct2kg detect``: XCT stack in; grain centres (packing table, voxel units) out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def add_common(p):
+    """Arguments shared by ``detect`` and ``analyse``."""
+    p.add_argument("stack", help="multi-page TIFF stack, or a folder of 2-D TIFF slices "
+                   "(sorted by name)")
+    p.add_argument("--diameter", required=True, metavar="D|auto",
+                   help="bead diameter in voxels, or 'auto' to estimate and fit it")
+    p.add_argument("--blur", type=float, default=None,
+                   help="starting PSF sigma in voxels (fitted; default 1)")
+    p.add_argument("--fit-radius", action="store_true", help="fit one radius per grain")
+    p.add_argument("--crop", metavar="Z0:Z1,Y0:Y1,X0:X1",
+                   help="detect in this sub-volume only (voxel index ranges, Python style)")
+    p.add_argument("--threshold", type=float, help="correlation threshold (default adaptive)")
+    p.add_argument("--fft", choices=("auto", "scipy", "pyfftw"), default="auto",
+                   help="FFT backend (default: the faster on this machine, measured once)")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser(
+        "detect", help="grain centres from an XCT stack",
+        description="Find bead centres in a tomogram: grey-level normalisation, FFT sphere "
+                    "template correlation, peaks, and a global least-squares fit of blurred "
+                    "partial-volume spheres. Writes a packing table (x, y, z, radius in "
+                    "voxels of the stack, extras score, flag, residual) and its JSON sidecar.")
+    add_common(p)
+    p.add_argument("--out", required=True, help="output table C.csv (+ C.json)")
+    p.set_defaults(run=run)
+    return p
+
+
+def parse_diameter(text):
+    from ..errors import InputError
+
+    if str(text).lower() == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(f"--diameter must be a number of voxels or 'auto', got {text!r}") from None
+
+
+def parse_crop(text, shape):
+    """``"z0:z1,y0:y1,x0:x1"`` -> tuple of slices, validated against ``shape``."""
+    from ..errors import InputError
+
+    if text is None:
+        return None
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise InputError(f"--crop needs three ranges Z0:Z1,Y0:Y1,X0:X1, got {text!r}")
+    out = []
+    for part, n, ax in zip(parts, shape, "zyx"):
+        try:
+            lo, hi = (int(v) if v.strip() else None for v in part.split(":"))
+        except ValueError:
+            raise InputError(f"--crop range {part!r} for {ax} is not START:STOP") from None
+        sl = slice(lo, hi)
+        a, b, _ = sl.indices(n)
+        if b - a < 8:
+            raise InputError(f"--crop range {part!r} leaves {max(b - a, 0)} voxels along {ax} "
+                             f"(stack has {n}; need at least 8)")
+        out.append(slice(a, b))
+    return tuple(out)
+
+
+def load_volume(path):
+    """Open a TIFF stack (file or folder of slices) lazily.
+
+    Returns
+    -------
+    data : (nz, ny, nx) array-like (memmap where possible)
+    voxel_size : (dz, dy, dx) or None
+    meta : dict
+    """
+    import numpy as np
+
+    from ..errors import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        import tifffile
+
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff"))
+        if not files:
+            raise InputError(f"{path}: folder holds no .tif/.tiff slices")
+        try:
+            seq = tifffile.TiffSequence([str(f) for f in files], pattern=None)
+            data = seq.asarray()
+        except Exception as exc:  # noqa: BLE001 - any reader failure is bad input
+            raise InputError(f"{path}: cannot read the TIFF slices ({exc})") from None
+        data = np.squeeze(data)
+        if data.ndim != 3:
+            raise InputError(f"{path}: slices do not form a 3-D stack (shape {data.shape})")
+        return data, None, {"source": {"kind": "tiff_folder", "path": str(path)}}
+    from ..stack import read_stack
+
+    try:
+        st = read_stack(path)
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - e.g. a truncated TIFF fails inside tifffile
+        raise InputError(f"{path}: cannot read the TIFF stack (truncated or corrupt file?): "
+                         f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    data = st.data
+    if data.ndim == 3 and data.shape[0] == 1:
+        raise InputError(f"{path}: a 2-D image ({data.shape[1]} x {data.shape[2]}), "
+                         "need a 3-D stack")
+    return data, st.voxel_size, dict(st.metadata)
+
+
+def read_array(data, crop):
+    """Read (the crop of) a lazily opened stack into memory; truncation -> InputError."""
+    import numpy as np
+
+    from ..errors import InputError
+
+    try:
+        arr = np.asarray(data[crop] if crop is not None else data[...])
+    except Exception as exc:  # noqa: BLE001 - truncated or corrupt data
+        raise InputError(f"cannot read the stack's voxels (truncated or corrupt file?): "
+                         f"{exc}") from None
+    return arr
+
+
+def run_detection(args):
+    """Shared by ``detect`` and ``analyse``: returns (Detection, Packing, volume array)."""
+    import sys
+
+    import numpy as np
+
+    from ..detect import detect
+    from ..errors import InputError
+
+    diameter = parse_diameter(args.diameter)
+    data, voxel_size, meta = load_volume(args.stack)
+    if data.ndim != 3:
+        raise InputError(f"{args.stack}: need a 3-D stack, got shape {data.shape}")
+    crop = parse_crop(args.crop, data.shape)
+    arr = read_array(data, crop)
+    if not args.quiet:
+        print(f"detect: {args.stack} {'x'.join(map(str, arr.shape))} {arr.dtype}",
+              file=sys.stderr)
+    det = detect(arr, diameter, blur=args.blur, fit_radius=args.fit_radius,
+                 threshold=args.threshold, backend=None if args.fft == "auto" else args.fft,
+                 progress=not args.quiet)
+    offset = np.array([s.start for s in crop], float) if crop else np.zeros(3)
+    pk = det.to_packing(voxel_size=voxel_size, metadata={
+        "source": {"kind": "xct2kg.detect", "stack": str(getattr(args, "stack_label", None)
+                                                          or args.stack),
+                   "crop_zyx": [[s.start, s.stop] for s in crop] if crop else None,
+                   "diameter_argument": args.diameter},
+        "detection": {k: v for k, v in det.info.items() if not isinstance(v, np.ndarray)}
+        | {"diameter": det.diameter, "diameter_std": det.diameter_std, "blur": det.blur,
+           "void_level": det.void_level, "grain_level": det.grain_level,
+           "noise": det.noise, "n_outside_fitted": int((~det.inside).sum())},
+        "stack_units": meta.get("units")})
+    if crop:
+        from ..packing import Box
+
+        shift = offset[::-1]  # x, y, z
+        pk = pk.replace(positions=pk.positions + shift,
+                        domain=Box(np.asarray(pk.domain.lower) + shift,
+                                   np.asarray(pk.domain.upper) + shift))
+    return det, pk, arr
+
+
+def summary_line(det) -> str:
+    import json
+
+    keys = {"n_grains": int(det.inside.sum()), "diameter": round(det.diameter, 5),
+            "diameter_std": round(det.diameter_std, 5), "blur": round(det.blur, 4),
+            "diameter_gr": round(det.info.get("diameter_gr", float("nan")), 4),
+            "seconds": round(det.info["seconds"], 2)}
+    return json.dumps(keys)
+
+
+def run(args) -> int:
+    from ..packing import write_packing
+
+    det, pk, _ = run_detection(args)
+    write_packing(pk, args.out)
+    print(summary_line(det))
+    print(f"wrote {args.out} and its .json sidecar ({pk.n} grains, voxel units)")
+    return 0
