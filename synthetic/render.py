@@ -732,11 +732,13 @@ def render_block(plan: RenderPlan, imaging: Imaging | None = None, seed: int = 0
     za, zb = max(0, z0 - hz), min(nz, z1 + hz)
     f, w = _occupancy(plan, za, zb)
     grey = f
-    grey *= np.float32(g["grain"] - g["void"])
+    if g["grain"] - g["void"] != 1.0:
+        grey *= np.float32(g["grain"] - g["void"])
     if w is not None:
         grey += np.float32(g["wall"] - g["void"]) * w
         del w
-    grey += np.float32(g["void"])
+    if g["void"] != 0.0:
+        grey += np.float32(g["void"])
     if not clean and any(im.blur):
         grey = blur(grey, im.blur)
     grey = np.ascontiguousarray(grey[z0 - za:z1 - za])
