@@ -99,3 +99,21 @@ def test_check_rejects_outside_duplicates_and_too_few():
         Packing([[1, 1, 1], [1, 1, 1 + 1e-9]], [0.5, 0.5], dom, diameter=1).check()
     with pytest.raises(InputError, match="at least 2"):
         Packing([[1, 1, 1]], [0.5], dom).check()
+
+
+def test_atomic_outputs_get_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    from xct2kg.io import atomic_dir, atomic_path
+
+    mask = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "f.txt") as tmp:
+            tmp.write_text("x")
+        with atomic_dir(tmp_path / "d") as d:
+            (d / "g.txt").write_text("y")
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "f.txt").stat().st_mode) == 0o644
+    assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o755
