@@ -6,18 +6,23 @@ r.m.s. speed is ``v_rms``.
 
 Scheme
 ------
-Each sphere holds exactly one scheduled event (its earliest predicted collision or cell
-crossing); a binary min-heap over the N spheres orders them. A predicted collision stores the
-partner's collision counter at prediction time; when the event comes up and the partner has
-collided since, the event is stale and the sphere is simply re-predicted (a "check"). A
-sphere re-predicts after every change of its own trajectory, which keeps the invariant that
-for every pair the earlier of the two scheduled events is no later than their true next
-collision.
+Each sphere holds exactly one scheduled event (a collision, a cell transfer or a *check*);
+a binary min-heap over the N spheres orders them. Scheduling follows the Skoge-Donev code:
+when sphere ``i`` predicts, a partner ``j`` is accepted only if their collision comes before
+``j``'s own event; the collision is then given to both (``j``'s former partner ``k`` keeps
+its time but becomes a check), so collisions are always symmetric. After a collision ``i``
+re-predicts at once and ``j`` gets a check at the same time, which re-predicts it next. A
+sphere re-predicts after every change of its trajectory, and a pair's collision is missed
+only if one of the two has an earlier event, at which it re-predicts. Events per cycle are
+counted as in that code (the collision and the partner's check are two events), which
+matters for the jamming densities at fast growth.
 
-Radii grow linearly, ``r_i(t) = rad_i + gr_i t``, with ``t`` measured from the last
-synchronisation (cycle start, or a cell-grid rebuild). Cells have side ``w = L / nc`` no
-smaller than the largest diameter; when the largest diameter reaches ``w`` all spheres are
-synchronised and the grid is rebuilt with fewer cells (as in the Skoge-Donev code).
+Radii grow in proportion to themselves, ``r_i(t) = r_i (1 + kg t)`` (``kg = gr_i / r_i``, the
+same for all spheres), with ``t`` measured from the last synchronisation (cycle start, or a
+cell-grid rebuild). Cells have side ``w = L / nc`` larger than the largest diameter; when the
+largest diameter reaches ``w`` all spheres are synchronised and the grid is rebuilt with fewer
+cells (as in the Skoge-Donev code). At every (re)build the sphere records are copied in cell
+order into one 64-byte row each, for memory locality, and copied back afterwards.
 
 Collision rule for growing spheres: with ``u`` the separating normal speed and
 ``a = gr_i + gr_j`` the growth speed of the contact distance, the pair leaves with
@@ -58,11 +63,6 @@ N_LOG = 7
 
 
 # ----------------------------------------------------------------------------- heap
-@njit(cache=True, inline="always", error_model="numpy")
-def _less(ev_t, a, b):
-    return ev_t[a] < ev_t[b]
-
-
 @njit(cache=True, error_model="numpy")
 def _sift_up(heap, hpos, ev_t, k):
     i = heap[k]

@@ -121,12 +121,10 @@ def random_start(n, seed, phi_init=0.1, polydispersity=0.0, v_rms=1.0, box=1.0):
     if 2 * r.max() >= box:
         raise InputError(f"n = {n} is too small for this box: a sphere would touch its own "
                          f"periodic image")
-    # big spheres first: easier to place, the order is random anyway
     pos = np.empty((n, 3))
     placed, tries = 0, 0
     while placed < n:
         cand = rng.random((max(4 * (n - placed), 1024), 3)) * box
-        # place in the generated order; radii in index order
         placed, used = K.rsa(cand, r, float(box), pos, placed)
         tries += used
         if tries > 1000 * n + 100000:
@@ -332,6 +330,8 @@ class LSSimulation:
 
         if phi is not None and not (0 < phi < 1):
             raise InputError(f"target packing fraction must be in (0, 1), got {phi!r}")
+        if phi is not None and self.growth_rate == 0 and phi > self.phi:
+            raise InputError("a target packing fraction needs a growth rate > 0")
         p_t = float(pressure) if pressure else -1.0
         phi_t = float(phi) if phi else -1.0
         ev_t = int(max_events) if max_events else 0
