@@ -72,7 +72,6 @@ FLAG_ADDED = 8      # found in the residual pass, not by the first correlation
 _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _SQRTPI = math.sqrt(math.pi)
-SCHUR = 0.0  # weight of the grain-global coupling (1 = Schur step; unstable at d ~ 10)
 OMEGA = 0.85  # relaxation of the grain steps (block Jacobi; measured best 0.85-0.9)
 _NSIG = 4.0  # profile support: |r - R| < _NSIG * s (tail below 4e-5)
 _NSIG_J = 3.0  # Jacobian support: |r - R| < _NSIG_J * s
@@ -274,7 +273,8 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
                 continue
             _add_one(S, JR, Js, z0, z1, cen[p, 0], cen[p, 1], cen[p, 2], rad[p], s, True,
                      tab, inv_step)
-        t = np.zeros(16)
+        t0 = t1 = t2 = t3 = t4 = t5 = t6 = t7 = t8 = t9 = 0.0
+        t10 = t11 = t12 = t13 = t14 = t15 = 0.0
         for k in range(z0, z1):
             for j in range(n1):
                 for i in range(n2):
@@ -283,30 +283,30 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
                     jr = float(JR[k - z0, j, i])
                     js = float(Js[k - z0, j, i])
                     e = iv - b - D * sv
-                    t[0] += 1.0
-                    t[1] += sv
-                    t[2] += sv * sv
-                    t[3] += iv
-                    t[4] += iv * sv
-                    t[5] += iv * iv
-                    if jr != 0.0 or js != 0.0:
-                        t[6] += e * jr
-                        t[7] += e * js
-                        t[8] += jr * jr
-                        t[9] += js * js
-                        t[10] += jr * js
-                        t[11] += sv * jr
-                        t[12] += sv * js
-                        t[13] += jr
-                        t[14] += js
-                    t[15] += e * e
+                    t1 += sv
+                    t2 += sv * sv
+                    t3 += iv
+                    t4 += iv * sv
+                    t5 += iv * iv
+                    t6 += e * jr
+                    t7 += e * js
+                    t8 += jr * jr
+                    t9 += js * js
+                    t10 += jr * js
+                    t11 += sv * jr
+                    t12 += sv * js
+                    t13 += jr
+                    t14 += js
+                    t15 += e * e
+        t0 = float((z1 - z0) * n1 * n2)
+        t = (t0, t1, t2, t3, t4, t5, t6, t7, t8, t9, t10, t11, t12, t13, t14, t15)
         for u in range(16):
             acc[sl, u] = t[u]
     return S, acc.sum(axis=0)
 
 
 @njit(cache=True, parallel=True)
-def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
+def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_res):
     """Per-grain Gauss-Newton normal equations against the full-model residual.
 
     With e = I - b - D S (D = a - b) on grain p's window and local parameters
@@ -316,15 +316,13 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
     -------
     H : (N, 4, 4)  sum J_u J_u^T
     g : (N, 4)     sum J_u e
-    B : (N, 4, 4)  sum J_u J_v^T, with J_a = S, J_b = 1 - S and, for R and s, the grain's own
-                   profile derivatives only (the neighbours' share is left out)
-    Q : (N, 2)     sum e^2 and voxel count within R_p + res_ext of the centre
+    Q : (N, 2)     sum e^2 and voxel count within R_p + res_ext of the centre (when
+                   ``want_res``)
     """
     n0, n1, n2 = img.shape
     npart = cen.shape[0]
     H = np.zeros((npart, 4, 4))
     g = np.zeros((npart, 4))
-    B = np.zeros((npart, 4, 4))
     Q = np.zeros((npart, 2))
     D = a - b
     for p in prange(npart):
@@ -335,7 +333,7 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
         cx = cen[p, 2]
         R = rad[p]
         # derivatives beyond 3 s carry < 3e-5 of the information: skip them
-        ext = max(R + _NSIG_J * s, R + res_ext)
+        ext = max(R + _NSIG_J * s, R + res_ext) if want_res else R + _NSIG_J * s
         ext2 = ext * ext
         outer2 = (R + _NSIG_J * s) * (R + _NSIG_J * s)
         inner = R - _NSIG_J * s
@@ -343,11 +341,8 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
         rq2 = (R + res_ext) * (R + res_ext)
         k0, k1 = _span(cz, ext, n0)
         j0, j1 = _span(cy, ext, n1)
-        hl = np.zeros((4, 4))
-        bl = np.zeros((4, 4))
-        gl = np.zeros(4)
-        ju = np.zeros(4)
-        jv = np.zeros(4)
+        h00 = h01 = h02 = h03 = h11 = h12 = h13 = h22 = h23 = h33 = 0.0
+        g0 = g1 = g2 = g3 = 0.0
         e2 = 0.0
         ne = 0.0
         for k in range(k0, k1 + 1):
@@ -362,38 +357,51 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step):
                 for i in range(i0, i1 + 1):
                     dx = i - cx
                     r2 = d2 + dx * dx
-                    sv = float(S[k, j, i])
-                    e = float(img[k, j, i]) - b - D * sv
-                    if r2 < rq2:
-                        e2 += e * e
+                    if r2 < rq2 and want_res:
+                        ev = float(img[k, j, i]) - b - D * float(S[k, j, i])
+                        e2 += ev * ev
                         ne += 1.0
                     if r2 < inner2 or r2 >= outer2:
                         continue
+                    e = float(img[k, j, i]) - b - D * float(S[k, j, i])
                     r = math.sqrt(r2)
                     pv, dr, dR, ds = _lookup(tab, inv_step, r, R, s)
                     f = -D * dr / max(r, 1e-6)   # d model / d c = D dP/dr (c - x) / r
-                    ju[0] = f * dz
-                    ju[1] = f * dy
-                    ju[2] = f * dx
-                    ju[3] = D * dR
-                    jv[0] = sv
-                    jv[1] = 1.0 - sv
-                    jv[2] = D * dR
-                    jv[3] = D * ds
-                    for u in range(4):
-                        gl[u] += ju[u] * e
-                        for w in range(u, 4):
-                            hl[u, w] += ju[u] * ju[w]
-                        for w in range(4):
-                            bl[u, w] += ju[u] * jv[w]
-        for u in range(4):
-            g[p, u] = gl[u]
-            for w in range(4):
-                H[p, u, w] = hl[u, w] if w >= u else hl[w, u]
-                B[p, u, w] = bl[u, w]
+                    jz = f * dz
+                    jy = f * dy
+                    jx = f * dx
+                    jR = D * dR
+                    h00 += jz * jz
+                    h01 += jz * jy
+                    h02 += jz * jx
+                    h03 += jz * jR
+                    h11 += jy * jy
+                    h12 += jy * jx
+                    h13 += jy * jR
+                    h22 += jx * jx
+                    h23 += jx * jR
+                    h33 += jR * jR
+                    g0 += jz * e
+                    g1 += jy * e
+                    g2 += jx * e
+                    g3 += jR * e
+        H[p, 0, 0] = h00
+        H[p, 0, 1] = H[p, 1, 0] = h01
+        H[p, 0, 2] = H[p, 2, 0] = h02
+        H[p, 0, 3] = H[p, 3, 0] = h03
+        H[p, 1, 1] = h11
+        H[p, 1, 2] = H[p, 2, 1] = h12
+        H[p, 1, 3] = H[p, 3, 1] = h13
+        H[p, 2, 2] = h22
+        H[p, 2, 3] = H[p, 3, 2] = h23
+        H[p, 3, 3] = h33
+        g[p, 0] = g0
+        g[p, 1] = g1
+        g[p, 2] = g2
+        g[p, 3] = g3
         Q[p, 0] = e2
         Q[p, 1] = ne
-    return H, g, B, Q
+    return H, g, Q
 
 
 @njit(cache=True)
@@ -832,44 +840,37 @@ def _global_step(gsum, a, b, with_R, with_s):
         return np.zeros(len(names)), names
 
 
-def _joint_step(H, g, B, gsum, a, b, alive, fit_radius, fit_global):
-    """One Gauss-Newton step of all parameters: block-diagonal grains + globals, coupled
-    through the Schur complement of the grain blocks.
+def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
+    """One Gauss-Newton step: block-diagonal grain steps (relaxed block Jacobi against the
+    full-model residual) and the exact joint step of the global parameters.
+
+    The grain-global coupling is left to the iteration: a Schur-complement coupling built
+    from each grain's own derivatives (its neighbours' share left out) was measured to
+    destabilise small, dense grains (d ~ 10 voxels).
 
     Returns per-grain steps (N, k), the global step and the global parameter names.
     """
     npart = H.shape[0]
     k = 4 if fit_radius else 3
     Hg, gg, names = _global_system(gsum, a, b, fit_global and not fit_radius, fit_global)
-    gidx = [("a", "b", "R", "s").index(n) for n in names]
     A = H[:, :k, :k].copy()
     diag = np.einsum("nii->ni", A)
     ok = alive & (diag.min(axis=1) > 1e-9)
     A[ok] += 1e-6 * np.einsum("ni,ij->nij", diag[ok], np.eye(k))
     step = np.zeros((npart, k))
-    if not ok.any():
-        return step, np.zeros(len(names)), names
-    Ai = np.linalg.inv(A[ok])                       # (n, k, k)
-    # couple through the grey levels only: the R and s columns of B hold the grain's own
-    # derivatives, and with the neighbours left out they destabilise small, dense grains
-    Bk = B[ok][:, :k, :][:, :, gidx].copy()         # (n, k, m)
-    Bk *= SCHUR
-    gk = g[ok, :k]
-    AiB = Ai @ Bk                                   # (n, k, m)
-    Aig = np.einsum("nij,nj->ni", Ai, gk)           # (n, k)
-    Sc = Hg - np.einsum("nki,nkj->ij", Bk, AiB)     # Schur complement (m, m)
-    rhs = gg - np.einsum("nki,nk->i", Bk, Aig)
+    if ok.any():
+        step[ok] = np.linalg.solve(A[ok], g[ok, :k][..., None])[..., 0]
     try:
-        dglob = np.linalg.solve(Sc, rhs)
+        dglob = np.linalg.solve(Hg, gg)
     except np.linalg.LinAlgError:
         dglob = np.zeros(len(names))
-    step[ok] = Aig - np.einsum("nkm,m->nk", AiB, dglob)
     return np.clip(OMEGA * step, -2.0, 2.0), dglob, names
 
 
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
            fit_global: bool = True, max_iter: int = 30, tol: float = 2e-3,
-           levels=(0.0, 1.0), final: bool = True, progress=None) -> _Fit:
+           levels=(0.0, 1.0), levels_first: bool = True, final: bool = True,
+           progress=None) -> _Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -892,6 +893,9 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         the global parameters change by less than ``tol / 10`` relative.
     levels : (void, grain)
         Initial grey levels of ``norm``.
+    levels_first : bool
+        Spend the first iteration on the grey levels alone (a safe start when they come from
+        the histogram; off when they come from a previous fit).
     final : bool
         Compute the noise, per-grain residuals and standard errors (one more pass).
 
@@ -916,15 +920,23 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     inv_step = 1.0 / _TAB_STEP
     shape_hi = np.array([n0, n1, n2], float) - 0.5
     gsum = None
+    frozen = False  # globals converged: cheaper model pass, grain steps only
+    gtol = 0.1 * tol
     for it in range(1, max_iter + 1):
         tab = _table_for(rad, s)
-        S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
-        H, g, B, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step)
+        if frozen:
+            S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
+        else:
+            S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
+        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, False)
         del S
         # first iteration: the grey levels only (linear least squares, exact)
-        step, dglob, names = _joint_step(H, g, B, gsum, a, b, alive, fit_radius,
-                                         fit_global and it > 1)
-        if it == 1:
+        first = it == 1 and levels_first
+        step, dglob, names = _joint_step(H, g, gsum, a, b, alive, fit_radius,
+                                         fit_global and not first)
+        if frozen:
+            dglob[:] = 0.0
+        if first:
             step[:] = 0.0
         cen += step[:, :3]
         if fit_radius:
@@ -947,10 +959,12 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         dmax = float(np.abs(step[alive, :3]).max()) if alive.any() else 0.0
         if progress is not None:
             progress(it, dmax, int((np.abs(step[alive, :3]).max(axis=1) > 0.1).sum()))
-        gtol = 0.1 * tol
-        if dmax < tol and rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol:
+        glob_ok = rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol
+        if dmax < tol and glob_ok:
             converged = True
             break
+        if it > 2 and glob_ok and not fit_radius:
+            frozen = True
     if not final:
         return _Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive,
                     n_iter=it, converged=converged)
@@ -959,7 +973,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
     nv = gsum[0]
     noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
-    H, g, B, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step)
+    H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True)
     del S
     resid = np.sqrt(Q[:, 0] / np.maximum(Q[:, 1], 1.0)) / max(noise, 1e-12)
     # standard errors: noise^2 (J^T J)^-1, per grain (3x3); globals from their system
@@ -1247,7 +1261,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     t0 = time.perf_counter()
     # coarse fit, then look for missed grains in the residual, then the full fit
     fit = refine(norm, cen, R0, blur=blur0, fit_radius=fit_radius, max_iter=max_iter,
-                 tol=max(tol, 0.05) if residual_pass else tol, final=not residual_pass)
+                 tol=max(tol, 0.2) if residual_pass else tol, final=not residual_pass)
     log(f"fit: {fit.n_iter} iterations")
     if not fit.alive.any():
         raise InputError("no grains found (no correlation peak survived the fit); "
@@ -1277,7 +1291,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
         fit = refine(norm, cen, rad0, blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)),
                      fit_radius=fit_radius, max_iter=max_iter, tol=tol,
-                     levels=(fit.void, fit.grain))
+                     levels=(fit.void, fit.grain), levels_first=False)
         log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive
