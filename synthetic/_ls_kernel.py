@@ -165,8 +165,9 @@ def _cell_insert(i, c, head, nxt, prv):
 
 # ----------------------------------------------------------------------------- prediction
 @njit(cache=True, inline="always", error_model="numpy")
-def _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a):
-    """Earliest ``dt >= 0`` with ``|dr + dv dt| = sig + a dt``; ``inf`` if none."""
+def _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a, dtmax):
+    """Earliest ``dt >= 0`` with ``|dr + dv dt| = sig + a dt``; ``inf`` if none or if it is
+    certainly not before ``dtmax`` (then no square root is taken)."""
     B = dx * dvx + dy * dvy + dz * dvz - sig * a
     A = dvx * dvx + dvy * dvy + dvz * dvz - a * a
     if B >= 0.0 and A >= 0.0:
@@ -175,11 +176,17 @@ def _pair_time(dx, dy, dz, dvx, dvy, dvz, sig, a):
     if B < 0.0:
         if C <= 0.0:
             return 0.0          # touching (round-off) and approaching: collide now
+        # for A >= 0 the root C / (-B + sqrt(B^2 - AC)) is at least C / (-2B)
+        if A >= 0.0 and C >= -2.0 * B * dtmax:
+            return INF
         disc = B * B - A * C
         if disc < 0.0:
             return INF
         return C / (-B + np.sqrt(disc))
-    # B >= 0 (separating faster than growing), A < 0: growth catches up later
+    # B >= 0 (separating faster than growing), A < 0: growth catches up later, at a root of
+    # at least 2B / (-A)
+    if 2.0 * B >= -A * dtmax:
+        return INF
     disc = B * B - A * C
     if disc < 0.0:
         disc = 0.0
@@ -235,7 +242,7 @@ def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos):
     if tt_best < 0.0:
         tt_best = 0.0
     t_tr = t + tt_best
-    best = INF
+    best = t_tr                 # a collision after the transfer is of no use now
     bp = -1
     ri0 = P[i, P_R]
     g = 1.0 + kg * t
@@ -284,12 +291,13 @@ def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos):
                         dy = P[j, P_Y] + vyj * dtj + sy - yi
                         dz = P[j, P_Z] + vzj * dtj + sz - zi
                         s0 = ri0 + P[j, P_R]
-                        tc = t + _pair_time(dx, dy, dz, dvx, dvy, dvz, s0 * g, s0 * kg)
+                        tc = t + _pair_time(dx, dy, dz, dvx, dvy, dvz, s0 * g, s0 * kg,
+                                            best - t)
                         if tc < best and tc < ev_t[j]:
                             best = tc
                             bp = j
                     j = nxt[j]
-    if bp >= 0 and best < t_tr:
+    if bp >= 0:
         k = ev_p[bp]
         if k >= 0 and k != i:
             ev_p[k] = -1            # k's collision with bp is off: k re-checks at that time
