@@ -55,7 +55,7 @@ from numba import njit, prange
 from .errors import InputError
 
 __all__ = [
-    "Detection", "normalise", "template_score", "find_peaks", "refine", "detect",
+    "Detection", "normalise", "template_score", "find_peaks", "locate", "refine", "detect",
     "estimate_diameter", "contact_peak", "watershed_labels", "sphere_profile", "render_model",
     "cramer_rao_rms", "validate_volume", "visible_fraction_axes", "FLAG_CUT", "FLAG_OUTSIDE", "FLAG_POOR_FIT",
     "FLAG_ADDED", "PV_VARIANCE",
@@ -696,6 +696,70 @@ def _divide_visible(score, fz, fy, fx, fmin):
 
 # =========================================================================== 3. peaks
 
+def _local_maxima(score, size, floor):
+    """Indices and values of the local maxima (cube ``size``) of ``score`` above ``floor``,
+    with parabolic sub-voxel positions (index units of ``score``)."""
+    from scipy.ndimage import maximum_filter
+
+    mx = maximum_filter(score, size=size, mode="constant", cval=-np.inf)
+    cand = np.argwhere((score == mx) & (score > floor))
+    del mx
+    vals = score[tuple(cand.T)].astype(np.float64)
+    pos = cand.astype(np.float64)
+    n = np.array(score.shape)
+    for ax in range(3):
+        lo = cand.copy()
+        hi = cand.copy()
+        lo[:, ax] = np.maximum(cand[:, ax] - 1, 0)
+        hi[:, ax] = np.minimum(cand[:, ax] + 1, n[ax] - 1)
+        y0 = score[tuple(lo.T)].astype(np.float64)
+        y2 = score[tuple(hi.T)].astype(np.float64)
+        den = y0 - 2 * vals + y2
+        off = np.where(den < 0, 0.5 * (y0 - y2) / np.where(den < 0, den, -1.0), 0.0)
+        pos[:, ax] += np.clip(off, -0.5, 0.5)
+    return pos, vals
+
+
+def _select_peaks(pos, vals, diameter, shape, *, threshold=None, min_separation=None,
+                  max_outside=None, floor=0.15):
+    """Adaptive threshold, centres allowed outside the volume, minimum separation."""
+    from scipy.spatial import cKDTree
+
+    d = float(diameter)
+    sep = 0.7 * d if min_separation is None else float(min_separation)
+    if max_outside is None:
+        max_outside = max(0.0, 0.5 * d - 2.0)
+    if threshold is None:
+        if vals.size:
+            top = np.sort(vals)[::-1][: max(1, vals.size // 2)]
+            threshold = max(floor, 0.5 * float(np.median(top)))
+        else:
+            threshold = floor
+    keep = vals > threshold
+    pos, vals = pos[keep], vals[keep]
+    lim_lo = -max_outside - 0.5
+    lim_hi = np.array(shape) - 0.5 + max_outside
+    inside = np.all((pos >= lim_lo) & (pos <= lim_hi), axis=1)
+    pos, vals = pos[inside], vals[inside]
+    if len(pos) > 1:
+        order = np.argsort(vals)[::-1]
+        pos, vals = pos[order], vals[order]
+        pairs = cKDTree(pos).query_pairs(sep, output_type="ndarray")
+        if len(pairs):
+            dead = np.zeros(len(pos), bool)
+            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+            for i, j in pairs:  # pairs (i < j): j is weaker; greedy in strength order
+                if not dead[i]:
+                    dead[j] = True
+            pos, vals = pos[~dead], vals[~dead]
+    return pos, vals, float(threshold)
+
+
+def _peak_size(diameter, min_separation=None):
+    sep = 0.7 * float(diameter) if min_separation is None else float(min_separation)
+    return max(3, 2 * int(0.5 * sep) + 1)
+
+
 def find_peaks(score, pad, diameter, *, threshold=None, min_separation=None, shape=None,
                max_outside=None):
     """Local maxima of a correlation score, with an adaptive threshold.
@@ -724,63 +788,97 @@ def find_peaks(score, pad, diameter, *, threshold=None, min_separation=None, sha
     scores : (M,) float64
     threshold : float
     """
-    from scipy.ndimage import maximum_filter
-    from scipy.spatial import cKDTree
-
-    d = float(diameter)
-    sep = 0.7 * d if min_separation is None else float(min_separation)
-    size = max(3, 2 * int(0.5 * sep) + 1)
     if shape is None:
         shape = tuple(n - 2 * pad for n in score.shape)
-    if max_outside is None:
-        max_outside = max(0.0, 0.5 * d - 2.0)
-    mx = maximum_filter(score, size=size, mode="constant", cval=-np.inf)
-    floor = 0.15
-    cand = np.argwhere((score == mx) & (score > floor))
-    del mx
-    vals = score[tuple(cand.T)].astype(np.float64)
-    if threshold is None:
-        if vals.size:
-            top = np.sort(vals)[::-1][: max(1, vals.size // 2)]
-            threshold = max(floor, 0.5 * float(np.median(top)))
-        else:
-            threshold = floor
-    keep = vals > threshold
-    cand, vals = cand[keep], vals[keep]
-    # parabolic sub-voxel offsets per axis
-    pos = cand.astype(np.float64)
-    n = np.array(score.shape)
-    for ax in range(3):
-        lo = cand.copy()
-        hi = cand.copy()
-        lo[:, ax] = np.maximum(cand[:, ax] - 1, 0)
-        hi[:, ax] = np.minimum(cand[:, ax] + 1, n[ax] - 1)
-        y0 = score[tuple(lo.T)].astype(np.float64)
-        y2 = score[tuple(hi.T)].astype(np.float64)
-        den = y0 - 2 * vals + y2
-        off = np.where(den < 0, 0.5 * (y0 - y2) / np.where(den < 0, den, -1.0), 0.0)
-        pos[:, ax] += np.clip(off, -0.5, 0.5)
+    pos, vals = _local_maxima(score, _peak_size(diameter, min_separation), 0.15)
     pos -= pad
-    # keep centres at most max_outside outside the volume
-    lim_lo = -max_outside - 0.5
-    lim_hi = np.array(shape) - 0.5 + max_outside
-    inside = np.all((pos >= lim_lo) & (pos <= lim_hi), axis=1)
-    pos, vals = pos[inside], vals[inside]
-    # enforce the minimum separation (strongest first)
-    if len(pos) > 1:
-        order = np.argsort(vals)[::-1]
-        pos, vals = pos[order], vals[order]
-        tree = cKDTree(pos)
-        pairs = tree.query_pairs(sep, output_type="ndarray")
-        if len(pairs):
-            dead = np.zeros(len(pos), bool)
-            # pairs (i < j): j is weaker; greedy suppression in strength order
-            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-            for i, j in pairs:  # few pairs: cheap
-                if not dead[i]:
-                    dead[j] = True
-            pos, vals = pos[~dead], vals[~dead]
-    return pos, vals, float(threshold)
+    return _select_peaks(pos, vals, diameter, shape, threshold=threshold,
+                         min_separation=min_separation, max_outside=max_outside)
+
+
+def locate(norm, diameter, *, blur: float = 1.0, threshold=None, chunk_slices=None,
+           mean=None, backend=None, threads=None):
+    """Correlation peaks of a whole volume, computed in z slabs to bound memory.
+
+    Equivalent to :func:`template_score` + :func:`find_peaks` on the whole volume, but each
+    slab of ``chunk_slices`` z rows is correlated on its own (with a halo of the template
+    support plus the peak neighbourhood, zero padded only at the true volume faces), so the
+    FFT buffers hold a slab, not the volume.
+
+    Parameters
+    ----------
+    norm : (nz, ny, nx) float32
+        Normalised volume (or a residual: pass its neutral ``mean``, e.g. 0).
+    diameter, blur, threshold :
+        As in :func:`template_score` and :func:`find_peaks`.
+    chunk_slices : int, optional
+        Core slab thickness; default such that a slab's FFT buffer is about a third of the
+        volume's float32 size (whole volume in one piece if that is smaller).
+    mean : float, optional
+        Value subtracted before correlating (default the volume mean).
+
+    Returns
+    -------
+    centres (M, 3), scores (M,), threshold
+    """
+    from . import fft
+
+    nz, ny, nx = norm.shape
+    d = float(diameter)
+    R = 0.5 * d
+    Rout = R + max(2.0, 0.35 * R)
+    alpha = (R / Rout) ** 3
+    s = math.sqrt(blur**2 + PV_VARIANCE)
+    pad = int(math.ceil(Rout))                   # centres scored up to pad outside
+    sup = int(math.ceil(Rout + 3.0 * s))         # template support
+    size = _peak_size(d)
+    m = size // 2 + 1                            # peak neighbourhood halo (+ parabola)
+    if mean is None:
+        mean = float(norm.mean(dtype=np.float64))
+    tnorm = 1.0 / _template_norm(R, Rout, alpha, s)
+    fz_all, fy_all, fx_all = visible_fraction_axes(norm.shape, pad, R)
+    plane = (ny + 2 * sup) * (nx + 2 * sup) * 4
+    total = nz + 2 * pad
+    if chunk_slices is None:
+        budget = norm.nbytes / 3.0
+        chunk_slices = max(8, int(budget / plane) - 2 * (sup + m))
+    chunk_slices = int(min(max(chunk_slices, 1), total))
+    all_pos, all_val = [], []
+    for c0 in range(-pad, nz + pad, chunk_slices):
+        c1 = min(c0 + chunk_slices, nz + pad)
+        s0, s1 = c0 - m, c1 + m                  # score rows needed
+        w0, w1 = s0 - sup, s1 + sup              # image rows needed (zero outside)
+        shape = fft.fast_shape((w1 - w0, ny + 2 * sup, nx + 2 * sup))
+        work = np.zeros(shape, np.float32)
+        r0, r1 = max(w0, 0), min(w1, nz)
+        if r1 > r0:
+            blk = work[r0 - w0:r1 - w0, sup:sup + ny, sup:sup + nx]
+            blk[...] = norm[r0:r1]
+            blk -= np.float32(mean)
+        spec = fft.rfftn(work, backend=backend, threads=threads)
+        del work
+        _apply_template(spec, shape[0], shape[1], shape[2], R, Rout, alpha, s)
+        out = fft.irfftn(spec, shape, backend=backend, threads=threads)
+        del spec
+        # score rows s0..s1 and y, x from -pad .. n + pad
+        sc = np.ascontiguousarray(out[s0 - w0:s1 - w0, sup - pad:sup + ny + pad,
+                                      sup - pad:sup + nx + pad])
+        del out
+        sc *= np.float32(tnorm)
+        zi = np.arange(s0, s1) + pad             # rows in the padded-z index of fz_all
+        fz = np.where((zi >= 0) & (zi < fz_all.size), fz_all[np.clip(zi, 0, fz_all.size - 1)],
+                      0.0).astype(np.float32)
+        _divide_visible(sc, fz, fy_all, fx_all, np.float32(0.08))
+        pos, vals = _local_maxima(sc, size, 0.15)
+        pos[:, 0] += s0
+        pos[:, 1:] -= pad
+        core = (pos[:, 0] >= c0 - 0.5) & (pos[:, 0] < c1 - 0.5)
+        all_pos.append(pos[core])
+        all_val.append(vals[core])
+        del sc
+    pos = np.concatenate(all_pos) if all_pos else np.empty((0, 3))
+    vals = np.concatenate(all_val) if all_val else np.empty(0)
+    return _select_peaks(pos, vals, d, norm.shape, threshold=threshold)
 
 
 # =========================================================================== 4. refinement
@@ -1105,7 +1203,7 @@ class Detection:
     radii : (N,) float64
         Fitted radii, voxels.
     score : (N,) float64
-        Normalised correlation score at the final centre (an ideal isolated sphere scores 1).
+        Normalised correlation score of the grain's peak (an ideal isolated sphere scores 1).
     residual : (N,) float64
         RMS fit residual within ``R + 2`` of the centre over the global noise (1 = noise).
     flag : (N,) int64
@@ -1247,11 +1345,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         d0 = float(diameter)
     R0 = 0.5 * d0
     t0 = time.perf_counter()
-    score, pad = template_score(norm, d0, blur=blur0, backend=backend)
-    times["correlate"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    cen, sc, thr = find_peaks(score, pad, d0, threshold=threshold, shape=norm.shape)
-    times["peaks"] = time.perf_counter() - t0
+    cen, sc, thr = locate(norm, d0, blur=blur0, threshold=threshold, backend=backend)
+    times["correlate_peaks"] = time.perf_counter() - t0
     info["threshold"] = thr
     log(f"{len(cen)} correlation peaks above {thr:.3f}")
     if len(cen) == 0:
@@ -1268,25 +1363,22 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                          "check the diameter")
     if residual_pass:
         rmed = float(np.median(fit.radii[fit.alive]))
-        keep = fit.alive & _merge_duplicates(fit.centres, _score_at(score, fit.centres + pad),
-                                             rmed)
+        keep = fit.alive & _merge_duplicates(fit.centres, sc, rmed)
         model = render_model(norm.shape, fit.centres[keep], fit.radii[keep], fit.s,
                              levels=(fit.void, fit.grain))
         np.subtract(norm, model, out=model)
         model *= np.float32(1.0 / (fit.grain - fit.void))
-        rscore, _ = template_score(model, 2 * rmed,
-                                   blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)),
-                                   backend=backend)
+        new, nsc, _ = locate(model, 2 * rmed, blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)),
+                             threshold=max(thr, 0.5), mean=0.0, backend=backend)
         del model
-        new, nsc, _ = find_peaks(rscore, pad, d0, threshold=max(thr, 0.5), shape=norm.shape)
-        del rscore
         if len(new) and keep.any():
             from scipy.spatial import cKDTree
 
             dist, _ = cKDTree(fit.centres[keep]).query(new)
-            new = new[dist > 0.6 * d0]
+            new, nsc = new[dist > 0.6 * d0], nsc[dist > 0.6 * d0]
         log(f"residual pass: +{len(new)} grains, -{int((~keep).sum())} duplicates/lost")
         cen = np.vstack([fit.centres[keep], new])
+        sc = np.r_[sc[keep], nsc]
         added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
         fit = refine(norm, cen, rad0, blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)),
@@ -1300,8 +1392,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     c = fit.centres[alive]
     r = fit.radii[alive]
     added = added[alive]
-    sc = _score_at(score, c + pad)
-    del score
+    sc = sc[alive]
     if len(c) == 0:
         raise InputError("no grains found")
     shape = np.array(norm.shape, float)
