@@ -812,8 +812,9 @@ def locate(norm, diameter, *, blur: float = 1.0, threshold=None, chunk_slices=No
     diameter, blur, threshold :
         As in :func:`template_score` and :func:`find_peaks`.
     chunk_slices : int, optional
-        Core slab thickness; default such that a slab's FFT buffer is about a third of the
-        volume's float32 size (whole volume in one piece if that is smaller).
+        Core slab thickness; default such that a slab's FFT buffer is about half the
+        volume's float32 size, and at least twice the halo (whole volume in one piece if
+        that is smaller).
     mean : float, optional
         Value subtracted before correlating (default the volume mean).
 
@@ -840,8 +841,9 @@ def locate(norm, diameter, *, blur: float = 1.0, threshold=None, chunk_slices=No
     plane = (ny + 2 * sup) * (nx + 2 * sup) * 4
     total = nz + 2 * pad
     if chunk_slices is None:
-        budget = norm.nbytes / 3.0
-        chunk_slices = max(8, int(budget / plane) - 2 * (sup + m))
+        # a slab's FFT buffer about half the volume's size, the halo at most half the work
+        budget = norm.nbytes / 2.0
+        chunk_slices = max(2 * (sup + m), int(budget / plane) - 2 * (sup + m))
     chunk_slices = int(min(max(chunk_slices, 1), total))
     all_pos, all_val = [], []
     for c0 in range(-pad, nz + pad, chunk_slices):
