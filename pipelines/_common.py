@@ -36,6 +36,24 @@ def ls_packing(cache: Path, n: int, growth_rate: float, seed: int,
     return res.packing
 
 
+def as_periodic(detected, truth):
+    """Detected grains of a rendered periodic box as a periodic packing.
+
+    The renderer tiles a whole periodic box exactly (voxel ``i`` covers ``[i-0.5, i+0.5)``, so
+    the box spans ``[-0.5, n-0.5)``) and draws the images of beads cut by the faces; the
+    detector keeps the grains whose centre is inside, one per bead. Both files use the same
+    voxel coordinates, so wrapping into the truth's periodic box ``[0, n)`` tessellates both
+    chains alike, with every bead. Non-periodic truth: returned unchanged.
+    """
+    from xct2kg.packing import PeriodicBox
+
+    if not isinstance(truth.domain, PeriodicBox):
+        return detected
+    L = np.asarray(truth.domain.lengths)
+    pos = np.mod(np.asarray(detected.positions), L)
+    return detected.replace(positions=pos, domain=PeriodicBox(L))
+
+
 def write_markdown(path: Path, columns: dict, floatfmt: str = "{:.4g}") -> None:
     """Write named columns as a Markdown table, atomically."""
     names = list(columns)

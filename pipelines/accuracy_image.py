@@ -1,0 +1,152 @@
+"""Which scan resolution do you need? The whole chain packing -> render -> detect -> stats
+against the truth chain packing -> stats.
+
+For each imaging case (voxels per diameter d, PSF blur, SNR, polydispersity CV) a cached LS
+packing is rendered (exact partial volume, seeded noise), detected with the forward-model
+fit (per-grain radii when CV > 0), and tessellated in its periodic box exactly like the true
+centres (Laguerre when CV > 0). Reports k_measured/k_true, phi error, the RMS centre error
+and the detection rate.
+
+Writes ``OUT/accuracy_image.csv|.md`` and ``OUT/accuracy_image.png``.
+
+    python pipelines/accuracy_image.py --out OUT [--full] [--cache DIR]
+
+Default: one parameter at a time around d = 16, blur 1, SNR 10, CV 0 (N = 500, a few
+minutes); ``--full``: the whole grid d in {8, 12, 16, 20, 30} x blur {0.5, 1, 1.5, 2, 2.5} x
+SNR {3, 5, 10, 30} x CV {0, 0.02, 0.05} on N = 2000 (hours).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+from pathlib import Path
+
+import numpy as np
+
+try:
+    from pipelines._common import (as_periodic, ls_packing, pyplot, save_figure,
+                                   write_tables)
+except ImportError:  # run as a script
+    from _common import as_periodic, ls_packing, pyplot, save_figure, write_tables
+
+from tqdm.auto import tqdm
+
+from xct2kg import kgamma as kg
+from xct2kg.voronoi import cell_volumes
+
+BASE = {"d": 16.0, "blur": 1.0, "snr": 10.0, "cv": 0.0}
+SCAN = {"d": (8.0, 12.0, 16.0, 20.0, 30.0), "blur": (0.5, 1.0, 1.5, 2.0, 2.5),
+        "snr": (3.0, 5.0, 10.0, 30.0), "cv": (0.0, 0.02, 0.05)}
+
+
+def cases(full: bool):
+    if full:
+        return [dict(zip(SCAN, v)) for v in itertools.product(*SCAN.values())]
+    out = []
+    for key, values in SCAN.items():
+        for v in values:
+            case = dict(BASE, **{key: v})
+            if case not in out:
+                out.append(case)
+    return out
+
+
+def k_of(packing, laguerre):
+    """(k, phi) of a periodic packing in voxel units, with its own mean diameter."""
+    d = 2.0 * float(np.mean(packing.radii)) if laguerre else float(packing.diameter)
+    cells = cell_volumes(packing, laguerre=laguerre, diameter=d)
+    v = cells.volume
+    if laguerre:
+        d3 = (2.0 * packing.radii) ** 3
+    else:
+        d3 = np.full(packing.n, d**3)
+    return kg.k_moment(v, kg.VMIN_D3 * d3), float(np.sum(kg.VS_D3 * d3) / v.sum())
+
+
+def one_case(packing, case, seed):
+    """Render, detect and compare one case; returns a dict of measured figures."""
+    from scipy.spatial import cKDTree
+
+    from synthetic.render import Imaging, plan_render, render, truth_packing
+    from xct2kg.detect import detect
+
+    plan = plan_render(packing, voxels_per_diameter=case["d"])
+    truth = truth_packing(plan)
+    vol = render(plan, imaging=Imaging(blur=case["blur"], snr=case["snr"], dtype="uint16"),
+                 seed=seed)
+    t0 = time.perf_counter()
+    laguerre = case["cv"] > 0
+    det = detect(vol, case["d"], blur=case["blur"], fit_radius=laguerre)
+    seconds = time.perf_counter() - t0
+    found = as_periodic(det.to_packing(), truth)
+    if laguerre:
+        found = found.replace(diameter=None)
+    L = np.asarray(truth.domain.lengths)
+    tree = cKDTree(np.mod(found.positions, L), boxsize=L)
+    dist, idx = tree.query(np.mod(truth.positions, L))
+    d = float(truth.diameter)
+    matched = dist < 0.25 * d
+    tree_t = cKDTree(np.mod(truth.positions, L), boxsize=L)
+    dist_f, _ = tree_t.query(np.mod(found.positions, L))
+    k_true, phi_true = k_of(truth, laguerre)
+    k_meas, phi_meas = k_of(found, laguerre) if found.n >= 2 else (np.nan, np.nan)
+    return {**case, "n_true": truth.n, "found": int(matched.sum()),
+            "false_pos": int(np.sum(dist_f >= 0.25 * d)),
+            "rms_err_d": float(np.sqrt(np.mean(dist[matched] ** 2) / 3) / d),
+            "diameter_err": float(found.diameter / d - 1) if found.diameter else
+            float(2 * np.mean(found.radii) / (2 * np.mean(truth.radii)) - 1),
+            "k_true": k_true, "k_measured": k_meas, "k_ratio": k_meas / k_true,
+            "phi_true": phi_true, "phi_err": phi_meas - phi_true, "detect_s": seconds}
+
+
+def run(out: Path, n: int, full: bool, cache: Path, seed: int = 1) -> dict:
+    rows = None
+    todo = cases(full)
+    for case in tqdm(todo, desc="image accuracy"):
+        packing = ls_packing(cache, n, 0.05, seed, polydispersity=case["cv"])
+        r = one_case(packing, case, seed)
+        if rows is None:
+            rows = {k: [] for k in r}
+        for k, v in r.items():
+            rows[k].append(v)
+    out.mkdir(parents=True, exist_ok=True)
+    write_tables(out, "accuracy_image", rows)
+    plot(out / "accuracy_image.png", rows)
+    return rows
+
+
+def plot(path, rows):
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6), sharey=True)
+    for ax, key in zip(axes, SCAN):
+        others = [k for k in SCAN if k != key]
+        sel = np.all([np.asarray(rows[k]) == BASE[k] for k in others], axis=0)
+        x = np.asarray(rows[key])[sel]
+        y = np.asarray(rows["k_ratio"])[sel]
+        order = np.argsort(x)
+        ax.plot(x[order], y[order], "o-")
+        ax.axhline(1, color="k", lw=0.6)
+        ax.axhspan(0.985, 1.015, color="0.9")
+        ax.set_xlabel({"d": "voxels per diameter", "blur": "PSF sigma (voxels)",
+                       "snr": "SNR", "cv": "polydispersity CV"}[key])
+        ax.set_title(", ".join(f"{k}={BASE[k]:g}" for k in others), fontsize=8)
+    axes[0].set_ylabel("k_measured / k_true")
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, help="packing cache (default OUT/cache)")
+    ap.add_argument("--full", action="store_true", help="the whole grid on N = 2000")
+    args = ap.parse_args(argv)
+    rows = run(args.out, 2000 if args.full else 500, args.full, args.cache or args.out / "cache")
+    print((args.out / "accuracy_image.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
