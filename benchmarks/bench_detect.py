@@ -6,8 +6,9 @@ partial-volume renderer (``synthetic.render``): ``--size`` voxels per side (defa
 about 1100 grains in the default cube. Then runs :func:`xct2kg.detect.detect` and prints, in
 the same run:
 
-- detection wall time, and its ratio to one forward + inverse real FFT of the volume
-  (float32, the default FFT backend, planned/warm);
+- detection wall time and CPU time (the machine is shared: CPU seconds / threads is the
+  idle-machine estimate), the 1-minute load average, and the ratio of the wall time to one
+  forward + inverse real FFT of the volume (float32, the default backend, planned/warm);
 - both FFT backends' time for that transform;
 - peak RSS increase of the process during detection over the RSS before it, against the
   volume's size as float32 (the issue asks for <= 3x);
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import threading
@@ -130,11 +132,14 @@ def main(argv=None):
     fft_times = fft.measure_backends(vol.shape)
     with _PeakRSS() as mem:
         t0 = time.perf_counter()
+        c0 = time.process_time()
         det = detect(vol, args.diameter, blur=args.blur)
         t_det = time.perf_counter() - t0
+        cpu_det = time.process_time() - c0
     res = {
         "shape": list(vol.shape), "diameter": args.diameter, "blur": args.blur, "snr": args.snr,
         "threads": fft.default_threads(), "render_s": t_render, "detect_s": t_det,
+        "detect_cpu_s": cpu_det, "load_average_1min": os.getloadavg()[0],
         "fft_backend": backend, "fft_fwd_inv_s": fft_times,
         "ratio_detect_to_fft": t_det / fft_times[backend],
         "peak_rss_increase_MiB": (mem.peak - mem.base) / 2**20,

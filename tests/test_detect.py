@@ -222,3 +222,16 @@ def test_d20_blur1_snr10_192():
     report("d=20 blur 1 SNR 10 (192^3)", res, 20.0, 1.0, 10.0, det)
     assert res["missed"] == 0 and res["false_pos"] == 0
     assert res["inner"] <= 0.0010 and res["band"] <= 0.003
+
+
+def test_slab_correlation_equals_whole_volume(case_d20):
+    """locate() in z slabs finds the same peaks as one whole-volume correlation."""
+    vol, _, _ = case_d20
+    norm, _, _ = D.normalise(vol)
+    score, pad = D.template_score(norm, 20.0, blur=1.0)
+    whole, ws, wt = D.find_peaks(score, pad, 20.0, shape=norm.shape)
+    for chunk in (16, 40, None):
+        c, sc, t = D.locate(norm, 20.0, blur=1.0, chunk_slices=chunk)
+        assert len(c) == len(whole) and t == pytest.approx(wt, abs=1e-4)
+        dd, ii = cKDTree(whole).query(c)
+        assert dd.max() < 1e-3 and np.abs(ws[ii] - sc).max() < 1e-3

@@ -144,6 +144,20 @@ def _lookup(tab, inv_step, r, R, s):
 
 
 @njit(cache=True)
+def _lookup_dr(tab, inv_step, r, R, s):
+    """dP/dr at r (interpolated, or exact for an empty table)."""
+    m = tab.shape[0]
+    if m == 0:
+        return _prof_d(r, R, s)[1]
+    x = r * inv_step
+    k = int(x)
+    if k >= m - 1:
+        return 0.0
+    f = x - k
+    return (1.0 - f) * tab[k, 1] + f * tab[k + 1, 1]
+
+
+@njit(cache=True)
 def _lookup_p(tab, inv_step, r, R, s):
     m = tab.shape[0]
     if m == 0:
@@ -306,7 +320,8 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
 
 
 @njit(cache=True, parallel=True)
-def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_res):
+def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_res,
+               with_r):
     """Per-grain Gauss-Newton normal equations against the full-model residual.
 
     With e = I - b - D S (D = a - b) on grain p's window and local parameters
@@ -365,12 +380,16 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
                         continue
                     e = float(img[k, j, i]) - b - D * float(S[k, j, i])
                     r = math.sqrt(r2)
-                    pv, dr, dR, ds = _lookup(tab, inv_step, r, R, s)
+                    if with_r:
+                        pv, dr, dR, ds = _lookup(tab, inv_step, r, R, s)
+                        jR = D * dR
+                    else:  # centre columns only: one interpolation
+                        dr = _lookup_dr(tab, inv_step, r, R, s)
+                        jR = 0.0
                     f = -D * dr / max(r, 1e-6)   # d model / d c = D dP/dr (c - x) / r
                     jz = f * dz
                     jy = f * dy
                     jx = f * dx
-                    jR = D * dR
                     h00 += jz * jz
                     h01 += jz * jy
                     h02 += jz * jx
@@ -566,32 +585,46 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
 
 # =========================================================================== 2. correlation
 
+@njit(cache=True)
+def _template_ft(q, R, Rout, alpha, s):
+    """Fourier transform of P(.; R) - alpha P(.; Rout) (both blurred by s) at |q|."""
+    gauss = math.exp(-0.5 * q * q * s * s)
+    if q < 1e-6:
+        return (4.0 / 3.0) * math.pi * (R ** 3 - alpha * Rout ** 3) * gauss
+    qr = q * R
+    qo = q * Rout
+    t1 = 4.0 * math.pi * (math.sin(qr) - qr * math.cos(qr)) / (q * q * q)
+    t2 = 4.0 * math.pi * (math.sin(qo) - qo * math.cos(qo)) / (q * q * q)
+    return (t1 - alpha * t2) * gauss
+
+
 @njit(cache=True, parallel=True)
 def _apply_template(spec, n0, n1, n2, R, Rout, alpha, s):
     """Multiply an rfftn spectrum (of an ``(n0, n1, n2)`` array) in place by the Fourier
     transform of ``P(.; R) - alpha P(.; Rout)`` (the template is symmetric, so correlation
-    and convolution agree)."""
+    and convolution agree). The radial transform is tabulated (linear interpolation on a
+    grid 16x finer than the sampling of |q|)."""
+    m = 16 * (max(n0, n1, n2) + 1) + 2
+    qmax = math.pi * math.sqrt(3.0) * 1.0001
+    dq = qmax / (m - 2)
+    tab = np.empty(m)
+    for u in range(m):
+        tab[u] = _template_ft(u * dq, R, Rout, alpha, s)
+    inv = 1.0 / dq
     m2 = spec.shape[2]
     for k in prange(spec.shape[0]):
         fz = k if k <= n0 // 2 else k - n0
+        qz = 2.0 * math.pi * fz / n0
         for j in range(spec.shape[1]):
             fy = j if j <= n1 // 2 else j - n1
+            qy = 2.0 * math.pi * fy / n1
+            qzy = qz * qz + qy * qy
             for i in range(m2):
-                fx = i
-                qz = 2.0 * math.pi * fz / n0
-                qy = 2.0 * math.pi * fy / n1
-                qx = 2.0 * math.pi * fx / n2
-                q = math.sqrt(qz * qz + qy * qy + qx * qx)
-                gauss = math.exp(-0.5 * q * q * s * s)
-                if q < 1e-9:
-                    t = (4.0 / 3.0) * math.pi * (R ** 3 - alpha * Rout ** 3)
-                else:
-                    qr = q * R
-                    qo = q * Rout
-                    t1 = 4.0 * math.pi * (math.sin(qr) - qr * math.cos(qr)) / (q * q * q)
-                    t2 = 4.0 * math.pi * (math.sin(qo) - qo * math.cos(qo)) / (q * q * q)
-                    t = t1 - alpha * t2
-                spec[k, j, i] *= t * gauss
+                qx = 2.0 * math.pi * i / n2
+                x = math.sqrt(qzy + qx * qx) * inv
+                u = int(x)
+                f = x - u
+                spec[k, j, i] *= (1.0 - f) * tab[u] + f * tab[u + 1]
 
 
 def _template_norm(R, Rout, alpha, s):
@@ -1028,7 +1061,8 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
             S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
         else:
             S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
-        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, False)
+        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, False,
+                             fit_radius)
         del S
         # first iteration: the grey levels only (linear least squares, exact)
         first = it == 1 and levels_first
@@ -1073,7 +1107,8 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
     nv = gsum[0]
     noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
-    H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True)
+    H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True,
+                         fit_radius)
     del S
     resid = np.sqrt(Q[:, 0] / np.maximum(Q[:, 1], 1.0)) / max(noise, 1e-12)
     # standard errors: noise^2 (J^T J)^-1, per grain (3x3); globals from their system
