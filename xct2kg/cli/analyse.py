@@ -105,7 +105,12 @@ def run(args) -> int:
     summary = analyse(args, det, pk, volume, args.out, progress=not args.quiet)
     print(summary_line(det))
     keys = ("n_cells", "n_used", "diameter", "phi", "k", "k_ci95", "k_mle", "dk_dlnd")
-    print(json.dumps({k: summary.get(k) for k in keys}))
+    line = {k: summary.get(k) for k in keys}
+    # the diameter's own uncertainty, propagated to k through dk/dln(d)
+    if summary.get("dk_dlnd") is not None and det.diameter > 0:
+        line["diameter_std"] = det.diameter_std
+        line["k_std_from_diameter"] = abs(summary["dk_dlnd"]) * det.diameter_std / det.diameter
+    print(json.dumps(line))
     print(f"wrote {args.out}/centres.csv, cells.csv, summary.json, volume_pdf.png, "
           "collapse.png, slices.png")
     return 0
