@@ -63,60 +63,73 @@ N_LOG = 7
 
 
 # ----------------------------------------------------------------------------- heap
+# 4-ary min-heap of sphere indices ``heap`` with their event times stored beside them in
+# ``hkey`` (children of slot k are 4k+1 .. 4k+4, one cache line of keys), ``hpos`` the slot of
+# each sphere. ``ev_t`` is the authority; a sift places ``ev_t[i]`` of the moving sphere.
 @njit(cache=True, error_model="numpy")
-def _sift_up(heap, hpos, ev_t, k):
+def _sift_up(heap, hkey, hpos, ev_t, k):
     i = heap[k]
     ti = ev_t[i]
     while k > 0:
-        parent = (k - 1) >> 1
-        j = heap[parent]
-        if ev_t[j] <= ti:
+        parent = (k - 1) >> 2
+        if hkey[parent] <= ti:
             break
+        j = heap[parent]
         heap[k] = j
+        hkey[k] = hkey[parent]
         hpos[j] = k
         k = parent
     heap[k] = i
+    hkey[k] = ti
     hpos[i] = k
 
 
 @njit(cache=True, error_model="numpy")
-def _sift_down(heap, hpos, ev_t, k):
+def _sift_down(heap, hkey, hpos, ev_t, k):
     n = heap.shape[0]
     i = heap[k]
     ti = ev_t[i]
     while True:
-        c = 2 * k + 1
+        c = 4 * k + 1
         if c >= n:
             break
-        if c + 1 < n and ev_t[heap[c + 1]] < ev_t[heap[c]]:
-            c += 1
-        j = heap[c]
-        if ev_t[j] >= ti:
+        m = c
+        km = hkey[c]
+        e = c + 4 if c + 4 <= n else n
+        for q in range(c + 1, e):
+            if hkey[q] < km:
+                km = hkey[q]
+                m = q
+        if km >= ti:
             break
+        j = heap[m]
         heap[k] = j
+        hkey[k] = km
         hpos[j] = k
-        k = c
+        k = m
     heap[k] = i
+    hkey[k] = ti
     hpos[i] = k
 
 
 @njit(cache=True, error_model="numpy")
-def _update(heap, hpos, ev_t, i):
+def _update(heap, hkey, hpos, ev_t, i):
     k = hpos[i]
-    if k > 0 and ev_t[heap[(k - 1) >> 1]] > ev_t[i]:
-        _sift_up(heap, hpos, ev_t, k)
+    if k > 0 and hkey[(k - 1) >> 2] > ev_t[i]:
+        _sift_up(heap, hkey, hpos, ev_t, k)
     else:
-        _sift_down(heap, hpos, ev_t, k)
+        _sift_down(heap, hkey, hpos, ev_t, k)
 
 
 @njit(cache=True, error_model="numpy")
-def _heapify(heap, hpos, ev_t):
+def _heapify(heap, hkey, hpos, ev_t):
     n = heap.shape[0]
     for k in range(n):
         heap[k] = k
+        hkey[k] = ev_t[k]
         hpos[k] = k
-    for k in range((n >> 1) - 1, -1, -1):
-        _sift_down(heap, hpos, ev_t, k)
+    for k in range((n - 2) // 4, -1, -1):
+        _sift_down(heap, hkey, hpos, ev_t, k)
 
 
 # ----------------------------------------------------------------------------- cells
@@ -199,7 +212,7 @@ N_P = 8
 
 
 @njit(cache=True, error_model="numpy")
-def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos):
+def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey, hpos):
     """Schedule the earliest event of sphere ``i`` at or after time ``t`` (Skoge-Donev).
 
     ``P`` rows hold position at local time ``tl``, velocity, ``tl`` and the radius at the
@@ -303,7 +316,7 @@ def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos):
             ev_p[k] = -1            # k's collision with bp is off: k re-checks at that time
         ev_t[bp] = best
         ev_p[bp] = i
-        _sift_up(heap, hpos, ev_t, hpos[bp])
+        _sift_up(heap, hkey, hpos, ev_t, hpos[bp])
         ev_t[i] = best
         ev_p[i] = bp
     else:
@@ -392,6 +405,7 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     ev_p = np.empty(n, np.int64)
     heap = np.empty(n, np.int64)
     hpos = np.empty(n, np.int64)
+    hkey = np.empty(n)
     status = ST_CHUNK
     done = 0
     dt_total = 0.0
@@ -429,7 +443,7 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
         t = 0.0
         ev_t[:] = 0.0
         ev_p[:] = -1
-        _heapify(heap, hpos, ev_t)
+        _heapify(heap, hkey, hpos, ev_t)
         setup = n                    # the N set-up checks are not counted
         t_stop = tlim if tlim < t_phi else t_phi
         hit_limit = False
@@ -480,8 +494,9 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                 ncoll += 1
                 counters[C_COLL] += 1
                 # j still holds the event at time t, so i cannot pick j again here
-                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos)
-                _update(heap, hpos, ev_t, i)
+                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey,
+                           hpos)
+                _update(heap, hkey, hpos, ev_t, i)
                 ev_p[j] = -1             # j: check at time t (comes up next)
             else:
                 if p == -1:
@@ -513,8 +528,9 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                         c_new = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
                         _cell_insert(i, c_new, head, nxt, prv)
                     counters[C_TRANSFER] += 1
-                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hpos)
-                _update(heap, hpos, ev_t, i)
+                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey,
+                           hpos)
+                _update(heap, hkey, hpos, ev_t, i)
         if hit_limit:
             t = t_stop
         # synchronise to t, fold the growth, copy back in the caller's order
