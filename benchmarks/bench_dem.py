@@ -64,9 +64,11 @@ def main() -> int:
                    "outside_lammps": round(1 - m["time_lammps_s"] / wall, 4),
                    "us_per_atom_step": round(1e6 * m["time_lammps_s"] / (natoms * m["steps"]), 3),
                    "max_overlap_d": round(m["max_overlap_d"], 5),
-                   "phi_interior": round(m["phi_interior"], 4)}
+                   "phi_interior": m["phi_interior"] and round(m["phi_interior"], 4)}
             if args.reference_steps:
-                ref = reference(args.n, mu, args.reference_steps, Path(tmp) / f"ref{mu:g}")
+                refdir = Path(tmp) / f"ref{mu:g}"
+                refdir.mkdir()
+                ref = reference(args.n, mu, args.reference_steps, refdir)
                 ours = m["time_lammps_s"] / m["steps"] * args.reference_steps
                 row["ref_s_per_1e4_steps"] = round(ref / args.reference_steps * 1e4, 2)
                 row["ours_over_ref"] = round(ours / ref, 3)

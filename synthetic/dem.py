@@ -131,7 +131,7 @@ class PourParams:
         Inner diameter of the rough wall (its beads' inner surface), in d.
     fill_height : float or None
         Top of the insertion region above the backstop floor, in d; None: the height that
-        holds ``n`` beads at ``initial_phi`` above the floor layer.
+        holds ``n`` beads at ``initial_phi`` above the floor layer (at least 3 d).
     initial_phi : float
         Packing fraction of the loose beads in the fill region (above the floor layer).
     ke_tol : float
@@ -145,9 +145,6 @@ class PourParams:
         Chunks between checkpoints (with a ``workdir``).
     skin : float
         Neighbour skin, in d.
-    threads : int
-        OpenMP threads (``-sf omp``) for values above 1; one serial process per packing was
-        fastest on 2 cores.
     """
 
     n: int
@@ -170,10 +167,9 @@ class PourParams:
     chunk: int = 2000
     checkpoint_every: int = 10
     skin: float = 0.3
-    threads: int = 1
 
     # Parameters that may change between a checkpoint and its resumption.
-    _RESUMABLE = ("ke_tol", "max_steps", "checkpoint_every", "threads")
+    _RESUMABLE = ("ke_tol", "max_steps", "checkpoint_every")
 
     def __post_init__(self):
         _validate(self)
@@ -205,10 +201,11 @@ class PourParams:
 
     @property
     def height(self) -> float:
-        """Fill height in d (given, or the height holding n beads at initial_phi)."""
+        """Fill height in d: given, or the height holding n beads at initial_phi (>= 3 d)."""
         if self.fill_height is not None:
             return float(self.fill_height)
-        return self.floor_top + self.n * VS / (self.initial_phi * math.pi * self.inner_radius**2)
+        h = self.floor_top + self.n * VS / (self.initial_phi * math.pi * self.inner_radius**2)
+        return max(h, self.floor_top + 2.0)
 
 
 def _validate(p: PourParams) -> None:
@@ -233,7 +230,7 @@ def _validate(p: PourParams) -> None:
                          f"{p.container_diameter!r}")
     if not 0 < p.initial_phi <= 0.35:
         raise InputError(f"initial_phi must be in (0, 0.35] (a loose pour), got {p.initial_phi!r}")
-    for name in ("max_steps", "chunk", "checkpoint_every", "threads"):
+    for name in ("max_steps", "chunk", "checkpoint_every"):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
             raise InputError(f"{name} must be a positive integer, got {v!r}")
@@ -245,7 +242,7 @@ def _validate(p: PourParams) -> None:
                 or not math.isfinite(h):
             raise InputError(f"fill_height must be a finite number of bead diameters, got {h!r}")
         cap = p.initial_phi * math.pi * p.inner_radius**2 * (h - p.floor_top) / VS
-        if h <= p.floor_top + 1.0 or cap < p.n:
+        if h < p.floor_top + 2.0 or cap < p.n:
             raise InputError(
                 f"a fill height of {h:g} d cannot hold {p.n} beads at the initial packing "
                 f"fraction {p.initial_phi:g} in a {p.container_diameter:g} d cylinder (holds "
@@ -432,9 +429,9 @@ class _Driver:
         lammps = load_lammps()
         self.p = params
         self.work = work
+        # Serial on purpose: pair granular has no OpenMP variant in the wheel, and on 2 cores
+        # one serial process per packing (see sweep) beat 2 MPI ranks (88 % communication).
         args = ["-nocite", "-log", "none", "-screen", "none"]
-        if params.threads > 1:
-            args += ["-sf", "omp", "-pk", "omp", str(params.threads)]
         self.lmp = lammps.lammps(cmdargs=args)
         from lammps.constants import LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR
         self._scalar = (LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR)
@@ -522,8 +519,8 @@ def pour(n: int, friction: float, gravity: float = 9.81, stokes: float = 10.0, s
         Stokes drag rate, 1/s (see the module docstring).
     seed : int
         Seed of the container roughness and the initial positions; LAMMPS itself draws no
-        random numbers, so the same seed gives the same packing (same LAMMPS build and thread
-        count).
+        random numbers, so the same seed gives the same packing, bit for bit, with the same
+        LAMMPS build.
     workdir : path-like, optional
         Directory for ``log.lammps``, the checkpoint (``restart.bin``, ``state.json``) and the
         LAMMPS data file. None: a temporary directory, removed afterwards (no resume).
@@ -535,8 +532,7 @@ def pour(n: int, friction: float, gravity: float = 9.81, stokes: float = 10.0, s
     **kwargs
         Further :class:`PourParams` fields (``diameter`` in m, ``mass`` in kg, ``kn``, ``kt``,
         ``gamma_n``, ``gamma_t``, ``dt`` in s, ``container_diameter`` and ``fill_height`` in d,
-        ``initial_phi``, ``ke_tol``, ``max_steps``, ``chunk``, ``checkpoint_every``, ``skin``,
-        ``threads``).
+        ``initial_phi``, ``ke_tol``, ``max_steps``, ``chunk``, ``checkpoint_every``, ``skin``).
 
     Returns
     -------
@@ -544,7 +540,8 @@ def pour(n: int, friction: float, gravity: float = 9.81, stokes: float = 10.0, s
         In metres, cylinder domain (module docstring), loose beads first (``id`` 1..n) then
         the wall beads kept (``wall`` True). ``metadata["dem"]`` holds the stop reason
         (``"ke"`` or ``"max_steps"``), steps, kinetic energies, the largest overlap in d,
-        contacts per bead, interior packing fraction, and timings; ``metadata["source"]`` the
+        contacts per bead, interior packing fraction (None when the pour is too shallow or
+        narrow to have an interior 2 d from its boundary), and timings; ``metadata["source"]`` the
         parameters and the LAMMPS version.
 
     Raises
@@ -645,6 +642,9 @@ def _pour(params: PourParams, work: Path, *, resume: bool, progress, t_start: fl
                 update_bar(float(last[1]) + float(last[2]))
         while reason is None:
             nrun = min(params.chunk, params.max_steps - drv.step)
+            if nrun <= 0:  # a checkpoint already past a smaller budget
+                reason = "max_steps"
+                break
             drv.run(nrun)
             chunks += 1
             ket, ker = drv.kinetic_energy()
@@ -768,9 +768,13 @@ def _assemble(params, state, ids, typ, x, r, lammps_version, time_total) -> Pack
                                       "Kn_lammps": params.kn / math.sqrt(d / 4),
                                       "Kt_lammps": params.kt / math.sqrt(d / 4)},
                            "dem": dem})
-    region = interior_region(pk)
-    dem["interior"] = region
-    dem["phi_interior"] = float(interior_phi(pk, region=region))
+    try:
+        region = interior_region(pk)
+    except InputError:  # too shallow or too narrow for an interior 2 d from the boundary
+        dem["interior"], dem["phi_interior"] = None, None
+    else:
+        dem["interior"] = region
+        dem["phi_interior"] = float(interior_phi(pk, region=region))
     return pk
 
 

@@ -30,7 +30,6 @@ def add_parser(subparsers):
     p.add_argument("--ke-tol", type=float, default=1e-8,
                    help="stop when KE < KE_TOL * peak KE (default 1e-8)")
     p.add_argument("--max-steps", type=int, default=400_000, help="step budget (default 400000)")
-    p.add_argument("--threads", type=int, default=1, help="OpenMP threads (default 1)")
     p.add_argument("--fresh", action="store_true",
                    help="discard a checkpoint in P.dem/ instead of resuming it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -46,12 +45,13 @@ def run(args) -> int:
         args.out, args.n, args.friction, gravity=args.gravity, seed=args.seed,
         stokes=args.stokes, container_diameter=args.container_diameter,
         fill_height=args.fill_height, initial_phi=args.initial_phi, ke_tol=args.ke_tol,
-        max_steps=args.max_steps, threads=args.threads, resume=not args.fresh,
+        max_steps=args.max_steps, resume=not args.fresh,
         progress=False if args.no_progress else None)
     m = pk.metadata["dem"]
+    phi = "n/a" if m["phi_interior"] is None else f"{m['phi_interior']:.4f}"
     msg = (f"{args.out}: {m['n_loose']} beads + {m['n_wall']} wall beads, {m['steps']} steps "
            f"({m['stop_reason']}), KE/peak {m['ke_ratio']:.2g}, max overlap "
-           f"{m['max_overlap_d']:.2%} d, interior phi {m['phi_interior']:.4f}, "
+           f"{m['max_overlap_d']:.2%} d, interior phi {phi}, "
            f"{m['cpu_s']:.1f} CPU-s")
     print(msg, file=sys.stderr)
     if not m["settled"]:
