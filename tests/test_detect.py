@@ -235,3 +235,16 @@ def test_slab_correlation_equals_whole_volume(case_d20):
         assert len(c) == len(whole) and t == pytest.approx(wt, abs=1e-4)
         dd, ii = cKDTree(whole).query(c)
         assert dd.max() < 1e-3 and np.abs(ws[ii] - sc).max() < 1e-3
+
+
+def test_fit_radius_per_grain():
+    vol, truth = make_case(64, 16.0, 1.0, 10.0, seed=4)
+    det = D.detect(vol, 16.0, fit_radius=True)
+    res = evaluate(det, truth, vol.shape, 16.0)
+    assert res["missed"] == 0 and res["false_pos"] == 0
+    whole = det.radii[(det.flag & D.FLAG_CUT) == 0]
+    print(f"\nper-grain radii (uncut, n={whole.size}): {whole.mean():.4f} +- {whole.std():.4f} "
+          f"(truth 8); RMS >= d {res['inner']:.5f} d")
+    assert whole.mean() == pytest.approx(8.0, rel=3e-3) and whole.std() < 0.05
+    assert det.diameter == pytest.approx(16.0, rel=3e-3)
+    assert res["inner"] < 0.003

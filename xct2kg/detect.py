@@ -1443,7 +1443,16 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     flag[added] |= FLAG_ADDED
     scale = grain - void
     blur_fit = math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.0))
-    info["diameter_gr"] = contact_peak(c, 2.0 * float(np.mean(r)))
+    if fit_radius:
+        # per-grain radii: the diameter from the grains not cut by a face
+        whole = r[(flag & FLAG_CUT) == 0]
+        whole = whole if whole.size >= 2 else r
+        diameter = 2.0 * float(np.median(whole))
+        diameter_std = 2.0 * 1.2533 * float(np.std(whole)) / math.sqrt(whole.size)
+    else:
+        diameter = 2.0 * float(np.mean(r))
+        diameter_std = 2.0 * fit.radius_std
+    info["diameter_gr"] = contact_peak(c, diameter)
     info.update({
         "n_iter": fit.n_iter, "converged": fit.converged, "n_found": int(len(c)),
         "n_inside": int((flag & FLAG_OUTSIDE == 0).sum()), "n_added": int(added.sum()),
@@ -1453,9 +1462,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     })
     return Detection(
         centres=c, radii=r, score=sc, residual=resid, flag=flag,
-        centre_std=fit.centre_std[alive], diameter=2.0 * float(np.mean(r)),
-        diameter_std=2.0 * (fit.radius_std if not fit_radius
-                            else float(np.std(r)) / math.sqrt(len(r))),
+        centre_std=fit.centre_std[alive], diameter=diameter, diameter_std=diameter_std,
         blur=blur_fit, void_level=void + fit.void * scale, grain_level=void + fit.grain * scale,
         noise=fit.noise * scale, shape=tuple(int(v) for v in norm.shape), info=info)
 
