@@ -116,7 +116,7 @@ def test_energy_and_momentum_conserved_without_growth():
 def test_equation_of_state_carnahan_starling(phi):
     # N = 2000: grow from 0.1 to exactly phi, then fixed spheres; 5 cycles equilibration,
     # then 30 cycles (~3e5 collisions) of 20 events per sphere. Measured: +0.31 % at 0.30,
-    # +0.28 % at 0.45, with a statistical error of ~0.14 %.
+    # +0.09 % at 0.45, with a statistical error of ~0.1 %.
     sim = LSSimulation.random(2000, 0.05, 7, phi_init=0.1, events_per_cycle=20)
     assert sim.run(phi=phi, pressure=None) == "packing_fraction"
     assert sim.phi == pytest.approx(phi, rel=1e-12)
@@ -137,21 +137,21 @@ def test_jamming_fast_matches_reference(jam_fast):
 
 
 def test_jamming_mid_matches_reference(jam_mid):
-    # measured 0.6141 (seed 2: 0.6103; reference 0.614)
+    # measured 0.6119 (seeds 2, 3: 0.6127, 0.6096; reference 0.614)
     assert jam_mid.stop_reason == "pressure" and jam_mid.pressure >= 1e12
     assert jam_mid.phi == pytest.approx(0.614, abs=0.01)
 
 
 def test_jamming_slow_matches_reference(jam_slow):
-    # measured 0.6423 (seed 2: 0.6419; reference 0.641)
+    # measured 0.6418 (seed 2: 0.6415; reference 0.641)
     assert jam_slow.stop_reason == "pressure" and jam_slow.pressure >= 1e12
     assert jam_slow.phi == pytest.approx(0.641, abs=0.01)
 
 
 def test_k_gamma_of_jammed_packings(jam_slow):
-    # k of one N = 1000 packing scatters by about +-0.6 between seeds (measured at G = 0.05:
-    # 14.55, 14.24, 13.44 for seeds 1-3), so the mid rate is checked at N = 10^4 (k = 13.99,
-    # phi 0.6117, ~13 CPU-s) and the slow rate at N = 1000 (k = 14.68 at phi 0.6423)
+    # k of one N = 1000 packing scatters by about +-1 between seeds (measured at G = 0.05:
+    # 14.35, 16.15, 13.50 for seeds 1-3), so the mid rate is checked at N = 10^4 (k = 14.10,
+    # phi 0.6117, ~12 CPU-s) and the slow rate at N = 1000 (k = 14.10 at phi 0.6418)
     big = lubachevsky_stillinger(10000, 0.05, 1, events_per_cycle=10)
     for res in (big, jam_slow):
         assert res.stop_reason == "pressure"
