@@ -222,8 +222,25 @@ def _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step):
     return out
 
 
+@njit(cache=True, parallel=True)
+def _update_model_kernel(S, old, new, rad, s, sub, add, nslab, tab, inv_step):
+    """In place: S -= P(old_p) where sub[p], S += P(new_p) where add[p] (slab-parallel)."""
+    n0 = S.shape[0]
+    npart = old.shape[0]
+    for sl in prange(nslab):
+        z0 = (n0 * sl) // nslab
+        z1 = (n0 * (sl + 1)) // nslab
+        for p in range(npart):
+            if sub[p]:
+                _add_one(S, S, S, z0, z1, old[p, 0], old[p, 1], old[p, 2], rad[p], s, False,
+                         tab, inv_step, -1.0)
+            if add[p]:
+                _add_one(S, S, S, z0, z1, new[p, 0], new[p, 1], new[p, 2], rad[p], s, False,
+                         tab, inv_step, 1.0)
+
+
 @njit(cache=True)
-def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step):
+def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
     """Add one sphere's profile to rows z0..z1-1 of S (and dP/dR, dP/ds to the slab
     buffers JR, Js, indexed from z0, when ``deriv``)."""
     n0, n1, n2 = S.shape
@@ -250,14 +267,14 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step):
             for i in range(i0, i1 + 1):
                 r2 = d2 + (i - cx) * (i - cx)
                 if r2 < inner2:
-                    S[k, j, i] += 1.0
+                    S[k, j, i] += w
                 elif deriv:
                     p, dr, dR, ds = _lookup(tab, inv_step, math.sqrt(r2), R, s)
                     S[k, j, i] += p
                     JR[k - z0, j, i] += dR
                     Js[k - z0, j, i] += ds
                 else:
-                    S[k, j, i] += _lookup_p(tab, inv_step, math.sqrt(r2), R, s)
+                    S[k, j, i] += w * _lookup_p(tab, inv_step, math.sqrt(r2), R, s)
 
 
 @njit(cache=True, parallel=True)
@@ -1001,7 +1018,7 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
 
 
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
-           fit_global: bool = True, max_iter: int = 30, tol: float = 2e-3,
+           fit_global: bool = True, max_iter: int = 30, tol: float = 5e-3,
            levels=(0.0, 1.0), levels_first: bool = True, final: bool = True,
            progress=None) -> _Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
@@ -1023,7 +1040,9 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         always fitted.
     max_iter, tol :
         Outer iterations; stop when the largest centre step is below ``tol`` voxels and
-        the global parameters change by less than ``tol / 10`` relative.
+        the global parameters change by less than ``min(tol / 10, 2e-4)`` relative. Once the
+        globals have converged they are frozen, the model is updated in place and only grains
+        still moving (and their neighbours) are refitted.
     levels : (void, grain)
         Initial grey levels of ``norm``.
     levels_first : bool
@@ -1053,25 +1072,32 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     inv_step = 1.0 / _TAB_STEP
     shape_hi = np.array([n0, n1, n2], float) - 0.5
     gsum = None
-    frozen = False  # globals converged: cheaper model pass, grain steps only
-    gtol = 0.1 * tol
+    frozen = False  # globals converged: model kept and updated in place, active grains only
+    gtol = min(0.1 * tol, 2e-4) if final else 0.1 * tol
+    S = None
+    active = alive.copy()
+    adjacency = None
     for it in range(1, max_iter + 1):
         tab = _table_for(rad, s)
         if frozen:
-            S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
+            if S is None:
+                S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
         else:
             S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
-        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, False,
-                             fit_radius)
-        del S
+        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive & active, res_ext, tab,
+                             inv_step, False, fit_radius)
+        if not frozen:
+            S = None
         # first iteration: the grey levels only (linear least squares, exact)
         first = it == 1 and levels_first
-        step, dglob, names = _joint_step(H, g, gsum, a, b, alive, fit_radius,
+        step, dglob, names = _joint_step(H, g, gsum, a, b, alive & active, fit_radius,
                                          fit_global and not first)
         if frozen:
             dglob[:] = 0.0
         if first:
             step[:] = 0.0
+        old_cen = cen.copy() if frozen else None
+        was_alive = alive.copy()
         cen += step[:, :3]
         if fit_radius:
             rad = np.clip(rad + step[:, 3], 1.0, None)
@@ -1090,15 +1116,30 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         lim = (rad - 1.0)[:, None]
         gone = ((cen < -0.5 - lim) | (cen > shape_hi + lim)).any(axis=1)
         alive &= ~gone
-        dmax = float(np.abs(step[alive, :3]).max()) if alive.any() else 0.0
+        smax = np.abs(step[:, :3]).max(axis=1)
+        dmax = float(smax[alive].max()) if alive.any() else 0.0
         if progress is not None:
-            progress(it, dmax, int((np.abs(step[alive, :3]).max(axis=1) > 0.1).sum()))
+            progress(it, dmax, int((smax[alive] > 0.1).sum()))
         glob_ok = rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol
         if dmax < tol and glob_ok:
             converged = True
             break
-        if it > 2 and glob_ok and not fit_radius:
+        if frozen:
+            moved = (smax > 0) & was_alive
+            _update_model_kernel(S, old_cen, cen, rad, s, moved | (was_alive & ~alive),
+                                 moved & alive, nslab, _table_for(rad, s), inv_step)
+            # next: grains still moving and their neighbours
+            big = (smax > 0.25 * tol) & alive
+            active = big | ((adjacency @ big.astype(np.float64)) > 0)
+        elif (it > 2 or not levels_first) and glob_ok and not fit_radius:
             frozen = True
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(cen)
+            reach = 2.0 * float(rad.max()) + 2.0 * _NSIG * s + 2.0
+            adjacency = tree.sparse_distance_matrix(tree, reach, output_type="coo_matrix").tocsr()
+            adjacency.data[:] = 1.0
+    S = None
     if not final:
         return _Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive,
                     n_iter=it, converged=converged)
@@ -1319,7 +1360,7 @@ def _merge_duplicates(cen, score, radius):
 
 
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
-           levels=None, threshold=None, max_iter: int = 30, tol: float = 2e-3,
+           levels=None, threshold=None, max_iter: int = 30, tol: float = 5e-3,
            residual_pass: bool = True, backend=None, progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
