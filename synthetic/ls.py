@@ -532,7 +532,8 @@ def lubachevsky_stillinger(n, growth_rate, seed, *, polydispersity=0.0, phi_init
         sim = LSSimulation.random(n, growth_rate, seed, phi_init=phi_init,
                                   polydispersity=polydispersity,
                                   events_per_cycle=events_per_cycle, v_rms=v_rms)
-    if sim.stop_reason in ("running", "wall_clock"):
+    if sim.stop_reason not in ("pressure", "packing_fraction", "box_too_small"):
+        # fresh, killed, or stopped on a budget: (continue to) run with this call's criteria
         sim.run(pressure=pressure, phi=phi, max_events=max_events,
                 max_collisions=max_collisions, max_wall=max_wall, checkpoint=checkpoint,
                 checkpoint_interval=checkpoint_interval, progress=progress)
