@@ -4,8 +4,8 @@ Pours ``--n`` beads (default 9614, the paper) at each ``--friction`` into the 22
 and prints, per pour: steps to reach KE < 1e-8 KE_peak, CPU seconds, LAMMPS seconds and the
 share of the wall time spent outside LAMMPS (goal: <= 5 %), microseconds per atom-step,
 largest overlap and interior phi. As a reference measured in the same run it also times the
-same number of steps of a plain LAMMPS input driven in one ``run`` command (no chunks, no
-Python in the loop), so the ratio shows our overhead independently of machine load.
+first ``--reference-steps`` steps of the pour driven by one LAMMPS ``run`` command against the
+same steps in our chunks, so the ratio shows the cost of chunking independently of load.
 
     python benchmarks/bench_dem.py [--n 9614] [--friction 0.5] [--reference-steps 20000]
 
@@ -28,16 +28,27 @@ if str(REPO) not in sys.path:
 from synthetic import dem  # noqa: E402
 
 
-def reference(n: int, friction: float, steps: int, work: Path) -> float:
-    """Seconds for ``steps`` steps of the same system in one plain LAMMPS ``run``."""
-    p = dem.PourParams(n=n, friction=friction, chunk=steps)
-    drv = dem._Driver(p, work, resume=False)
-    try:
-        t = time.perf_counter()
-        drv.run(steps)
-        return time.perf_counter() - t
-    finally:
-        drv.close()
+def chunking_overhead(n: int, friction: float, steps: int, work: Path) -> tuple[float, float]:
+    """Seconds for the first ``steps`` steps of the pour: one LAMMPS ``run`` vs our chunks.
+
+    Both start from the same fresh state, so the ratio isolates what running in chunks (one
+    ``run`` command, setup and KE read-out per chunk) costs.
+    """
+    p = dem.PourParams(n=n, friction=friction)
+    times = []
+    for chunk in (steps, p.chunk):
+        sub = work / f"chunk{chunk}"
+        sub.mkdir(parents=True)
+        drv = dem._Driver(p, sub, resume=False)
+        try:
+            t = time.perf_counter()
+            for _ in range(steps // chunk):
+                drv.run(chunk)
+                drv.kinetic_energy()
+            times.append(time.perf_counter() - t)
+        finally:
+            drv.close()
+    return times[0], times[1]
 
 
 def main() -> int:
@@ -46,7 +57,7 @@ def main() -> int:
     ap.add_argument("--friction", type=float, nargs="+", default=[0.5])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reference-steps", type=int, default=20000,
-                    help="steps of the single-run reference (0: skip)")
+                    help="steps of the one-run vs chunked reference (0: skip)")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-dem-") as tmp:
@@ -66,12 +77,12 @@ def main() -> int:
                    "max_overlap_d": round(m["max_overlap_d"], 5),
                    "phi_interior": m["phi_interior"] and round(m["phi_interior"], 4)}
             if args.reference_steps:
-                refdir = Path(tmp) / f"ref{mu:g}"
-                refdir.mkdir()
-                ref = reference(args.n, mu, args.reference_steps, refdir)
-                ours = m["time_lammps_s"] / m["steps"] * args.reference_steps
-                row["ref_s_per_1e4_steps"] = round(ref / args.reference_steps * 1e4, 2)
-                row["ours_over_ref"] = round(ours / ref, 3)
+                one, chunked = chunking_overhead(args.n, mu, args.reference_steps,
+                                                 Path(tmp) / f"ref{mu:g}")
+                row["first_steps"] = args.reference_steps
+                row["one_run_s"] = round(one, 2)
+                row["chunked_s"] = round(chunked, 2)
+                row["chunked_over_one_run"] = round(chunked / one, 3)
             rows.append(row)
             print(json.dumps(row), flush=True)
     return 0

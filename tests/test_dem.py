@@ -222,6 +222,22 @@ def test_stats_margin_leaves_out_wall_and_boundary_cells(small):
     assert dist.min() >= 2.0 * small.diameter
 
 
+def test_xct2kg_stats_on_a_pour_uses_interior_cells_only(small, tmp_path):
+    from xct2kg.cli import main
+    from xct2kg.packing import write_packing
+
+    voronoi = pytest.importorskip("xct2kg.voronoi")  # noqa: F841 - stats needs it
+    write_packing(small, tmp_path / "p.csv")
+    assert main(["stats", str(tmp_path / "p.csv"), "--out", str(tmp_path / "st")]) == 0
+    with open(tmp_path / "st" / "cells.csv", newline="") as fh:
+        cells = list(csv.DictReader(fh))
+    used = np.array([c["used"] == "1" for c in cells])
+    assert len(cells) == small.n and used.any()
+    assert not np.any(used & small.wall)
+    dist = small.domain.distance_to_boundary(small.positions[used])
+    assert dist.min() >= 2.0 * small.diameter
+
+
 # ------------------------------------------------------------------ bad input and CLI
 
 @pytest.mark.parametrize("kw, match", [
