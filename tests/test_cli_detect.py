@@ -37,9 +37,15 @@ def run_cli(argv, capsys):
 def test_detect_writes_packing_table(stack, tmp_path, capsys):
     path, plan = stack
     out = tmp_path / "c.csv"
-    rc, stdout, _ = run_cli(["detect", path, "--diameter", "16", "--out", out, "--quiet"], capsys)
+    lab = tmp_path / "labels.tif"
+    rc, stdout, _ = run_cli(["detect", path, "--diameter", "16", "--out", out, "--quiet",
+                             "--labels", lab], capsys)
     assert rc == 0, stdout
     pk = read_packing(out)
+    labels = tifffile.imread(lab)
+    assert labels.shape == (64, 64, 64) and labels.max() == pk.n
+    zyx = np.rint(pk.positions[:, ::-1]).astype(int)
+    np.testing.assert_array_equal(labels[tuple(zyx.T)], np.arange(1, pk.n + 1))
     assert pk.units == "voxel" and pk.domain.kind == "box"
     assert pk.diameter == pytest.approx(16.0, rel=2e-3)
     assert {"score", "flag", "residual"} <= set(pk.extras)

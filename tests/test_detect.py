@@ -167,13 +167,18 @@ def test_watershed_separates_touching_grains(case_d20):
     vol, truth, det = case_d20
     norm, _, _ = D.normalise(vol)
     labels = D.watershed_labels(norm, det.centres, det.diameter)
-    inside = det.inside
-    idx = np.rint(det.centres[inside]).astype(int)
-    ok = np.all((idx >= 0) & (idx < np.array(vol.shape)), axis=1)
-    # every grain's centre voxel carries its own label, and labels are distinct grains
-    got = labels[tuple(idx[ok].T)]
-    np.testing.assert_array_equal(got, np.flatnonzero(inside)[ok] + 1)
-    assert len(np.unique(labels)) - 1 == int(ok.sum())
+    idx = np.rint(det.centres[det.inside]).astype(int)
+    # every grain's centre voxel carries its own label
+    np.testing.assert_array_equal(labels[tuple(idx.T)], np.flatnonzero(det.inside) + 1)
+    assert len(np.unique(labels)) - 1 == len(det.centres)
+    # touching grains are separated: labels agree with the nearest fitted centre for
+    # voxels well inside a sphere
+    z, y, x = np.nonzero(labels)
+    pts = np.stack([z, y, x], axis=1)[::50]
+    lab = labels[tuple(pts.T)]
+    dist, near = cKDTree(det.centres).query(pts)
+    deep = dist < 0.35 * det.diameter
+    assert np.mean(lab[deep] == near[deep] + 1) > 0.999
 
 
 def test_integer_dtype_and_levels():

@@ -1244,7 +1244,8 @@ def watershed_labels(norm, centres, diameter, *, threshold: float = 0.5):
     norm : (nz, ny, nx) float32
         Normalised volume.
     centres : (N, 3) array
-        Grain centres z, y, x (voxels); centres outside the volume are skipped.
+        Grain centres z, y, x (voxels); centres outside the volume are marked at the nearest
+        voxel.
     diameter : float
         Voxels (sets nothing but the marker size).
     threshold : float
@@ -1260,9 +1261,11 @@ def watershed_labels(norm, centres, diameter, *, threshold: float = 0.5):
 
     mask = norm > threshold
     markers = np.zeros(norm.shape, np.int32)
-    idx = np.rint(np.asarray(centres)).astype(np.int64)
-    ok = np.all((idx >= 0) & (idx < np.array(norm.shape)), axis=1)
-    markers[tuple(idx[ok].T)] = np.flatnonzero(ok) + 1
+    # grains centred outside the volume get a marker at the nearest voxel, so their visible
+    # caps keep their own label instead of flooding into a neighbour
+    idx = np.clip(np.rint(np.asarray(centres)).astype(np.int64), 0, np.array(norm.shape) - 1)
+    markers[tuple(idx.T)] = np.arange(1, len(idx) + 1, dtype=np.int32)
+    mask[tuple(idx.T)] = True
     edt = distance_transform_edt(mask).astype(np.float32)
     return watershed(-edt, markers, mask=mask).astype(np.int32)
 

@@ -31,6 +31,9 @@ def add_parser(subparsers):
                     "voxels of the stack, extras score, flag, residual) and its JSON sidecar.")
     add_common(p)
     p.add_argument("--out", required=True, help="output table C.csv (+ C.json)")
+    p.add_argument("--labels", metavar="LABELS.tif",
+                   help="also write a watershed label stack (uint32; label = table row + 1, "
+                        "0 = void or a grain centred outside the volume)")
     p.set_defaults(run=run)
     return p
 
@@ -184,7 +187,21 @@ def summary_line(det) -> str:
 def run(args) -> int:
     from ..packing import write_packing
 
-    det, pk, _ = run_detection(args)
+    det, pk, arr = run_detection(args)
+    if args.labels:
+        import numpy as np
+        import tifffile
+
+        from ..detect import normalise, watershed_labels
+        from ..io import atomic_path
+
+        norm, _, _ = normalise(arr, levels=(det.void_level, det.grain_level))
+        lab = watershed_labels(norm, det.centres, det.diameter)
+        del norm
+        remap = np.zeros(len(det.centres) + 1, np.uint32)
+        remap[1:][det.inside] = np.arange(1, int(det.inside.sum()) + 1, dtype=np.uint32)
+        with atomic_path(args.labels) as tmp:
+            tifffile.imwrite(tmp, remap[lab], imagej=False, photometric="minisblack")
     write_packing(pk, args.out)
     print(summary_line(det))
     print(f"wrote {args.out} and its .json sidecar ({pk.n} grains, voxel units)")
