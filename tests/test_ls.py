@@ -16,7 +16,7 @@ import pytest
 from synthetic.ls import (OVERLAP_TOL, LSSimulation, carnahan_starling,
                           lubachevsky_stillinger, random_start)
 from xct2kg.cli import main
-from xct2kg.packing import PeriodicBox, read_packing
+from xct2kg.packing import PeriodicBox, read_packing, write_packing
 
 VMIN = 5 ** 1.25 / np.sqrt(2 * (29 + 13 * np.sqrt(5)))   # d^3, regular dodecahedron
 
@@ -148,16 +148,24 @@ def test_jamming_slow_matches_reference(jam_slow):
     assert jam_slow.phi == pytest.approx(0.641, abs=0.01)
 
 
-def test_k_gamma_of_jammed_packings(jam_slow):
+def test_k_gamma_of_jammed_packings(jam_slow, tmp_path):
     # k of one N = 1000 packing scatters by about +-1 between seeds (measured at G = 0.05:
     # 14.35, 16.15, 13.50 for seeds 1-3), so the mid rate is checked at N = 10^4 (k = 14.10,
     # phi 0.6117, ~12 CPU-s) and the slow rate at N = 1000 (k = 14.10 at phi 0.6418)
     big = lubachevsky_stillinger(10000, 0.05, 1, events_per_cycle=10)
-    for res in (big, jam_slow):
+    for name, res in (("big", big), ("slow", jam_slow)):
         assert res.stop_reason == "pressure"
         assert 0.60 <= res.phi <= 0.645
         k = _k_gamma(res.packing)
         assert 11 <= k <= 15, (res.phi, k)
+        # the same through `xct2kg stats` on the written packing
+        write_packing(res.packing, tmp_path / f"{name}.csv")
+        assert main(["stats", str(tmp_path / f"{name}.csv"), "--out",
+                     str(tmp_path / name), "--quiet"]) == 0
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        assert summary["n_used"] == res.packing.n and summary["diameter"] == 1.0
+        assert summary["phi"] == pytest.approx(res.phi, rel=1e-9)
+        assert summary["k"] == pytest.approx(k, rel=1e-3)
 
 
 # ----------------------------------------------------------------------------- stop / resume
