@@ -394,15 +394,16 @@ def _lammps_setup_commands(p: PourParams, fresh: bool, data: Path | None) -> lis
     cmds = []
     if fresh:
         cmds += ["units si", "atom_style sphere", "atom_modify map array", "boundary f f f",
-                 "comm_modify vel yes", f"read_data {data}",
+                 "comm_modify vel yes", f'read_data "{data}"',
                  "pair_style granular", f"pair_coeff * * {pair_model}",
                  "group loose type 1", "group wall type 2"]
     else:
-        # pair_style (and its contact history) comes from the restart file; the coefficients
-        # are given again because the restart does not keep every model flag.
+        # pair_style and its contact history come from the restart file; the coefficients
+        # (with the explicit cutoff) are given again so that a resumed run uses exactly the
+        # model of a fresh one.
         cmds += ["comm_modify vel yes", f"pair_coeff * * {pair_model}"]
     cmds += [
-        # Atom sorting is not kept in restart files: set it in both paths (reproducible resume).
+        # Atom sorting set explicitly in both paths, so fresh and resumed runs agree.
         f"atom_modify sort {SORT_EVERY} 0.0",
         f"timestep {p.dt!r}",
         f"neighbor {p.skin * d!r} bin",
@@ -430,14 +431,15 @@ class _Driver:
         self.p = params
         self.work = work
         # Serial on purpose: pair granular has no OpenMP variant in the wheel, and on 2 cores
-        # one serial process per packing (see sweep) beat 2 MPI ranks (88 % communication).
+        # one serial process per packing (see sweep) beat 2 MPI ranks (issue 4: 88 % of the
+        # loop in communication).
         args = ["-nocite", "-log", "none", "-screen", "none"]
         self.lmp = lammps.lammps(cmdargs=args)
         from lammps.constants import LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR
         self._scalar = (LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR)
-        self.lmp.command(f"log {work / 'log.lammps'} append")
+        self.lmp.command(f'log "{work / "log.lammps"}" append')
         if resume:
-            self.lmp.command(f"read_restart {work / 'restart.bin'}")
+            self.lmp.command(f'read_restart "{work / "restart.bin"}"')
             cmds = _lammps_setup_commands(params, fresh=False, data=None)
         else:
             data = work / "pour.data"
@@ -465,7 +467,7 @@ class _Driver:
 
     def write_restart(self) -> None:
         tmp = self.work / "restart.bin.part"
-        self.lmp.command(f"write_restart {tmp}")
+        self.lmp.command(f'write_restart "{tmp}"')
         os.replace(tmp, self.work / "restart.bin")
 
     def atoms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
