@@ -253,3 +253,38 @@ def test_fit_radius_per_grain():
     assert whole.mean() == pytest.approx(8.0, rel=3e-3) and whole.std() < 0.05
     assert det.diameter == pytest.approx(16.0, rel=3e-3)
     assert res["inner"] < 0.003
+
+
+def test_container_wall_is_masked():
+    """A cylinder container (a third grey phase) is masked out of the fit: levels, noise and
+    diameter stay unbiased, every grain is found, none inside the wall."""
+    from synthetic.render import Imaging, plan_render, render
+    from xct2kg.packing import Cylinder, read_xyzd
+
+    pk = read_xyzd(REF)
+    dmin = pk.min_pair_distance()
+    p = np.mod(pk.positions, pk.domain.lengths)
+    c, rc, z0, z1 = np.array([10.0, 10.0]), 3.5, 2.0, 8.0
+    rho = np.hypot(p[:, 0] - c[0], p[:, 1] - c[1])
+    keep = (rho < rc - 0.5 * dmin) & (p[:, 2] > z0 + 0.5 * dmin) & (p[:, 2] < z1 - 0.5 * dmin)
+    cyl = pk.replace(positions=p[keep], radii=np.full(keep.sum(), 0.5 * dmin), diameter=dmin,
+                     domain=Cylinder(c, rc, z0, z1), extras={}, wall=None)
+    plan = plan_render(cyl, voxels_per_diameter=16.0)          # wall and floor rendered
+    vol = render(plan, imaging=Imaging(blur=1.0, snr=10.0), seed=1)
+    det = D.detect(vol, 16.0)
+    truth = plan.centres_zyx
+    c_in = det.centres[det.inside]
+    dd, _ = cKDTree(c_in).query(truth)
+    fp, _ = cKDTree(truth).query(c_in)
+    rms = float(np.sqrt((dd**2).mean()))
+    print(f"\ncontainer: found {(dd < 4).sum()}/{len(truth)}, masked "
+          f"{100 * det.info['masked_fraction']:.1f} %, d {det.diameter:.4f}, levels "
+          f"{det.void_level:.4f} / {det.grain_level:.4f}, noise {det.noise:.4f}, "
+          f"RMS {rms:.4f} voxels, flagged {(det.flag & D.FLAG_UNMODELLED > 0).sum()}")
+    assert (dd < 4).all() and (fp < 4).all()
+    assert det.info["masked_fraction"] > 0.05
+    assert det.diameter == pytest.approx(16.0, rel=1e-3)
+    assert det.void_level == pytest.approx(0.0, abs=0.01)
+    assert det.noise == pytest.approx(0.1, rel=0.03)
+    assert rms < 0.04
+    assert (det.flag & D.FLAG_UNMODELLED).any()

@@ -58,7 +58,7 @@ __all__ = [
     "Detection", "normalise", "template_score", "find_peaks", "locate", "refine", "detect",
     "estimate_diameter", "contact_peak", "watershed_labels", "sphere_profile", "render_model",
     "cramer_rao_rms", "validate_volume", "visible_fraction_axes", "FLAG_CUT", "FLAG_OUTSIDE", "FLAG_POOR_FIT",
-    "FLAG_ADDED", "PV_VARIANCE",
+    "FLAG_ADDED", "FLAG_UNMODELLED", "PV_VARIANCE", "unmodelled_mask",
 ]
 
 #: Variance (voxel^2) of the unit voxel box folded into the Gaussian width of the model.
@@ -68,6 +68,8 @@ FLAG_CUT = 1        # sphere cut by a volume face (centre closer than R to a fac
 FLAG_OUTSIDE = 2    # centre outside the volume (kept in the model, not in tables)
 FLAG_POOR_FIT = 4   # local residual well above the noise
 FLAG_ADDED = 8      # found in the residual pass, not by the first correlation
+FLAG_UNMODELLED = 16  # > 2 % of the grain's near voxels masked as an unmodelled phase
+                      # (a container wall or floor, or an undetected grain)
 
 _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -278,7 +280,8 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
 
 
 @njit(cache=True, parallel=True)
-def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
+def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmask,
+                       gmask):
     """Model S = sum_i P_i and the exact normal-equation sums of the global parameters.
 
     With e = I - b - D S (D = a - b), J_a = S, J_b = 1 - S, J_R = D sum_i dP_i/dR,
@@ -302,13 +305,18 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
         for p in range(npart):
             if not alive[p]:
                 continue
-            _add_one(S, JR, Js, z0, z1, cen[p, 0], cen[p, 1], cen[p, 2], rad[p], s, True,
+            _add_one(S, JR, Js, z0, z1, cen[p, 0], cen[p, 1], cen[p, 2], rad[p], s, gmask[p],
                      tab, inv_step)
         t0 = t1 = t2 = t3 = t4 = t5 = t6 = t7 = t8 = t9 = 0.0
         t10 = t11 = t12 = t13 = t14 = t15 = 0.0
+        use_mask = wmask.shape[0] == n0
+        cnt = 0.0
         for k in range(z0, z1):
             for j in range(n1):
                 for i in range(n2):
+                    if use_mask and wmask[k, j, i] == 0:
+                        continue
+                    cnt += 1.0
                     sv = float(S[k, j, i])
                     iv = float(img[k, j, i])
                     jr = float(JR[k - z0, j, i])
@@ -329,7 +337,7 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
                     t13 += jr
                     t14 += js
                     t15 += e * e
-        t0 = float((z1 - z0) * n1 * n2)
+        t0 = cnt
         t = (t0, t1, t2, t3, t4, t5, t6, t7, t8, t9, t10, t11, t12, t13, t14, t15)
         for u in range(16):
             acc[sl, u] = t[u]
@@ -338,7 +346,7 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step):
 
 @njit(cache=True, parallel=True)
 def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_res,
-               with_r):
+               with_r, wmask):
     """Per-grain Gauss-Newton normal equations against the full-model residual.
 
     With e = I - b - D S (D = a - b) on grain p's window and local parameters
@@ -348,14 +356,17 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
     -------
     H : (N, 4, 4)  sum J_u J_u^T
     g : (N, 4)     sum J_u e
-    Q : (N, 2)     sum e^2 and voxel count within R_p + res_ext of the centre (when
-                   ``want_res``)
+    Q : (N, 3)     sum e^2, voxel count and masked-voxel count within R_p + res_ext of the
+                   centre (when ``want_res``)
+
+    Voxels where ``wmask`` is 0 are left out (``wmask`` of shape (0, 0, 0): none).
     """
     n0, n1, n2 = img.shape
     npart = cen.shape[0]
     H = np.zeros((npart, 4, 4))
     g = np.zeros((npart, 4))
-    Q = np.zeros((npart, 2))
+    Q = np.zeros((npart, 3))
+    use_mask = wmask.shape[0] == n0
     D = a - b
     for p in prange(npart):
         if not alive[p]:
@@ -377,6 +388,7 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
         g0 = g1 = g2 = g3 = 0.0
         e2 = 0.0
         ne = 0.0
+        nm = 0.0
         for k in range(k0, k1 + 1):
             dz = k - cz
             for j in range(j0, j1 + 1):
@@ -389,6 +401,10 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
                 for i in range(i0, i1 + 1):
                     dx = i - cx
                     r2 = d2 + dx * dx
+                    if use_mask and wmask[k, j, i] == 0:
+                        if r2 < rq2 and want_res:
+                            nm += 1.0
+                        continue
                     if r2 < rq2 and want_res:
                         ev = float(img[k, j, i]) - b - D * float(S[k, j, i])
                         e2 += ev * ev
@@ -437,6 +453,7 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
         g[p, 3] = g3
         Q[p, 0] = e2
         Q[p, 1] = ne
+        Q[p, 2] = nm
     return H, g, Q
 
 
@@ -950,6 +967,7 @@ class _Fit:
     radius_std: float = float("nan")
     s_std: float = float("nan")
     centre_std: np.ndarray = None
+    masked: np.ndarray = None
 
 
 def _global_system(gsum, a, b, with_R, with_s):
@@ -1020,7 +1038,7 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
            fit_global: bool = True, max_iter: int = 30, tol: float = 5e-3,
            levels=(0.0, 1.0), levels_first: bool = True, final: bool = True,
-           progress=None) -> _Fit:
+           mask=None, progress=None) -> _Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -1050,6 +1068,8 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         the histogram; off when they come from a previous fit).
     final : bool
         Compute the noise, per-grain residuals and standard errors (one more pass).
+    mask : (nz, ny, nx) uint8, optional
+        0 for voxels to leave out of the fit (an unmodelled phase such as a container).
 
     Returns
     -------
@@ -1059,6 +1079,23 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     """
     img = np.ascontiguousarray(norm, dtype=np.float32)
     n0, n1, n2 = img.shape
+    wmask = np.zeros((0, 0, 0), np.uint8) if mask is None else \
+        np.ascontiguousarray(mask, dtype=np.uint8)
+    npart0 = np.asarray(centres).reshape(-1, 3).shape[0]
+    gmask = np.ones(npart0, np.bool_)
+    if mask is not None:
+        # the common radius and blur from grains clear of the masked voxels only: a mask
+        # chosen from the residual would bias the ones it cuts
+        from scipy.spatial import cKDTree
+
+        bad = np.argwhere(wmask == 0)
+        if len(bad):
+            r0 = float(np.max(radius)) + _NSIG * math.sqrt(float(blur) ** 2 + PV_VARIANCE) + 1
+            d, _ = cKDTree(bad).query(np.asarray(centres).reshape(-1, 3),
+                                      distance_upper_bound=r0)
+            clear = ~np.isfinite(d)
+            if clear.sum() >= 20:
+                gmask = clear
     cen = np.array(centres, dtype=np.float64).reshape(-1, 3)
     npart = cen.shape[0]
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (npart,)).copy()
@@ -1083,9 +1120,10 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
             if S is None:
                 S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
         else:
-            S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
+            S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
+                                         wmask, gmask)
         H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive & active, res_ext, tab,
-                             inv_step, False, fit_radius)
+                             inv_step, False, fit_radius, wmask)
         if not frozen:
             S = None
         # first iteration: the grey levels only (linear least squares, exact)
@@ -1145,13 +1183,15 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
                     n_iter=it, converged=converged)
     # final quality pass at the converged parameters
     tab = _table_for(rad, s)
-    S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step)
+    S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
+                                         wmask, gmask)
     nv = gsum[0]
     noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
     H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True,
-                         fit_radius)
+                         fit_radius, wmask)
     del S
     resid = np.sqrt(Q[:, 0] / np.maximum(Q[:, 1], 1.0)) / max(noise, 1e-12)
+    masked = Q[:, 2] / np.maximum(Q[:, 1] + Q[:, 2], 1.0)
     # standard errors: noise^2 (J^T J)^-1, per grain (3x3); globals from their system
     cstd = np.full((npart, 3), np.nan)
     okk = alive & (np.einsum("nii->ni", H[:, :3, :3]).min(axis=1) > 1e-9)
@@ -1166,7 +1206,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     except np.linalg.LinAlgError:
         r_std = s_std = float("nan")
     return _Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive, noise=noise,
-                residual=resid, n_iter=it, converged=converged,
+                residual=resid, n_iter=it, converged=converged, masked=masked,
                 radius_std=r_std, s_std=s_std,
                 centre_std=cstd)
 
@@ -1270,6 +1310,36 @@ def watershed_labels(norm, centres, diameter, *, threshold: float = 0.5):
     return watershed(-edt, markers, mask=mask).astype(np.int32)
 
 
+def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
+                    min_fraction: float = 0.02):
+    """Voxels the sphere model cannot explain (a container wall or floor, debris).
+
+    The residual of the fit, in units of the contrast, smoothed by a Gaussian of ``smooth``
+    voxels (noise drops ~20x), above ``level`` in magnitude, dilated by ``grow`` voxels.
+
+    Returns
+    -------
+    mask : uint8 array (1 = use the voxel) or None when under ``min_fraction`` of the
+        voxels are bad. Below 2 % the bad voxels are the caps of grains cut by the faces too
+        thin to detect: masking them lowers the RMS centre error near the faces (e.g. 0.0013
+        -> 0.0009 d at d = 20) but, being chosen from the residual, biases the radii by
+        +0.1 to +0.4 %, so it is not done by default.
+    """
+    from scipy.ndimage import binary_dilation, gaussian_filter
+
+    r = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s,
+                     levels=(fit.void, fit.grain))
+    np.subtract(norm, r, out=r)
+    r *= np.float32(1.0 / (fit.grain - fit.void))
+    gaussian_filter(r, smooth, output=r, mode="nearest")
+    bad = np.abs(r) > level
+    del r
+    if bad.mean() < min_fraction:
+        return None
+    bad = binary_dilation(bad, iterations=grow)
+    return (~bad).view(np.uint8)
+
+
 # =========================================================================== pipeline
 
 @dataclass(frozen=True, eq=False)
@@ -1364,7 +1434,8 @@ def _merge_duplicates(cen, score, radius):
 
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
            levels=None, threshold=None, max_iter: int = 30, tol: float = 5e-3,
-           residual_pass: bool = True, backend=None, progress: bool = False) -> Detection:
+           residual_pass: bool = True, mask_unmodelled: bool = True, backend=None,
+           progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -1385,6 +1456,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         See :func:`refine`.
     residual_pass : bool
         Look for missed grains in the residual and refit.
+    mask_unmodelled : bool
+        Leave out voxels the sphere model cannot explain (a container wall or floor:
+        :func:`unmodelled_mask`) and refit; grains next to them are flagged
+        :data:`FLAG_UNMODELLED`.
     backend : str, optional
         FFT backend (:mod:`xct2kg.fft`).
     progress : bool
@@ -1466,6 +1541,19 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                      fit_radius=fit_radius, max_iter=max_iter, tol=tol,
                      levels=(fit.void, fit.grain), levels_first=False)
         log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
+    # an unmodelled phase (container wall, floor): mask it out and refit
+    mask = unmodelled_mask(norm, fit) if mask_unmodelled else None
+    if mask is not None:
+        info["masked_fraction"] = float(1.0 - mask.mean())
+        log(f"masking {100 * info['masked_fraction']:.2f} % unmodelled voxels, refit")
+        keep = fit.alive
+        cen, sc, added = fit.centres[keep], sc[keep], added[keep]
+        fit = refine(norm, cen, fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep])),
+                     blur=math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.01)), fit_radius=fit_radius,
+                     max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
+                     levels_first=False, mask=mask)
+        del mask
+        log(f"masked refit: {fit.n_iter} iterations, converged={fit.converged}")
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive
     if not alive.any():
@@ -1485,6 +1573,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     med = float(np.median(resid))
     flag[resid > max(1.25, 1.25 * med)] |= FLAG_POOR_FIT
     flag[added] |= FLAG_ADDED
+    if fit.masked is not None:
+        flag[fit.masked[alive] > 0.02] |= FLAG_UNMODELLED
     scale = grain - void
     blur_fit = math.sqrt(max(fit.s**2 - PV_VARIANCE, 0.0))
     if fit_radius:
