@@ -36,22 +36,52 @@ def ls_packing(cache: Path, n: int, growth_rate: float, seed: int,
     return res.packing
 
 
-def as_periodic(detected, truth):
-    """Detected grains of a rendered periodic box as a periodic packing.
+def periodic_plan(packing: Packing, voxels_per_diameter: float, halo_d: float = 1.5):
+    """Render plan of a periodic packing with a halo of its periodic images on every side.
 
-    The renderer tiles a whole periodic box exactly (voxel ``i`` covers ``[i-0.5, i+0.5)``, so
-    the box spans ``[-0.5, n-0.5)``) and draws the images of beads cut by the faces; the
-    detector keeps the grains whose centre is inside, one per bead. Both files use the same
-    voxel coordinates, so wrapping into the truth's periodic box ``[0, n)`` tessellates both
-    chains alike, with every bead. Non-periodic truth: returned unchanged.
+    The volume covers ``[-halo_d, L + halo_d]`` (bead diameters) so that every bead of the
+    box is seen at least ``halo_d`` diameters from a volume face, where detection is as
+    accurate as in the bulk (grains cut by a face are fitted less well).
     """
+    from synthetic.render import plan_render
+
+    L = np.asarray(packing.domain.lengths)
+    h = halo_d * float(packing.diameter)
+    return plan_render(packing, voxels_per_diameter=voxels_per_diameter, crop=(-h + 0 * L, L + h))
+
+
+def as_periodic(det, plan, packing: Packing) -> Packing:
+    """Detected grains of a :func:`periodic_plan` render as the periodic packing.
+
+    Centres are mapped back to packing units with the plan's affine map
+    (``position = voxel * voxel_size + origin``); the detections centred within a quarter
+    diameter of the box ``[0, L)`` are wrapped into it, and the copies of a bead on both
+    sides of a face (closer than half a diameter after wrapping) are merged, keeping the
+    higher ``score``. Radii and diameter come back in packing units too.
+    """
+    from scipy.spatial import cKDTree
+
     from xct2kg.packing import PeriodicBox
 
-    if not isinstance(truth.domain, PeriodicBox):
-        return detected
-    L = np.asarray(truth.domain.lengths)
-    pos = np.mod(np.asarray(detected.positions), L)
-    return detected.replace(positions=pos, domain=PeriodicBox(L))
+    L = np.asarray(packing.domain.lengths)
+    s = float(plan.voxel_size)
+    pos = np.asarray(det.centres)[:, ::-1] * s + np.asarray(plan.origin_xyz)
+    d = float(det.diameter) * s
+    near = np.all((pos >= -0.25 * d) & (pos < L + 0.25 * d), axis=1)
+    pos = np.mod(pos[near], L)
+    pos = np.where(pos >= L, pos - L, pos)
+    score = np.asarray(det.score, dtype=float)[near]
+    pairs = cKDTree(pos, boxsize=L).query_pairs(0.5 * d, output_type="ndarray")
+    keep = np.ones(len(pos), bool)
+    for i, j in pairs:
+        if keep[i] and keep[j]:
+            keep[j if score[i] >= score[j] else i] = False
+    return Packing(pos[keep], np.asarray(det.radii)[near][keep] * s, PeriodicBox(L),
+                   units=packing.units, diameter=d,
+                   extras={"score": score[keep], "flag": np.asarray(det.flag)[near][keep]},
+                   metadata={"source": {"kind": "xct2kg.detect on a periodic render"},
+                             "diameter_rel_uncertainty": det.diameter_std / det.diameter,
+                             "merged_copies": int((~keep).sum())})
 
 
 def write_markdown(path: Path, columns: dict, floatfmt: str = "{:.4g}") -> None:

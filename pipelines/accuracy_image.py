@@ -26,10 +26,11 @@ from pathlib import Path
 import numpy as np
 
 try:
-    from pipelines._common import (as_periodic, ls_packing, pyplot, save_figure,
-                                   write_tables)
+    from pipelines._common import (as_periodic, ls_packing, periodic_plan, pyplot,
+                                   save_figure, write_tables)
 except ImportError:  # run as a script
-    from _common import as_periodic, ls_packing, pyplot, save_figure, write_tables
+    from _common import (as_periodic, ls_packing, periodic_plan, pyplot, save_figure,
+                         write_tables)
 
 from tqdm.auto import tqdm
 
@@ -69,20 +70,18 @@ def one_case(packing, case, seed):
     """Render, detect and compare one case; returns a dict of measured figures."""
     from scipy.spatial import cKDTree
 
-    from synthetic.render import Imaging, plan_render, render, truth_packing
+    from synthetic.render import Imaging, render
     from xct2kg.detect import detect
 
-    plan = plan_render(packing, voxels_per_diameter=case["d"])
-    truth = truth_packing(plan)
+    plan = periodic_plan(packing, case["d"])
     vol = render(plan, imaging=Imaging(blur=case["blur"], snr=case["snr"], dtype="uint16"),
                  seed=seed)
     t0 = time.perf_counter()
     laguerre = case["cv"] > 0
     det = detect(vol, case["d"], blur=case["blur"], fit_radius=laguerre)
     seconds = time.perf_counter() - t0
-    found = as_periodic(det.to_packing(), truth)
-    if laguerre:
-        found = found.replace(diameter=None)
+    found = as_periodic(det, plan, packing)
+    truth = packing
     L = np.asarray(truth.domain.lengths)
     tree = cKDTree(np.mod(found.positions, L), boxsize=L)
     dist, idx = tree.query(np.mod(truth.positions, L))

@@ -29,9 +29,11 @@ from pathlib import Path
 import numpy as np
 
 try:
-    from pipelines._common import as_periodic, ls_packing, pyplot, save_figure, write_tables
+    from pipelines._common import (as_periodic, ls_packing, periodic_plan, pyplot,
+                                   save_figure, write_tables)
 except ImportError:  # run as a script
-    from _common import as_periodic, ls_packing, pyplot, save_figure, write_tables
+    from _common import (as_periodic, ls_packing, periodic_plan, pyplot, save_figure,
+                         write_tables)
 
 from tqdm.auto import tqdm
 
@@ -60,12 +62,13 @@ class Config:
 
 PRESETS = {
     # a handful of samples, for the test suite
-    "tiny": Config("tiny", n_ls=400, growth_rates=(0.5, 0.05), n_dem=0, frictions=(),
-                   xct=((0.05, 0.02, 12.0, 1.0, 10.0),), n_xct=250, n_boot=100),
+    "tiny": Config("tiny", n_ls=400, growth_rates=(0.5, 0.05), n_dem=300, frictions=(0.5,),
+                   xct=((0.05, 0.0, 12.0, 1.0, 10.0),), n_xct=250, n_boot=100,
+                   dem_kwargs={"container_diameter": 8.0}),
     "quick": Config("quick", n_ls=2000, growth_rates=(0.5, 0.15, 0.05, 0.015, 0.005),
                     n_dem=2000, frictions=(0.01, 0.5, 1e4),
                     xct=((0.5, 0.02, 14.0, 1.2, 8.0), (0.005, 0.01, 16.0, 1.0, 12.0)),
-                    n_xct=1000),
+                    n_xct=1000, dem_kwargs={"container_diameter": 12.0}),
     "full": Config("full", n_ls=10000,
                    growth_rates=tuple(float(g) for g in np.geomspace(0.5, 2e-5, 9)),
                    n_dem=9614, frictions=(1e-4, 0.01, 0.1, 0.5, 1.0, 1e4),
@@ -131,6 +134,10 @@ def dem_samples(cfg: Config, cache: Path, bar) -> list[dict]:
 
 
 def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
+    """Synthetic XCT: LS packing -> periodic render with an image halo -> detect -> stats.
+
+    The packing's own statistics (the truth chain) are reported beside the detected ones.
+    """
     from synthetic.render import Imaging, write_stack
     from xct2kg.detect import detect
     from xct2kg.stack import read_stack
@@ -139,28 +146,29 @@ def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
     for g, cv, vpd, blur, snr in cfg.xct:
         bar.set_postfix_str(f"XCT G={g:g} CV={cv:g} d={vpd:g}")
         src = cache / "ls" / f"ls_n{cfg.n_xct}_g{g:g}_cv{cv:g}_s{cfg.seed}.csv"
-        ls_packing(cache, cfg.n_xct, g, cfg.seed, polydispersity=cv)
+        packing = ls_packing(cache, cfg.n_xct, g, cfg.seed, polydispersity=cv)
         stem = f"xct_n{cfg.n_xct}_g{g:g}_cv{cv:g}_d{vpd:g}_b{blur:g}_snr{snr:g}_s{cfg.seed}"
         tif = cache / "xct" / f"{stem}.tif"
+        plan = periodic_plan(packing, vpd)
         if not tif.exists():
-            write_stack(read_packing(src), tif, vpd,
-                        imaging=Imaging(blur=blur, snr=snr, dtype="uint16"), seed=cfg.seed,
-                        progress=False)
+            write_stack(plan, tif, imaging=Imaging(blur=blur, snr=snr, dtype="uint16"),
+                        seed=cfg.seed, progress=False)
         centres = cache / "xct" / f"{stem}.centres.csv"
-        truth = cache / "xct" / f"{stem}.truth.csv"
         if not centres.exists():
-            stack = read_stack(tif)
-            det = detect(np.asarray(stack.data), vpd, blur=blur)
-            write_packing(as_periodic(det.to_packing(), read_packing(truth)), centres)
+            det = detect(np.asarray(read_stack(tif).data), vpd, blur=blur,
+                         fit_radius=cv > 0)
+            write_packing(as_periodic(det, plan, packing), centres)
+        lag = cv > 0
         out = cache / "stats" / f"{stem}.detected"
-        s = _stats(centres, out, cfg.n_boot, cfg.seed)
-        truth_out = cache / "stats" / f"{stem}.truth"
-        st = _stats(truth, truth_out, cfg.n_boot, cfg.seed)
+        s = _stats(centres, out, cfg.n_boot, cfg.seed, laguerre=lag)
+        truth_out = cache / "stats" / (src.stem + (".laguerre" if lag else ""))
+        st = _stats(src, truth_out, cfg.n_boot, cfg.seed, laguerre=lag)
         rows.append({"family": "XCT (synthetic)",
-                     "params": f"LS G={g:g} CV={cv:g}, d={vpd:g} vox, blur {blur:g}, SNR {snr:g}",
+                     "params": f"LS G={g:g} CV={cv:g}, d={vpd:g} vox, blur {blur:g}, SNR {snr:g}"
+                               + (", Laguerre" if lag else ""),
                      "packing": centres, "stats": out, "summary": s,
                      "truth_k": st.get("k"), "truth_phi": st.get("phi"),
-                     "command": _command(centres, out, cfg.n_boot, cfg.seed)})
+                     "command": _command(centres, out, cfg.n_boot, cfg.seed, laguerre=lag)})
         bar.update()
     return rows
 
