@@ -1327,13 +1327,25 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
     """
     from scipy.ndimage import binary_dilation, gaussian_filter
 
-    r = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s,
-                     levels=(fit.void, fit.grain))
-    np.subtract(norm, r, out=r)
-    r *= np.float32(1.0 / (fit.grain - fit.void))
-    gaussian_filter(r, smooth, output=r, mode="nearest")
-    bad = np.abs(r) > level
-    del r
+    nz = norm.shape[0]
+    cen = fit.centres[fit.alive]
+    rad = fit.radii[fit.alive]
+    halo = int(math.ceil(4 * smooth)) + 1
+    step = max(16, int(4e6 // max(1, norm.shape[1] * norm.shape[2])))  # ~16 MB slabs
+    bad = np.zeros(norm.shape, bool)
+    inv = np.float32(1.0 / (fit.grain - fit.void))
+    for z0 in range(0, nz, step):          # slab by slab: no full-volume temporaries
+        z1 = min(nz, z0 + step)
+        a0, a1 = max(0, z0 - halo), min(nz, z1 + halo)
+        near = (cen[:, 0] > a0 - rad - 6 * fit.s) & (cen[:, 0] < a1 + rad + 6 * fit.s)
+        shifted = cen[near] - np.array([a0, 0.0, 0.0])
+        r = render_model((a1 - a0,) + norm.shape[1:], shifted, rad[near], fit.s,
+                         levels=(fit.void, fit.grain))
+        np.subtract(norm[a0:a1], r, out=r)
+        r *= inv
+        gaussian_filter(r, smooth, output=r, mode="nearest")
+        bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
+        del r
     if bad.mean() < min_fraction:
         return None
     bad = binary_dilation(bad, iterations=grow)
