@@ -81,6 +81,7 @@ __all__ = [
     "PourParams",
     "pour",
     "pour_to_file",
+    "workdir_for",
     "sweep",
     "interior_region",
     "interior_phi",
