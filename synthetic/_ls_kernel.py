@@ -341,6 +341,17 @@ def _phi(rad, L):
 
 
 @njit(cache=True, error_model="numpy")
+def _morton3(x, y, z):
+    """Interleave the bits of three cell coordinates (< 2^21 each)."""
+    code = 0
+    for b in range(21):
+        code |= ((x >> b) & 1) << (3 * b)
+        code |= ((y >> b) & 1) << (3 * b + 1)
+        code |= ((z >> b) & 1) << (3 * b + 2)
+    return code
+
+
+@njit(cache=True, error_model="numpy")
 def _growth_k(rad, gr):
     """Relative growth rate ``kg`` with ``r_i(t) = r_i (1 + kg t)`` (``gr_i = kg r_i``)."""
     sr = 0.0
@@ -420,12 +431,13 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
         if nc == 1 and 2.0 * rmax >= L:
             status = ST_BOX
             break
-        # sort spheres by cell, copy into P
+        # sort spheres by the Morton (Z-order) code of their cell, copy into P: the 27
+        # cells of a neighbourhood then lie in few nearby stretches of memory
         for i in range(n):
             cz = min(max(int(pos[i, 2] / w), 0), nc - 1)
             cy = min(max(int(pos[i, 1] / w), 0), nc - 1)
             cx = min(max(int(pos[i, 0] / w), 0), nc - 1)
-            cidx[i] = (cz * nc + cy) * nc + cx
+            cidx[i] = _morton3(cx, cy, cz)
         perm = np.argsort(cidx, kind="mergesort")
         for k in range(n):
             i = perm[k]
