@@ -17,17 +17,21 @@ from synthetic.ls import (OVERLAP_TOL, LSSimulation, carnahan_starling,
                           lubachevsky_stillinger, random_start)
 from xct2kg.cli import main
 from xct2kg.packing import PeriodicBox, read_packing, write_packing
+from tests.conftest import periodic_volumes_by_qhull
 
 VMIN = 5 ** 1.25 / np.sqrt(2 * (29 + 13 * np.sqrt(5)))   # d^3, regular dodecahedron
 
 
 def _k_gamma(packing):
-    """Moment estimate k = (<V> - Vmin)^2 / var(V) of periodic Voronoi cells (freud)."""
-    freud = pytest.importorskip("freud")
+    """Moment estimate k = (<V> - Vmin)^2 / var(V) of periodic Voronoi cells.
+
+    Independent of the voro++ path of ``xct2kg stats``: scipy/qhull on the points plus
+    their periodic images. (freud was used here first, but segfaulted in a full-suite run
+    after LAMMPS had been loaded in the same process.)
+    """
     L = packing.domain.lengths[0]
-    box = freud.box.Box.cube(L)
-    vol = freud.locality.Voronoi().compute((box, packing.positions - L / 2)).volumes
-    assert vol.sum() == pytest.approx(L ** 3, rel=1e-6)    # freud works in float32
+    vol = periodic_volumes_by_qhull(np.mod(packing.positions, L), L)
+    assert vol.sum() == pytest.approx(L ** 3, rel=1e-9)
     return (vol.mean() - VMIN) ** 2 / vol.var()
 
 

@@ -7,7 +7,7 @@ from xct2kg import kgamma as kg
 from xct2kg.errors import InputError
 from xct2kg.packing import Box, Cylinder, Packing, PeriodicBox, read_xyzd
 from xct2kg.voronoi import cell_volumes
-from tests.conftest import REFERENCE_XYZD
+from tests.conftest import REFERENCE_XYZD, periodic_volumes_by_qhull
 
 
 @pytest.fixture(scope="module")
@@ -85,31 +85,12 @@ def test_fcc_lattice_cells_are_rhombic_dodecahedra():
     assert kg.k_moment(v) == np.inf  # reported as infinite, not a crash
 
 
-def _periodic_volumes_by_qhull(pos, L, pad=3.0):
-    """Independent periodic Voronoi volumes: scipy/qhull on the points plus their images."""
-    from scipy.spatial import ConvexHull, Voronoi
-
-    n = len(pos)
-    shifts = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1)
-                       for k in (-1, 0, 1)]) * L
-    allp = (pos[None] + shifts[:, None]).reshape(-1, 3)
-    keep = np.flatnonzero(np.all((allp > -pad) & (allp < L + pad), axis=1))
-    vor = Voronoi(allp[keep])
-    where = {g: i for i, g in enumerate(keep)}
-    centre = int(np.flatnonzero((shifts == 0).all(axis=1))[0]) * n
-    out = np.empty(n)
-    for i in range(n):
-        region = vor.regions[vor.point_region[where[centre + i]]]
-        out[i] = ConvexHull(vor.vertices[region]).volume
-    return out
-
-
 def test_reference_packing_phi_and_k_against_qhull(reference, reference_cells):
     # True diameter 1 (see xct2kg/data README trap): phi = N pi/6 / L^3.
     L = reference.domain.lengths[0]
     v = reference_cells.volume
     assert kg.VS_D3 / v.mean() == pytest.approx(0.64648, abs=5e-6)
-    vq = _periodic_volumes_by_qhull(np.mod(reference.positions, L), L)
+    vq = periodic_volumes_by_qhull(np.mod(reference.positions, L), L)
     k_ours, k_qhull = kg.k_moment(v), kg.k_moment(vq)
     assert k_ours == pytest.approx(k_qhull, rel=5e-3)  # the issue's 0.5 %
     assert k_ours == pytest.approx(14.792, abs=0.001)  # what both give (not 14.74, see README)
