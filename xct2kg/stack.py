@@ -77,6 +77,20 @@ def _tag_voxel_size(tif) -> tuple[tuple[float, float, float] | None, str | None]
     return (float(dz), float(dy), float(dx)), unit
 
 
+def _declared_pages(tif) -> int | None:
+    """Number of z slices the file's ImageJ or shaped metadata says it holds, if any."""
+    try:
+        if tif.is_imagej and tif.imagej_metadata and "images" in tif.imagej_metadata:
+            return int(tif.imagej_metadata["images"])
+        if tif.is_shaped and tif.shaped_metadata:
+            shp = tif.shaped_metadata[0].get("shape")
+            if shp and len(shp) >= 3:
+                return int(np.prod(shp[:-2]))
+    except Exception:  # metadata we cannot interpret: do not guess
+        return None
+    return None
+
+
 def read_stack(path: str | Path, sidecar: str | Path | None = None) -> Stack:
     """Open a TIFF stack lazily.
 
@@ -103,18 +117,37 @@ def read_stack(path: str | Path, sidecar: str | Path | None = None) -> Stack:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
+    import logging
+
+    # tifffile logs (not raises) what it cannot parse; we turn that into one clear error,
+    # so its messages are held back while the header is read.
+    log = logging.getLogger("tifffile")
+    level = log.level
+    log.setLevel(logging.CRITICAL + 1)
     try:
-        tif = tifffile.TiffFile(path)
-    except (tifffile.TiffFileError, ValueError, OSError) as exc:
-        raise InputError(f"{path}: not a readable TIFF ({exc})") from None
-    with tif:
-        series = tif.series[0]
-        shape = tuple(series.shape)
-        tag_vs, unit = _tag_voxel_size(tif)
+        try:
+            tif = tifffile.TiffFile(path)
+        except (tifffile.TiffFileError, ValueError, OSError) as exc:
+            raise InputError(f"{path}: not a readable TIFF ({exc})") from None
+        with tif:
+            series = tif.series[0]
+            shape = tuple(series.shape)
+            tag_vs, unit = _tag_voxel_size(tif)
+            declared = _declared_pages(tif)
+            n_pages = len(tif.pages)
+    finally:
+        log.setLevel(level)
+    if declared is not None and n_pages < declared:
+        raise InputError(f"{path}: truncated TIFF ({n_pages} of {declared} slices readable)")
     try:
         data = tifffile.memmap(path, mode="r")
     except (ValueError, OSError):
-        data = tifffile.imread(path)
+        try:
+            data = tifffile.imread(path)
+        except (tifffile.TiffFileError, ValueError, OSError, IndexError) as exc:
+            raise InputError(f"{path}: truncated or unreadable TIFF data "
+                             f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+                             ) from None
     data = np.squeeze(data) if data.ndim > 3 else data
     if data.ndim == 2:
         data = data[None]
