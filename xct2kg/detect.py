@@ -1412,21 +1412,26 @@ class Detection:
         """The detected grains with centres inside the volume as a :class:`Packing`.
 
         Positions are x, y, z in voxels, the domain the volume's box
-        ``[-0.5, n - 0.5]`` per axis, extras ``score``, ``flag``, ``residual``.
+        ``[-0.5, n - 0.5]`` per axis, extras ``score``, ``flag``, ``residual`` and
+        ``centre_error`` (per-coordinate RMS standard error of the centre, voxels: the
+        statistics' uncertainty budget uses it); ``metadata["diameter_rel_uncertainty"]``.
         """
         from .packing import Box, Packing
 
         m = self.inside
         nz, ny, nx = self.shape
         meta = {"source": {"kind": "xct2kg.detect", **{k: v for k, v in self.info.items()
-                                                         if isinstance(v, (int, float, str))}}}
+                                                         if isinstance(v, (int, float, str))}},
+                "diameter_rel_uncertainty": float(self.diameter_std / self.diameter)}
         if metadata:
             meta.update(metadata)
         return Packing(positions=self.centres[m][:, ::-1], radii=self.radii[m],
                        domain=Box((-0.5, -0.5, -0.5), (nx - 0.5, ny - 0.5, nz - 0.5)),
                        units="voxel", diameter=self.diameter,
                        extras={"score": self.score[m], "flag": self.flag[m],
-                               "residual": self.residual[m]},
+                               "residual": self.residual[m],
+                               "centre_error": np.sqrt(np.mean(self.centre_std[m] ** 2,
+                                                               axis=1))},
                        voxel_size=voxel_size, metadata=meta)
 
 

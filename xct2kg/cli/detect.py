@@ -19,6 +19,11 @@ def add_common(p):
     p.add_argument("--threshold", type=float, help="correlation threshold (default adaptive)")
     p.add_argument("--fft", choices=("auto", "scipy", "pyfftw"), default="auto",
                    help="FFT backend (default: the faster on this machine, measured once)")
+    p.add_argument("--chunk-slices", type=int, metavar="N",
+                   help="out-of-core: detect in z slabs of N slices (plus halos) scheduled by "
+                        "dask, for stacks larger than memory (default: whole volume)")
+    p.add_argument("--scheduler", choices=("threads", "processes", "synchronous"),
+                   default="threads", help="dask scheduler for --chunk-slices (threads)")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
 
 
@@ -146,13 +151,31 @@ def run_detection(args):
     if data.ndim != 3:
         raise InputError(f"{args.stack}: need a 3-D stack, got shape {data.shape}")
     crop = parse_crop(args.crop, data.shape)
-    arr = read_array(data, crop)
-    if not args.quiet:
-        print(f"detect: {args.stack} {'x'.join(map(str, arr.shape))} {arr.dtype}",
-              file=sys.stderr)
-    det = detect(arr, diameter, blur=args.blur, fit_radius=args.fit_radius,
-                 threshold=args.threshold, backend=None if args.fft == "auto" else args.fft,
-                 progress=not args.quiet)
+    chunk = getattr(args, "chunk_slices", None)
+    if chunk is not None and chunk < 1:
+        raise InputError(f"--chunk-slices must be >= 1, got {chunk}")
+    backend = None if args.fft == "auto" else args.fft
+    if chunk:
+        from ..chunked import detect_chunked
+
+        arr = data[tuple(crop)] if crop else data  # stays a lazy memmap view
+        if not args.quiet:
+            print(f"detect: {args.stack} {'x'.join(map(str, arr.shape))} {arr.dtype}, "
+                  f"slabs of {chunk} slices ({args.scheduler})", file=sys.stderr)
+        source = arr
+        if args.scheduler == "processes" and not crop and Path(args.stack).is_file():
+            source = str(args.stack)  # workers memory-map the file themselves
+        det = detect_chunked(source, diameter, chunk_slices=chunk, scheduler=args.scheduler,
+                             blur=1.0 if args.blur is None else args.blur,
+                             fit_radius=args.fit_radius, threshold=args.threshold,
+                             backend=backend, progress=not args.quiet)
+    else:
+        arr = read_array(data, crop)
+        if not args.quiet:
+            print(f"detect: {args.stack} {'x'.join(map(str, arr.shape))} {arr.dtype}",
+                  file=sys.stderr)
+        det = detect(arr, diameter, blur=args.blur, fit_radius=args.fit_radius,
+                     threshold=args.threshold, backend=backend, progress=not args.quiet)
     offset = np.array([s.start for s in crop], float) if crop else np.zeros(3)
     pk = det.to_packing(voxel_size=voxel_size, metadata={
         "source": {"kind": "xct2kg.detect", "stack": str(getattr(args, "stack_label", None)

@@ -1,0 +1,85 @@
+"""Chunked (dask, z slabs with halos) detection against the whole-volume detection."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from xct2kg.chunked import detect_chunked, plan_slabs
+from xct2kg.detect import FLAG_OUTSIDE, detect
+
+
+@pytest.fixture(scope="module")
+def volume():
+    from synthetic.ls import lubachevsky_stillinger
+    from synthetic.render import Imaging, plan_render, render
+
+    plan = plan_render(lubachevsky_stillinger(300, 0.05, seed=3).packing, 12.0)
+    vol = render(plan, imaging=Imaging(blur=1.0, snr=10.0, dtype="uint16"), seed=3)
+    return vol, plan.centres_zyx
+
+
+def test_plan_covers_every_slice_once():
+    slabs = plan_slabs(100, 30, 10, min_read=37)
+    cores = [z for c0, c1, _, _ in slabs for z in range(c0, c1)]
+    assert cores == list(range(100))
+    for c0, c1, r0, r1 in slabs:
+        assert r0 <= max(0, c0 - 10) and r1 >= min(100, c1 + 10) and r1 - r0 >= 37
+
+
+@pytest.mark.parametrize("scheduler", ["threads", "synchronous"])
+def test_chunked_equals_whole_volume(volume, scheduler, tmp_path):
+    volume, truth = volume
+    whole = detect(volume, 12.0, blur=1.0)
+    chunked = detect_chunked(volume, 12.0, chunk_slices=24, scheduler=scheduler)
+    assert len(chunked.info["slabs"]) >= 3
+    a = whole.centres[(whole.flag & FLAG_OUTSIDE) == 0]
+    b = chunked.centres[(chunked.flag & FLAG_OUTSIDE) == 0]
+    assert len(a) == len(b)  # same grains, each owned by exactly one slab
+    dist, _ = cKDTree(a).query(b)
+    err_whole = np.sqrt(np.mean(cKDTree(truth).query(a)[0] ** 2))
+    err_chunk = np.sqrt(np.mean(cKDTree(truth).query(b)[0] ** 2))
+    print(f"\n{len(a)} grains, {len(chunked.info['slabs'])} slabs: chunked - whole max "
+          f"{dist.max():.2e} voxel, RMS {np.sqrt(np.mean(dist**2)):.2e}; error vs truth RMS "
+          f"{err_chunk:.4f} (chunked) vs {err_whole:.4f} (whole) voxel; diameter "
+          f"{chunked.diameter:.5f} vs {whole.diameter:.5f}")
+    # Not bit-equal: each slab fits its own common radius, blur and levels, and the fit
+    # stops at a 5e-3 voxel step tolerance; the differences must stay at that level, well
+    # below the detector's own error, and not make the result worse.
+    assert np.sqrt(np.mean(dist**2)) < 0.01 and dist.max() < 0.03
+    assert err_chunk < 1.05 * err_whole
+    assert chunked.diameter == pytest.approx(whole.diameter, rel=5e-4)
+
+
+def test_chunked_from_a_stack_file(volume, tmp_path):
+    import tifffile
+
+    volume, _ = volume
+    path = tmp_path / "v.tif"
+    tifffile.imwrite(path, volume, imagej=True)
+    det = detect_chunked(path, 12.0, chunk_slices=30, scheduler="synchronous")
+    ref = detect_chunked(volume, 12.0, chunk_slices=30, scheduler="synchronous")
+    np.testing.assert_allclose(det.centres, ref.centres, rtol=0, atol=1e-9)
+
+
+def test_cli_detect_chunked_matches_whole(volume, tmp_path):
+    import tifffile
+
+    from xct2kg.cli import main
+    from xct2kg.packing import read_packing
+
+    vol, _ = volume
+    path = tmp_path / "v.tif"
+    tifffile.imwrite(path, vol, imagej=True)
+    assert main(["detect", str(path), "--diameter", "12", "--out", str(tmp_path / "w.csv"),
+                 "--quiet"]) == 0
+    assert main(["detect", str(path), "--diameter", "12", "--chunk-slices", "30",
+                 "--scheduler", "synchronous", "--out", str(tmp_path / "c.csv"),
+                 "--quiet"]) == 0
+    w, c = read_packing(tmp_path / "w.csv"), read_packing(tmp_path / "c.csv")
+    assert w.n == c.n
+    assert np.sqrt(np.mean(cKDTree(w.positions).query(c.positions)[0] ** 2)) < 0.01
+    # the per-grain centre error and the diameter uncertainty reach the statistics
+    assert "centre_error" in c.extras and np.all(c.extras["centre_error"] > 0)
+    assert 0 < c.metadata["diameter_rel_uncertainty"] < 1e-2
+    assert main(["detect", str(path), "--diameter", "12", "--chunk-slices", "0",
+                 "--out", str(tmp_path / "x.csv"), "--quiet"]) == 2
