@@ -43,6 +43,10 @@ from xct2kg.packing import read_packing, write_packing
 from xct2kg.report import write_stats
 
 
+#: LS packings denser than this have begun to crystallise (random close packing ~0.64).
+CRYSTAL_PHI = 0.645
+
+
 @dataclass(frozen=True)
 class Config:
     """Sizes of one run (N, growth rates, frictions, XCT subset)."""
@@ -271,10 +275,10 @@ def figures(rows: list[dict], out: Path) -> None:
                        for r in np.array(rows, dtype=object)[sel]])
         yerr = np.abs(ci.T - ks[sel])
         ax.errorbar(phis[sel], ks[sel], yerr=yerr, fmt="o", color=col, label=fam, ms=5)
-    cryst = np.array([r["family"] == "LS" for r in rows]) & (phis > 0.64)
+    cryst = np.array([r["family"] == "LS" for r in rows]) & (phis > CRYSTAL_PHI)
     if cryst.any():
         ax.plot(phis[cryst], ks[cryst], "s", mfc="none", mec="r", ms=11,
-                label="LS, phi > 0.64 (crystallising)")
+                label=f"LS, phi > {CRYSTAL_PHI} (crystallising)")
     ax.axhspan(11, 15, color="0.92", label="paper: k in 11..15")
     ax.axhline(13, color="k", lw=0.6)
     ax.set_xlabel("phi")
@@ -319,16 +323,19 @@ def verdicts(rows: list[dict]) -> list[str]:
     out.append(f"k ~ 13: median k = {med:.2f} ({'YES' if abs(med - 13) <= 1.5 else 'NO'}, "
                f"|median - 13| {'<=' if abs(med - 13) <= 1.5 else '>'} 1.5)")
     ls = np.array([r["family"] == "LS" for r in rows]) & fin
-    dense = ls & (phis > 0.64)
+    dense = ls & (phis > CRYSTAL_PHI)
     rest = ls & (phis <= 0.64)
     if dense.any() and rest.any():
         drop = ks[dense].min() < ks[rest].min() - 1
         out.append(f"k drops above phi 0.64 (LS): {'YES' if drop else 'NO'} -- min k above "
-                   f"{ks[dense].min():.2f} vs below {ks[rest].min():.2f}")
+                   f"{CRYSTAL_PHI}: {ks[dense].min():.2f} vs at or below 0.64: "
+                   f"{ks[rest].min():.2f}")
     else:
-        out.append("k drops above phi 0.64 (LS): NOT TESTED -- no LS sample on both sides "
-                   f"(LS phi {np.nanmin(phis[ls]) if ls.any() else np.nan:.3f}.."
-                   f"{np.nanmax(phis[ls]) if ls.any() else np.nan:.3f})")
+        out.append(f"k drops above phi 0.64 (LS): NOT TESTED -- no LS sample above "
+                   f"{CRYSTAL_PHI}, where LS packings crystallise (LS phi "
+                   f"{np.nanmin(phis[ls]) if ls.any() else np.nan:.3f}.."
+                   f"{np.nanmax(phis[ls]) if ls.any() else np.nan:.3f}; --full grows down to "
+                   f"G = 2e-5)")
     n = np.array([r["summary"]["n_used"] for r in rows], dtype=float)
     crit = 1.36 / np.sqrt(n)
     small = np.nanmax(ksd / crit)
