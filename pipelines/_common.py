@@ -116,5 +116,20 @@ def pyplot():
 
 
 def save_figure(fig, path: Path) -> None:
+    """Write ``fig`` as a PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+
+
+def pipeline_parser(doc: str, full_help: str):
+    """The arguments every accuracy pipeline takes: ``--out``, ``--cache``, ``--full``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True, help="output directory")
+    ap.add_argument("--cache", type=Path, help="packing cache (default OUT/cache)")
+    ap.add_argument("--full", action="store_true", help=full_help)
+    return ap

@@ -17,15 +17,15 @@ Default: N = 2000, 2 seeds, 3 realisations (a few minutes on 2 cores); ``--full`
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
 try:
-    from pipelines._common import ls_packing, pyplot, save_figure, write_tables
+    from pipelines._common import (ls_packing, pipeline_parser, pyplot, save_figure,
+                                   write_tables)
 except ImportError:  # run as a script
-    from _common import ls_packing, pyplot, save_figure, write_tables
+    from _common import ls_packing, pipeline_parser, pyplot, save_figure, write_tables
 
 from tqdm.auto import tqdm
 
@@ -123,14 +123,10 @@ def plot(path, rows, crow):
     b.set_ylabel("c  (var_obs - var_0 = c eps^2 d^6)")
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--cache", type=Path, help="packing cache (default OUT/cache)")
-    ap.add_argument("--full", action="store_true", help="N = 10000, 3 seeds, 5 realisations")
+    ap = pipeline_parser(__doc__, "N = 10000, 3 seeds, 5 realisations")
     args = ap.parse_args(argv)
     n, seeds, real = (10000, (1, 2, 3), 5) if args.full else (2000, (1, 2), 3)
     res = run(args.out, n, seeds, real, args.cache or args.out / "cache")

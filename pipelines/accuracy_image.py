@@ -18,7 +18,6 @@ SNR {3, 5, 10, 30} x CV {0, 0.02, 0.05} on N = 2000 (hours).
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import time
 from pathlib import Path
@@ -26,11 +25,11 @@ from pathlib import Path
 import numpy as np
 
 try:
-    from pipelines._common import (as_periodic, ls_packing, periodic_plan, pyplot,
-                                   save_figure, write_tables)
+    from pipelines._common import (as_periodic, ls_packing, periodic_plan, pipeline_parser,
+                                   pyplot, save_figure, write_tables)
 except ImportError:  # run as a script
-    from _common import (as_periodic, ls_packing, periodic_plan, pyplot, save_figure,
-                         write_tables)
+    from _common import (as_periodic, ls_packing, periodic_plan, pipeline_parser, pyplot,
+                         save_figure, write_tables)
 
 from tqdm.auto import tqdm
 
@@ -134,16 +133,12 @@ def plot(path, rows):
     axes[0].set_ylabel("k_measured / k_true")
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--cache", type=Path, help="packing cache (default OUT/cache)")
-    ap.add_argument("--full", action="store_true", help="the whole grid on N = 2000")
+    ap = pipeline_parser(__doc__, "the whole grid on N = 2000")
     args = ap.parse_args(argv)
-    rows = run(args.out, 2000 if args.full else 500, args.full, args.cache or args.out / "cache")
+    run(args.out, 2000 if args.full else 500, args.full, args.cache or args.out / "cache")
     print((args.out / "accuracy_image.md").read_text())
 
 

@@ -19,15 +19,15 @@ Default: N = 2000, CV in {0, 0.01, 0.02, 0.03, 0.05, 0.10, 0.20}, 2 seeds, G = 0
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
 try:
-    from pipelines._common import ls_packing, pyplot, save_figure, write_tables
+    from pipelines._common import (ls_packing, pipeline_parser, pyplot, save_figure,
+                                   write_tables)
 except ImportError:  # run as a script
-    from _common import ls_packing, pyplot, save_figure, write_tables
+    from _common import ls_packing, pipeline_parser, pyplot, save_figure, write_tables
 
 from tqdm.auto import tqdm
 
@@ -86,15 +86,11 @@ def plot(path, cols):
     ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--cache", type=Path, help="packing cache (default OUT/cache)")
+    ap = pipeline_parser(__doc__, "N = 10000, 3 seeds")
     ap.add_argument("--growth-rate", type=float, default=0.002)
-    ap.add_argument("--full", action="store_true", help="N = 10000, 3 seeds")
     args = ap.parse_args(argv)
     n, seeds = (10000, (1, 2, 3)) if args.full else (2000, (1, 2))
     cols = run(args.out, n, seeds, CVS, args.growth_rate, args.cache or args.out / "cache")

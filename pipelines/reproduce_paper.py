@@ -38,7 +38,7 @@ except ImportError:  # run as a script
 from tqdm.auto import tqdm
 
 from xct2kg import kgamma as kg
-from xct2kg.io import read_table, write_json
+from xct2kg.io import write_json
 from xct2kg.packing import read_packing, write_packing
 from xct2kg.report import write_stats
 
@@ -217,7 +217,6 @@ def figures(rows: list[dict], out: Path) -> None:
     fig.suptitle("Fig. 1: Voronoi volume distributions of all samples")
     fig.tight_layout()
     save_figure(fig, out / "fig1_pV.png")
-    plt.close(fig)
 
     # (2) collapse in x, kGamma k = 13 and dashed 9 / 18
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -240,7 +239,6 @@ def figures(rows: list[dict], out: Path) -> None:
     fig.suptitle("Fig. 2: collapse on the kGamma law")
     fig.tight_layout()
     save_figure(fig, out / "fig2_collapse.png")
-    plt.close(fig)
 
     # (3) loosest and densest samples against their no-fit kGamma
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -263,7 +261,6 @@ def figures(rows: list[dict], out: Path) -> None:
     fig.suptitle("Fig. 3: single samples against their no-fit kGamma")
     fig.tight_layout()
     save_figure(fig, out / "fig3_single.png")
-    plt.close(fig)
 
     # (4) k vs phi by family, crystallising LS marked
     fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -287,7 +284,6 @@ def figures(rows: list[dict], out: Path) -> None:
     fig.suptitle("Fig. 4: k vs phi")
     fig.tight_layout()
     save_figure(fig, out / "fig4_k_phi.png")
-    plt.close(fig)
 
     # (5) sigma_V vs phi with (Vs/phi - Vmin)/sqrt(13)
     fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -305,7 +301,6 @@ def figures(rows: list[dict], out: Path) -> None:
     fig.suptitle("Fig. 5: sigma_V vs phi")
     fig.tight_layout()
     save_figure(fig, out / "fig5_sigma_phi.png")
-    plt.close(fig)
 
 
 def verdicts(rows: list[dict]) -> list[str]:
