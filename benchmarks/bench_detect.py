@@ -60,22 +60,14 @@ def make_case(size, diameter, blur, snr, seed=1, offset=(0.37, 1.71, 2.93)):
 
 def score(det, truth, shape, d):
     """Detection rate, false positives and RMS errors (units of d) by distance to faces."""
-    from scipy.spatial import cKDTree
+    from synthetic.score import score_detection
 
-    shape = np.asarray(shape, float)
-    c = det.centres[det.inside]
-    dist_t = np.minimum(truth + 0.5, shape - 0.5 - truth).min(axis=1)
-    need = dist_t >= 0.5 * d
-    dd, ii = cKDTree(c).query(truth)
-    found = dd < 0.25 * d
-    fp_d, _ = cKDTree(truth).query(c)
-    err = c[ii] - truth
-    out = {"n_truth_needed": int(need.sum()), "n_found_needed": int((found & need).sum()),
-           "false_positives": int((fp_d > 0.25 * d).sum()), "n_detected_inside": int(len(c))}
-    for name, lo, hi in (("rms_ge_d", 1.0, np.inf), ("rms_half_to_d", 0.5, 1.0)):
-        m = found & (dist_t >= lo * d) & (dist_t < hi * d)
-        out[name] = float(np.sqrt((err[m] ** 2).sum(axis=1).mean()) / d) if m.any() else None
-        out["n_" + name] = int(m.sum())
+    r = score_detection(det.centres[det.inside], truth, shape, d)
+    out = {"n_truth_needed": r["n_needed"], "n_found_needed": r["n_found"],
+           "false_positives": r["false_pos"], "n_detected_inside": r["n_detected"]}
+    for name, band in (("rms_ge_d", "inner"), ("rms_half_to_d", "band")):
+        out[name] = None if np.isnan(r[f"rms_{band}"]) else r[f"rms_{band}"]
+        out["n_" + name] = r[f"n_{band}"]
     return out
 
 

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from xct2kg import detect as D
 from xct2kg.errors import InputError
+from synthetic.score import score_detection
 
 REF = D.__file__.replace("detect.py", "data/baranau_ls_N10000.xyzd")
 
@@ -37,21 +38,10 @@ def make_case(size, diameter, blur, snr, seed=1, offset=(0.37, 1.71, 2.93)):
 
 
 def evaluate(det, truth, shape, d):
-    shape = np.asarray(shape, float)
-    c = det.centres[det.inside]
-    dist_t = np.minimum(truth + 0.5, shape - 0.5 - truth).min(axis=1)
-    need = dist_t >= 0.5 * d
-    dd, ii = cKDTree(c).query(truth)
-    found = dd < 0.25 * d
-    fp, _ = cKDTree(truth).query(c)
-    err = c[ii] - truth
-    res = {"missed": int((need & ~found).sum()), "n_needed": int(need.sum()),
-           "false_pos": int((fp > 0.25 * d).sum())}
-    for name, lo, hi in (("inner", 1.0, np.inf), ("band", 0.5, 1.0)):
-        m = found & (dist_t >= lo * d) & (dist_t < hi * d)
-        res[name] = float(np.sqrt((err[m] ** 2).sum(axis=1).mean()) / d)
-        res["n_" + name] = int(m.sum())
-    return res
+    r = score_detection(det.centres[det.inside], truth, shape, d)
+    return {"missed": r["n_needed"] - r["n_found"], "n_needed": r["n_needed"],
+            "false_pos": r["false_pos"], "inner": r["rms_inner"], "n_inner": r["n_inner"],
+            "band": r["rms_band"], "n_band": r["n_band"]}
 
 
 def report(name, res, d, blur, snr, det):

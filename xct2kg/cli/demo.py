@@ -33,8 +33,6 @@ def run(args) -> int:
     import time
     from pathlib import Path
 
-    import numpy as np
-    from scipy.spatial import cKDTree
 
     from ..errors import InputError
     from ..io import atomic_dir, write_json
@@ -78,16 +76,9 @@ def run(args) -> int:
         summary = analyse(ns, det, pk, volume, tmp / "analysis", progress=False)
         # 4. compare with the truth (every rendered sphere, periodic images included)
         d = plan.voxels_per_diameter
-        truth = plan.centres_zyx
-        shape = np.array(volume.shape, float)
-        c = det.centres[det.inside]
-        dist_t = np.minimum(truth + 0.5, shape - 0.5 - truth).min(axis=1)
-        need = dist_t >= 0.5 * d
-        dd, ii = cKDTree(c).query(truth)
-        found = dd < 0.25 * d
-        fp, _ = cKDTree(truth).query(c)
-        inner = found & (dist_t >= d)
-        rms = float(np.sqrt(((c[ii[inner]] - truth[inner]) ** 2).sum(axis=1).mean()) / d)
+        from synthetic.score import score_detection
+
+        sc = score_detection(det.centres[det.inside], plan.centres_zyx, volume.shape, d)
         from ..detect import cramer_rao_rms
 
         res = {
@@ -95,9 +86,9 @@ def run(args) -> int:
             "stack_shape_zyx": list(plan.shape), "d_true_voxels": d,
             "d_fitted_voxels": det.diameter, "d_fitted_std": det.diameter_std,
             "d_contact_peak_voxels": det.info.get("diameter_gr"),
-            "found": int((found & need).sum()), "needed": int(need.sum()),
-            "false_positives": int((fp > 0.25 * d).sum()),
-            "rms_centre_error_d": rms, "n_rms": int(inner.sum()),
+            "found": sc["n_found"], "needed": sc["n_needed"],
+            "false_positives": sc["false_pos"],
+            "rms_centre_error_d": sc["rms_inner"], "n_rms": sc["n_inner"],
             "cramer_rao_isolated_d": cramer_rao_rms(d, args.blur, args.snr),
             "detect_seconds": t_det,
             "k": summary.get("k"), "k_ci95": summary.get("k_ci95"),
@@ -112,7 +103,8 @@ def run(args) -> int:
     print(f"  detection: {res['found']}/{res['needed']} grains found, "
           f"{res['false_positives']} false positives, d fitted {det.diameter:.3f} "
           f"+- {det.diameter_std:.3f} voxels (true {d:.3f}), in {t_det:.1f} s")
-    print(f"  centre error: RMS {rms:.5f} d over {res['n_rms']} grains >= d from the faces "
+    print(f"  centre error: RMS {res['rms_centre_error_d']:.5f} d over {res['n_rms']} grains "
+          f">= d from the faces "
           f"(Cramer-Rao bound of an isolated sphere {res['cramer_rao_isolated_d']:.5f} d)")
     k = res["k"]
     print(f"  kGamma: k = {k:.2f} (95 % bootstrap interval {ci[0]:.2f} - {ci[1]:.2f}), "
