@@ -61,6 +61,7 @@ __all__ = [
     "truth_packing",
     "write_stack",
     "stack_paths",
+    "write_stack_files",
     "STACK_FORMAT",
 ]
 
@@ -920,8 +921,6 @@ def write_stack(packing_or_plan, path, voxels_per_diameter: float | None = None,
     dict
         The ``STACK.json`` content.
     """
-    import tifffile
-
     plan = packing_or_plan if isinstance(packing_or_plan, RenderPlan) else \
         plan_render(packing_or_plan, voxels_per_diameter, **plan_kwargs)
     im = imaging or Imaging()
@@ -949,10 +948,41 @@ def write_stack(packing_or_plan, path, voxels_per_diameter: float | None = None,
             "seed": int(seed), "imaging": im.to_json(), "geometry": plan.to_json(),
             "chunk_slices": chunk, "truth": paths["truth_csv"].name,
             "source": source or {}, "version": __version__}
-    dtype = np.dtype(im.dtype)
+    blocks = (block for _, block in iter_chunks(plan, im, seed, chunk, progress))
+    write_stack_files(plan, paths, meta, blocks, (min(im.grey.values()), max(im.grey.values())))
+    return meta
+
+
+def write_stack_files(plan: RenderPlan, paths: dict, meta: dict, blocks,
+                      display_range: tuple[float, float]) -> None:
+    """Write rendered blocks as ``STACK.tif``, then the truth table and ``STACK.json``.
+
+    The one writer of every rendered stack (:func:`write_stack` and the scanner mode,
+    :func:`synthetic.scanner.write_ct_stack`); each file is written atomically.
+
+    Parameters
+    ----------
+    plan : RenderPlan
+        Geometry (shape, voxel size, truth).
+    paths : dict
+        :func:`stack_paths` of the output.
+    meta : dict
+        ``STACK.json`` content; must hold ``dtype`` and ``units``. ``meta["tiff"]`` is set
+        here (``"imagej"`` or ``"bigtiff"``).
+    blocks : iterable of ``(k, ny, nx)`` arrays
+        Consecutive slabs of the volume, in z order, of ``meta["dtype"]``.
+    display_range : (min, max)
+        ImageJ display range (grey units).
+    """
+    import tifffile
+
+    nz, ny, nx = plan.shape
+    s = plan.voxel_size
+    units = meta["units"]
+    dtype = np.dtype(meta["dtype"])
 
     def pages():
-        for _, block in iter_chunks(plan, im, seed, chunk, progress):
+        for block in blocks:
             for k in range(block.shape[0]):
                 yield block[k:k + 1]
 
@@ -965,8 +995,8 @@ def write_stack(packing_or_plan, path, voxels_per_diameter: float | None = None,
                 tw.write(pages(), shape=(nz, ny, nx), dtype=dtype,
                          resolution=(1.0 / s, 1.0 / s),
                          metadata={"spacing": s, "unit": ij_unit, "axes": "ZYX",
-                                   "min": float(min(im.grey.values())),
-                                   "max": float(max(im.grey.values()))})
+                                   "min": float(display_range[0]),
+                                   "max": float(display_range[1])})
         else:  # past ImageJ's 4 GiB: BigTIFF, voxel size in the tags and the description
             with tifffile.TiffWriter(tmp, bigtiff=True) as tw:
                 tw.write(pages(), shape=(nz, ny, nx), dtype=dtype,
@@ -974,4 +1004,3 @@ def write_stack(packing_or_plan, path, voxels_per_diameter: float | None = None,
                          metadata={"axes": "ZYX", "spacing": s, "unit": units})
     write_packing(truth_packing(plan), paths["truth_csv"])
     write_json(paths["json"], meta)
-    return meta

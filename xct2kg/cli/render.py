@@ -49,6 +49,44 @@ def add_parser(subparsers):
     p.add_argument("--box", type=float, nargs=3, metavar=("LX", "LY", "LZ"),
                    help=".xyzd only: periodic box lengths (default: read the .nfo)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    ct = p.add_argument_group(
+        "scanner mode (--ct)",
+        "simulate projections, a polychromatic beam, detector gain errors (rings), Poisson "
+        "photons, flat field + log, detector blur and filtered back projection, slice by "
+        "slice; --blur is then the point spread of the reconstruction (one value or z y x), "
+        "--grey gives VOID GRAIN (its WALL value is ignored: the wall's grey follows from its attenuation), and --snr, --photons, "
+        "--cupping, --rings do not apply")
+    ct.add_argument("--ct", action="store_true", help="scanner mode")
+    ct.add_argument("--ct-geometry", choices=("parallel", "fan"), default="parallel",
+                    help="parallel beam over 180 deg or flat-detector fan beam over 360 deg "
+                         "(default parallel)")
+    ct.add_argument("--ct-angles", type=int, metavar="N",
+                    help="projections over the arc (default ceil(pi/2 * width), x2 for fan)")
+    ct.add_argument("--ct-source-distance", type=float, default=3.0, metavar="D",
+                    help="fan beam: source to axis, field-of-view diameters (default 3)")
+    ct.add_argument("--ct-detector-distance", type=float, default=1.0, metavar="D",
+                    help="fan beam: axis to detector, field-of-view diameters (default 1)")
+    ct.add_argument("--ct-flux", type=float, default=1e4, metavar="PHOTONS",
+                    help="open-beam photons per detector pixel per projection (default 1e4; "
+                         "0 = no photon noise)")
+    ct.add_argument("--ct-transmission", type=float, default=0.25, metavar="T",
+                    help="beam fraction transmitted by the most attenuating ray of the middle "
+                         "slice, sets the attenuation scale (default 0.25)")
+    ct.add_argument("--ct-hardening", type=float, default=2.0, metavar="H",
+                    help="grain attenuation ratio low / high energy of a two-energy beam "
+                         "(1 = monochromatic; default 2; the wall's is sqrt(H))")
+    ct.add_argument("--ct-wall-attenuation", type=float, default=0.4, metavar="A",
+                    help="container attenuation / grain attenuation (default 0.4, PMMA/glass)")
+    ct.add_argument("--ct-gain-error", type=float, default=0.0, metavar="G",
+                    help="relative std of detector-pixel gain errors after flat field "
+                         "(rings; default 0)")
+    ct.add_argument("--ct-detector-blur", type=float, default=0.0, metavar="SIGMA",
+                    help="detector blur sigma, detector pixels (default 0)")
+    ct.add_argument("--ct-filter", choices=("ramp", "shepp-logan", "hann"), default="ramp",
+                    help="FBP filter (default ramp)")
+    ct.add_argument("--ct-backend", choices=("auto", "astra", "skimage"), default="auto",
+                    help="projector: astra-toolbox (fast, fan beam) or scikit-image "
+                         "(default auto: astra when installed)")
     p.set_defaults(run=run)
     return p
 
@@ -67,6 +105,8 @@ def run(args) -> int:
         raise InputError(f"--blur must be >= 0, got {args.blur}")
     if args.snr is not None and not args.snr > 0:
         raise InputError(f"--snr must be > 0, got {args.snr}")
+    if args.ct:
+        return _run_ct(args)
     packing = load_packing(args.packing, box=tuple(args.box) if args.box else None)
     grey = None
     if args.grey:
@@ -90,4 +130,52 @@ def run(args) -> int:
         print(f"wrote {args.out}: {nz}x{ny}x{nx} {meta['dtype']}, "
               f"{plan.voxels_per_diameter:.4g} voxels per diameter, "
               f"{packing.n} beads ({plan.radii.size} spheres drawn)")
+    return 0
+
+
+def _run_ct(args) -> int:
+    """``render --ct``: the scanner mode (synthetic.scanner)."""
+    from ..errors import InputError
+    from ..packing import load_packing
+
+    from synthetic.render import plan_render
+    from synthetic.scanner import Scanner, beam_for_transmission, write_ct_stack
+
+    image_only = [name for name, v in (("--snr", args.snr), ("--photons", args.photons),
+                                       ("--cupping", args.cupping), ("--rings", args.rings))
+                  if v]
+    if image_only:
+        raise InputError(f"{', '.join(image_only)}: image-domain effects, not used with --ct "
+                         f"(use --ct-flux, --ct-hardening, --ct-gain-error)")
+    if args.chunk_slices is not None and args.chunk_slices < 1:
+        raise InputError(f"--chunk-slices must be >= 1 with --ct, got {args.chunk_slices}")
+    if not args.ct_flux >= 0:
+        raise InputError(f"--ct-flux must be >= 0, got {args.ct_flux}")
+    packing = load_packing(args.packing, box=tuple(args.box) if args.box else None)
+    crop = (tuple(args.crop[:3]), tuple(args.crop[3:])) if args.crop else None
+    plan = plan_render(packing, args.voxels_per_diameter, args.voxel_size, crop=crop,
+                       periodic_images=not args.no_images, margin=args.margin,
+                       container=not args.no_container, box_walls=args.box_walls,
+                       wall_thickness=args.wall_thickness)
+    beam = beam_for_transmission(plan, args.ct_transmission, args.ct_hardening,
+                                 args.ct_wall_attenuation)
+    grey = dict(zip(("void", "grain"), args.grey[:2])) if args.grey else None
+    scanner = Scanner(beam, geometry=args.ct_geometry, n_angles=args.ct_angles,
+                      source_distance=args.ct_source_distance,
+                      detector_distance=args.ct_detector_distance,
+                      flux=args.ct_flux or None, gain_error=args.ct_gain_error,
+                      detector_blur=args.ct_detector_blur, filter=args.ct_filter,
+                      psf=tuple(args.blur) if len(args.blur) == 3 else args.blur[0],
+                      backend=args.ct_backend, dtype=args.dtype, grey=grey)
+    meta = write_ct_stack(plan, args.out, scanner, seed=args.seed,
+                          chunk_slices=args.chunk_slices,
+                          memory_budget=int(args.memory_budget * 2**20),
+                          progress=not args.quiet, source={"packing": str(args.packing)})
+    nz, ny, nx = meta["shape_zyx"]
+    if not args.quiet:
+        im = meta["imaging"]
+        print(f"wrote {args.out}: {nz}x{ny}x{nx} {meta['dtype']} CT scan "
+              f"({im['geometry']}, {im['n_angles_used']} angles, {im['filter']} FBP, "
+              f"{im['resolved_backend']}), {plan.voxels_per_diameter:.4g} voxels per diameter, "
+              f"{packing.n} beads")
     return 0
