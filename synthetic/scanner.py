@@ -285,6 +285,17 @@ class Scanner:
         g = self.grey
         return g["void"] + (g["grain"] - g["void"]) * np.asarray(mu) / self.beam.mu_grain_eff
 
+    @classmethod
+    def from_json(cls, d: dict) -> Scanner:
+        """The scanner of a ``STACK.json`` ``imaging`` block written by :func:`write_ct_stack`
+        (rescan slices of a stack, or the same scan with an effect switched off)."""
+        names = {f.name for f in dataclasses.fields(cls)} - {"beam"}
+        b = d["beam"]
+        kw = {k: d[k] for k in names if k in d}
+        if isinstance(kw.get("psf"), list):
+            kw["psf"] = tuple(kw["psf"])
+        return cls(Beam(b["weights"], b["mu_grain"], b["mu_wall"]), **kw)
+
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d["beam"] = self.beam.to_json()
