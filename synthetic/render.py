@@ -7,6 +7,10 @@ Pipeline (every step optional, every random step seeded)::
         -> Gaussian PSF blur -> radial cupping -> rings about z -> Poisson photons
         -> Gaussian noise at an SNR -> quantisation (uint8 / uint16 / float32)
 
+The scanner mode (projections, polychromatic beam, detector gain errors, photon counts,
+filtered back projection of each slice of this module's exact phantom) is
+:mod:`synthetic.scanner`.
+
 Conventions (DESIGN.md): arrays are ``(z, y, x)``; voxel ``i`` covers ``[i - 0.5, i + 0.5)``
 and its centre is at ``i``. The affine map from packing units to voxel coordinates is
 ``voxel_xyz = (position_xyz - origin_xyz) / voxel_size``, recorded in every output.

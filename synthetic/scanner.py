@@ -483,19 +483,23 @@ class _Fan:
         self.parallel.close()
 
 
+def _n_angles(sc: Scanner, n: int) -> int:
+    """Projections over the arc: ``sc.n_angles`` or ``ceil(pi/2 n)`` rounded up to even
+    (twice that over the 360 deg of a fan-beam scan)."""
+    if sc.n_angles is not None:
+        return int(sc.n_angles)
+    k = math.ceil(math.pi / 2 * n)
+    k += k % 2
+    return 2 * k if sc.geometry == "fan" else k
+
+
 def _make_projector(sc: Scanner, ny: int, nx: int):
     backend = sc.resolved_backend
     if backend == "astra" and not astra_available():
         raise InputError("the astra backend needs astra-toolbox (pip install astra-toolbox); "
                          "use the skimage backend")
     n = max(ny, nx)
-    n_ang = sc.n_angles
-    if n_ang is None:
-        n_ang = int(math.ceil(math.pi / 2 * n))
-        n_ang += n_ang % 2
-        if sc.geometry == "fan":
-            n_ang *= 2
-    n_ang = int(n_ang)
+    n_ang = _n_angles(sc, n)
     if sc.geometry == "fan":
         if backend != "astra":
             raise InputError("fan beam needs the astra backend (astra-toolbox); scikit-image "
@@ -655,8 +659,8 @@ def _plan_fields(plan: RenderPlan):
 def _bytes_per_slice(plan: RenderPlan, sc: Scanner) -> int:
     _, ny, nx = plan.shape
     n = max(ny, nx)
-    n_ang = sc.n_angles or 2 * n
-    n_det = 1.5 * n if sc.geometry == "fan" else n
+    n_ang = _n_angles(sc, n)
+    n_det = 1.5 * n if sc.geometry == "fan" else n  # the fan's detector is wider
     # fields 8, reconstruction cache + psf + grey + quantised ~14 per voxel;
     # intensity cache 4 + float64 log projections 8 per detector sample
     return int(22 * ny * nx + 12 * n_ang * n_det)

@@ -271,6 +271,7 @@ def test_cli_ct_writes_stack_truth_and_metadata(tmp_path, capsys):
     sc = S.Scanner(S.beam_for_transmission(plan, 0.25, 2.5, 0.4), flux=5000,
                    gain_error=0.004, filter="hann", psf=(1.2, 0.6, 0.6), dtype="uint16")
     assert np.array_equal(np.asarray(st.data), S.scan(plan, sc, seed=3))
+    assert S.Scanner.from_json(st.metadata["imaging"]) == sc
     for bad in (["--snr", "5"], ["--ct-transmission", "1.5"], ["--ct-hardening", "0.5"],
                 ["--ct-geometry", "fan", "--ct-backend", "skimage"], ["--ct-flux", "-1"],
                 ["--ct-angles", "2"], ["--ct-filter", "cosine"], ["--ct-gain-error", "0.5"],
