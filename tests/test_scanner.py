@@ -285,3 +285,16 @@ def test_cli_ct_writes_stack_truth_and_metadata(tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 2 and len(err.strip().splitlines()) == 1 and "error" in err, bad
         assert not (tmp_path / "b.tif").exists()
+
+
+def test_without_astra_auto_falls_back_to_skimage(monkeypatch):
+    monkeypatch.setattr(S, "astra_available", lambda: False)
+    b = S.Beam.monochromatic(MU)
+    assert S.Scanner(b).resolved_backend == "skimage"
+    g, _ = _disk(nz=1)
+    v = S.scan_fields(g, S.Scanner(b, flux=None))
+    assert abs(v[:, _radius() < R_DISK - 6].mean() - 1.0) < TOL_DISK
+    with pytest.raises(InputError, match="astra-toolbox"):
+        S.scan_fields(g, S.Scanner(b, backend="astra"))
+    with pytest.raises(InputError, match="fan beam needs"):
+        S.scan_fields(g, S.Scanner(b, geometry="fan"))
