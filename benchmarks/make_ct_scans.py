@@ -21,10 +21,13 @@ the reconstruction circle; d in voxels):
   Hann FBP: a fast test input (161 x 124 x 124);
 - ``small_d12_ideal``  the same phantom, monochromatic, no rings, no noise, ramp filter;
 - ``small_d12_aniso``  as small_d12 with a ramp filter and a point spread 2 x longer in z
-  (psf 1.6 / 0.8 / 0.8 voxels);
+  (psf 2.0 / 0.8 / 0.8 voxels: with the detector blur and the FBP's own blur the fitted
+  Gaussian is about 2x longer in z than in-plane, see README.txt);
 - ``pour_d12``  ~6400 beads (1392 on the wall) in a 17 d tube, d = 12, as small_d12;
+- ``pour_d12_aniso``  the pour_d12 phantom with small_d12_aniso's point spread;
 - ``fan_d20``  ~2200 beads in a 10 d tube, d = 20, flat-detector fan beam over 360 deg
-  (rebinned to parallel for the FBP), otherwise as small_d12.
+  (rebinned to parallel for the FBP), otherwise as small_d12; ``parallel_d20`` the same
+  phantom in parallel beam.
 """
 
 from __future__ import annotations
@@ -52,8 +55,11 @@ SCANS = {
     "small_d12_ideal": ("small", 12, ["--margin", "2", "--ct-hardening", "1",
                                       "--ct-flux", "0", "--ct-filter", "ramp", "--seed", "1"]),
     "small_d12_aniso": ("small", 12, ["--margin", "2", *COMMON, "--ct-filter", "ramp",
-                                      "--blur", "1.6", "0.8", "0.8"]),
+                                      "--blur", "2.0", "0.8", "0.8"]),
     "pour_d12": ("pour", 12, ["--margin", "6", *COMMON, "--ct-filter", "hann"]),
+    "pour_d12_aniso": ("pour", 12, ["--margin", "6", *COMMON, "--ct-filter", "ramp",
+                                    "--blur", "2.0", "0.8", "0.8"]),
+    "parallel_d20": ("d20", 20, ["--margin", "4", *COMMON, "--ct-filter", "hann"]),
     "fan_d20": ("d20", 20, ["--margin", "4", *COMMON, "--ct-filter", "hann",
                             "--ct-geometry", "fan"]),
 }
@@ -99,7 +105,7 @@ def _half_ring_profile(diff, mask, y):
 
 def measure(stack: Path, packing_path: Path, vpd: float, margin: float) -> dict:
     """Cupping, rings, noise, point spread and a determinism check on one scan."""
-    from scipy import ndimage
+    from scipy import ndimage, optimize
 
     from synthetic.render import plan_render, sphere_field
     from synthetic.scanner import Scanner, reconstruction_circle, scan_block
@@ -159,14 +165,17 @@ def measure(stack: Path, packing_path: Path, vpd: float, margin: float) -> dict:
     # effective point spread: scan ~ a * gaussian(phantom, sigma) + b inside the tube
     inner = (r < r_in - plan.voxels_per_diameter / 2)[None] & np.ones((z1 - z0, 1, 1), bool)
     inner[:6] = inner[-6:] = False
-    best = None
-    for sz in (0.3, 0.6, 0.9, 1.2, 1.6, 2.0, 2.5, 3.0):
-        for sxy in (0.3, 0.6, 0.9, 1.2, 1.6, 2.0):
-            b = ndimage.gaussian_filter(f, (sz, sxy, sxy))[inner]
-            a = np.c_[b, np.ones(b.size)]
-            coef, res, *_ = np.linalg.lstsq(a, data[inner], rcond=None)
-            if best is None or res[0] < best[0]:
-                best = (float(res[0]), sz, sxy)
+    target = data[inner]
+
+    def misfit(sig):
+        sz, sxy = np.abs(sig)
+        b = ndimage.gaussian_filter(f, (sz, sxy, sxy))[inner]
+        coef, res, *_ = np.linalg.lstsq(np.c_[b, np.ones(b.size)], target, rcond=None)
+        return float(res[0])
+
+    fit = optimize.minimize(misfit, [1.0, 1.0], method="Nelder-Mead",
+                            options={"xatol": 0.02, "fatol": 1e-6 * misfit([1.0, 1.0])})
+    best = (fit.fun, *np.abs(fit.x).round(2).tolist())
     out["fitted_gaussian_psf_sigma_z_xy"] = [best[1], best[2]]
     out["fit_residual_rms_percent_of_contrast"] = 100 * np.sqrt(best[0] / inner.sum()) / contrast
     return out
