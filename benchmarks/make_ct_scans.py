@@ -24,6 +24,8 @@ the reconstruction circle; d in voxels):
   (psf 2.0 / 0.8 / 0.8 voxels: with the detector blur and the FBP's own blur the fitted
   Gaussian is about 2x longer in z than in-plane, see README.txt);
 - ``pour_d12``  ~6400 beads (1392 on the wall) in a 17 d tube, d = 12, as small_d12;
+- ``paper_d12``  the paper's pour (9614 beads + the wall's) in a 22 d tube, d = 12, as
+  pour_d12 (the case of the issue; slower: ~700 slices of 280 x 280);
 - ``pour_d12_aniso``  the pour_d12 phantom with small_d12_aniso's point spread;
 - ``fan_d20``  ~2200 beads in a 10 d tube, d = 20, flat-detector fan beam over 360 deg
   (rebinned to parallel for the FBP), otherwise as small_d12; ``parallel_d20`` the same
@@ -47,6 +49,7 @@ POURS = {  # name: (loose beads, tube diameter in d)
     "small": (600, 8),
     "pour": (5000, 16),
     "d20": (1500, 10),
+    "paper": (9614, 22),  # the paper's DEM pour
 }
 COMMON = ["--ct-hardening", "3.5", "--ct-gain-error", "0.003", "--ct-flux", "1000",
           "--ct-detector-blur", "0.5", "--seed", "1"]
@@ -57,6 +60,7 @@ SCANS = {
     "small_d12_aniso": ("small", 12, ["--margin", "2", *COMMON, "--ct-filter", "ramp",
                                       "--blur", "2.0", "0.8", "0.8"]),
     "pour_d12": ("pour", 12, ["--margin", "6", *COMMON, "--ct-filter", "hann"]),
+    "paper_d12": ("paper", 12, ["--margin", "6", *COMMON, "--ct-filter", "hann"]),
     "pour_d12_aniso": ("pour", 12, ["--margin", "6", *COMMON, "--ct-filter", "ramp",
                                     "--blur", "2.0", "0.8", "0.8"]),
     "parallel_d20": ("d20", 20, ["--margin", "4", *COMMON, "--ct-filter", "hann"]),
