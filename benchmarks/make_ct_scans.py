@@ -240,7 +240,12 @@ def write_readme(out: Path, records: dict) -> None:
              "errors (radial profile rms per half plane: 180-deg scans draw half rings); noise",
              "= scan minus the same scan without photon noise; psf = Gaussian sigma (z, xy) that",
              "best fits the scan to the exact phantom. CPU times were measured on a shared",
-             "2-core machine (load 5-18).", ""]
+             "2-core machine (load 5-20).",
+             "To rescan any slab with an effect switched off (the scans are deterministic):",
+             "  sc = synthetic.scanner.Scanner.from_json(read_stack(tif).metadata['imaging'])",
+             "  plan = synthetic.render.plan_render(load_packing(packing), vpd, margin=m)",
+             "  synthetic.scanner.scan_block(plan, dataclasses.replace(sc, flux=None), seed, z0, z1)",
+             ""]
     for name, rec in records.items():
         lines.append(f"== {name}")
         lines.append(f"  files:   {', '.join(rec['files'])}")
