@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from xct2kg.chunked import detect_chunked, plan_slabs
+from xct2kg.detect import detect_chunked, plan_slabs
 from xct2kg.detect import FLAG_OUTSIDE, detect
 
 

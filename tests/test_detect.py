@@ -9,15 +9,19 @@ same d, blur and SNR keep the default suite fast (the 192^3 case is in the bench
 slow test).
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import xct2kg
 from xct2kg import detect as D
+from xct2kg.detect import _kernels as K
 from xct2kg.errors import InputError
 from synthetic.score import score_detection
 
-REF = D.__file__.replace("detect.py", "data/baranau_ls_N10000.xyzd")
+REF = str(Path(xct2kg.__file__).parent / "data" / "baranau_ls_N10000.xyzd")
 
 
 def make_case(size, diameter, blur, snr, seed=1, offset=(0.37, 1.71, 2.93)):
@@ -82,11 +86,11 @@ def test_forward_model_matches_exact_renderer():
 def test_profile_derivatives():
     r, R, s = 9.3, 10.0, 1.04
     h = 1e-5
-    p, dr, dR, ds = D._prof_d(r, R, s)
+    p, dr, dR, ds = K._prof_d(r, R, s)
     assert p == pytest.approx(D.sphere_profile(r, R, s), abs=1e-12)
-    assert dr == pytest.approx((D._prof(r + h, R, s) - D._prof(r - h, R, s)) / (2 * h), rel=1e-6)
-    assert dR == pytest.approx((D._prof(r, R + h, s) - D._prof(r, R - h, s)) / (2 * h), rel=1e-6)
-    assert ds == pytest.approx((D._prof(r, R, s + h) - D._prof(r, R, s - h)) / (2 * h), rel=1e-6)
+    assert dr == pytest.approx((K._prof(r + h, R, s) - K._prof(r - h, R, s)) / (2 * h), rel=1e-6)
+    assert dR == pytest.approx((K._prof(r, R + h, s) - K._prof(r, R - h, s)) / (2 * h), rel=1e-6)
+    assert ds == pytest.approx((K._prof(r, R, s + h) - K._prof(r, R, s - h)) / (2 * h), rel=1e-6)
 
 
 def test_cramer_rao_matches_issue():

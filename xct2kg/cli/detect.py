@@ -156,7 +156,7 @@ def run_detection(args):
         raise InputError(f"--chunk-slices must be >= 1, got {chunk}")
     backend = None if args.fft == "auto" else args.fft
     if chunk:
-        from ..chunked import detect_chunked
+        from ..detect import detect_chunked
 
         arr = data[tuple(crop)] if crop else data  # stays a lazy memmap view
         if not args.quiet:

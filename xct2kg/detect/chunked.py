@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .detect import FLAG_CUT, FLAG_OUTSIDE, Detection, detect, normalise, validate_volume
-from .errors import InputError
+from ..errors import InputError
+from .levels import normalise, validate_volume
+from .pipeline import FLAG_CUT, FLAG_OUTSIDE, Detection, detect, face_flags
 
 __all__ = ["detect_chunked", "plan_slabs"]
 
@@ -58,7 +59,7 @@ def plan_slabs(nz: int, chunk_slices: int, halo: int,
 
 def _open(source):
     if isinstance(source, (str, Path)):
-        from .stack import read_stack
+        from ..stack import read_stack
 
         return read_stack(source).data
     return source
@@ -158,11 +159,7 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
             for k in ("diameter", "blur", "void", "grain", "noise")}
     # face flags refer to the whole volume, not to the slabs
     c, r = cat["centres"], cat["radii"]
-    shape = np.array([nz, ny, nx], float)
-    dist = np.minimum(c + 0.5, shape - 0.5 - c).min(axis=1)
-    flag = cat["flag"] & ~(FLAG_CUT | FLAG_OUTSIDE)
-    flag[dist < r] |= FLAG_CUT
-    flag[dist < 0] |= FLAG_OUTSIDE
+    flag = (cat["flag"] & ~(FLAG_CUT | FLAG_OUTSIDE)) | face_flags(c, r, (nz, ny, nx))
     dstd = float(np.sqrt(np.sum((w * np.array([p["diameter_std"] for p in parts])) ** 2))
                  / w.sum())
     return Detection(centres=c, radii=r, score=cat["score"], residual=cat["residual"],
@@ -172,4 +169,4 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
                      info={"chunked": True, "chunk_slices": chunk_slices, "halo": halo,
                            "seconds": time.perf_counter() - t_start,
                            "slabs": [p["info"] for p in parts],
-                           "n_inside": int(np.sum(dist >= 0))})
+                           "n_inside": int(np.sum((flag & FLAG_OUTSIDE) == 0))})

@@ -1,0 +1,327 @@
+"""Forward-model least squares: centres, radii, blur and grey levels fitted together.
+
+:func:`refine` fits ``I(x) = b + (a - b) * sum_i P(|x - c_i|; R_i, s)`` (:mod:`.model`) by a
+block-Jacobi Gauss-Newton iteration: every grain takes its Gauss-Newton step against the
+residual of the *full* model, the global parameters take a joint step, and the model is
+rebuilt (numba kernels in :mod:`._kernels`). It returns a read-only :class:`Fit`. Lengths
+are voxels, centres ``(z, y, x)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._kernels import (_NSIG, _TAB_STEP, _gn_kernel, _model_kernel, _model_sums_kernel, _nslab,
+                       _table_for, _update_model_kernel)
+from .model import model_width, psf_sigma
+
+__all__ = ["Fit", "refine", "OMEGA"]
+
+OMEGA = 0.85  # relaxation of the grain steps (block Jacobi; measured best 0.85-0.9)
+
+
+def _frozen_array(a):
+    a = np.asarray(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """Result of :func:`refine` (voxel units, centres z, y, x); arrays are read-only.
+
+    Attributes
+    ----------
+    centres : (N, 3) float64
+        Fitted centres, voxels (may lie outside the volume).
+    radii : (N,) float64
+        Fitted radii, voxels.
+    s : float
+        Fitted Gaussian width of the model, voxels (see :attr:`blur`).
+    void, grain : float
+        Fitted grey levels, in the units of the normalised volume.
+    alive : (N,) bool
+        Grains still in the model (a grain whose centre left the volume by more than
+        ``R - 1`` is dropped).
+    noise : float
+        RMS residual over the fitted voxels (NaN when ``final=False``).
+    residual : (N,) float64
+        RMS residual within ``R + 2`` of each centre over ``noise`` (NaN when not final).
+    n_iter : int
+    converged : bool
+    radius_std, s_std : float
+        Standard errors of the common radius and of ``s`` (NaN when not fitted or not final).
+    centre_std : (N, 3) float64
+        Standard errors of the centres (NaN when not final).
+    masked : (N,) float64
+        Fraction of each grain's near voxels left out by the mask (NaN when not final).
+    """
+
+    centres: np.ndarray
+    radii: np.ndarray
+    s: float
+    void: float
+    grain: float
+    alive: np.ndarray
+    noise: float
+    residual: np.ndarray
+    n_iter: int
+    converged: bool
+    radius_std: float
+    s_std: float
+    centre_std: np.ndarray
+    masked: np.ndarray
+
+    def __post_init__(self):
+        for name in ("centres", "radii", "alive", "residual", "centre_std", "masked"):
+            _frozen_array(getattr(self, name))
+
+    @property
+    def blur(self) -> float:
+        """PSF sigma of the fitted model, voxels: ``sqrt(s^2 - PV_VARIANCE)`` (0 if below)."""
+        return psf_sigma(self.s)
+
+    def __len__(self):
+        return self.centres.shape[0]
+
+
+def _global_system(gsum, a, b, with_R, with_s):
+    """Normal equations (H, g) of the global parameters from :func:`_model_sums_kernel`."""
+    (nv, sS, sSS, sI, sIS, _, ejr, ejs, jrr, jss, jrs, sjr, sjs, jr, js, _) = gsum
+    D = a - b
+    eS = sIS - b * sS - D * sSS          # sum e S
+    e1 = sI - b * nv - D * sS            # sum e
+    names = ["a", "b"]
+    rows = {"a": (sSS, sS - sSS), "b": (sS - sSS, nv - 2 * sS + sSS)}
+    gv = {"a": eS, "b": e1 - eS}
+    if with_R:
+        names.append("R")
+        gv["R"] = D * ejr
+    if with_s:
+        names.append("s")
+        gv["s"] = D * ejs
+    # cross terms with J_a = S, J_b = 1 - S, J_R = D jr, J_s = D js
+    cross = {("a", "R"): D * sjr, ("b", "R"): D * (jr - sjr), ("R", "R"): D * D * jrr,
+             ("a", "s"): D * sjs, ("b", "s"): D * (js - sjs), ("s", "s"): D * D * jss,
+             ("R", "s"): D * D * jrs}
+    m = len(names)
+    H = np.zeros((m, m))
+    for i, ni in enumerate(names):
+        for j, nj in enumerate(names):
+            if ni in "ab" and nj in "ab":
+                H[i, j] = rows[ni]["ab".index(nj)]
+            else:
+                H[i, j] = cross.get((ni, nj), cross.get((nj, ni), 0.0))
+    return H, np.array([gv[n] for n in names]), names
+
+
+def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
+    """One Gauss-Newton step: block-diagonal grain steps (relaxed block Jacobi against the
+    full-model residual) and the exact joint step of the global parameters.
+
+    The grain-global coupling is left to the iteration: a Schur-complement coupling built
+    from each grain's own derivatives (its neighbours' share left out) was measured to
+    destabilise small, dense grains (d ~ 10 voxels).
+
+    Returns per-grain steps (N, k), the global step and the global parameter names.
+    """
+    npart = H.shape[0]
+    k = 4 if fit_radius else 3
+    Hg, gg, names = _global_system(gsum, a, b, fit_global and not fit_radius, fit_global)
+    A = H[:, :k, :k].copy()
+    diag = np.einsum("nii->ni", A)
+    ok = alive & (diag.min(axis=1) > 1e-9)
+    A[ok] += 1e-6 * np.einsum("ni,ij->nij", diag[ok], np.eye(k))
+    step = np.zeros((npart, k))
+    if ok.any():
+        step[ok] = np.linalg.solve(A[ok], g[ok, :k][..., None])[..., 0]
+    try:
+        dglob = np.linalg.solve(Hg, gg)
+    except np.linalg.LinAlgError:
+        dglob = np.zeros(len(names))
+    return np.clip(OMEGA * step, -2.0, 2.0), dglob, names
+
+
+def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
+           fit_global: bool = True, max_iter: int = 30, tol: float = 5e-3,
+           levels=(0.0, 1.0), levels_first: bool = True, final: bool = True,
+           exclude=None, progress=None) -> Fit:
+    """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
+
+    Parameters
+    ----------
+    norm : (nz, ny, nx) float32
+        Normalised volume (void ~0, grain ~1).
+    centres : (N, 3) array
+        Initial centres z, y, x (voxels); may lie outside the volume (cut grains).
+    radius : float or (N,) array
+        Initial radius (voxels).
+    blur : float
+        Initial PSF sigma (voxels); fitted when ``fit_global``.
+    fit_radius : bool
+        One radius per grain instead of a common radius.
+    fit_global : bool
+        Fit the common radius (unless ``fit_radius``) and the blur; the grey levels are
+        always fitted.
+    max_iter, tol :
+        Outer iterations; stop when the largest centre step is below ``tol`` voxels and
+        the global parameters change by less than ``min(tol / 10, 2e-4)`` relative. Once the
+        globals have converged they are frozen, the model is updated in place and only grains
+        still moving (and their neighbours) are refitted.
+    levels : (void, grain)
+        Initial grey levels of ``norm``.
+    levels_first : bool
+        Spend the first iteration on the grey levels alone (a safe start when they come from
+        the histogram; off when they come from a previous fit).
+    final : bool
+        Compute the noise, per-grain residuals and standard errors (one more pass).
+    exclude : (nz, ny, nx) bool, optional
+        True for voxels to leave out of the fit (an unmodelled phase such as a container:
+        :func:`~xct2kg.detect.levels.unmodelled_mask`).
+    progress : callable, optional
+        Called as ``progress(iteration, largest_step, n_moving)`` after each iteration.
+
+    Returns
+    -------
+    Fit
+        Fitted centres (z, y, x), radii, model width ``s``, grey levels, noise, per-grain
+        residual ratio, and standard errors from the Gauss-Newton normal equations.
+    """
+    img = np.ascontiguousarray(norm, dtype=np.float32)
+    n0, n1, n2 = img.shape
+    # the kernels take a use-mask: uint8, 0 = leave the voxel out, shape (0, 0, 0) = none
+    wmask = np.zeros((0, 0, 0), np.uint8) if exclude is None else \
+        np.ascontiguousarray(~np.asarray(exclude, dtype=bool)).view(np.uint8)
+    npart0 = np.asarray(centres).reshape(-1, 3).shape[0]
+    gmask = np.ones(npart0, np.bool_)
+    if exclude is not None:
+        # the common radius and blur from grains clear of the masked voxels only: a mask
+        # chosen from the residual would bias the ones it cuts
+        from scipy.spatial import cKDTree
+
+        bad = np.argwhere(wmask == 0)
+        if len(bad):
+            r0 = float(np.max(radius)) + _NSIG * model_width(blur) + 1
+            d, _ = cKDTree(bad).query(np.asarray(centres).reshape(-1, 3),
+                                      distance_upper_bound=r0)
+            clear = ~np.isfinite(d)
+            if clear.sum() >= 20:
+                gmask = clear
+    cen = np.array(centres, dtype=np.float64).reshape(-1, 3)
+    npart = cen.shape[0]
+    rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (npart,)).copy()
+    s = model_width(blur)
+    b, a = (float(v) for v in levels)
+    alive = np.ones(npart, np.bool_)
+    nslab = _nslab(n0)
+    converged = False
+    it = 0
+    res_ext = 2.0
+    inv_step = 1.0 / _TAB_STEP
+    shape_hi = np.array([n0, n1, n2], float) - 0.5
+    gsum = None
+    frozen = False  # globals converged: model kept and updated in place, active grains only
+    gtol = min(0.1 * tol, 2e-4) if final else 0.1 * tol
+    S = None
+    active = alive.copy()
+    adjacency = None
+    for it in range(1, max_iter + 1):
+        tab = _table_for(rad, s)
+        if frozen:
+            if S is None:
+                S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
+        else:
+            S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
+                                         wmask, gmask)
+        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive & active, res_ext, tab,
+                             inv_step, False, fit_radius, wmask)
+        if not frozen:
+            S = None
+        # first iteration: the grey levels only (linear least squares, exact)
+        first = it == 1 and levels_first
+        step, dglob, names = _joint_step(H, g, gsum, a, b, alive & active, fit_radius,
+                                         fit_global and not first)
+        if frozen:
+            dglob[:] = 0.0
+        if first:
+            step[:] = 0.0
+        old_cen = cen.copy() if frozen else None
+        was_alive = alive.copy()
+        cen += step[:, :3]
+        if fit_radius:
+            rad = np.clip(rad + step[:, 3], 1.0, None)
+        a += dglob[0]
+        b += dglob[1]
+        rel = 0.0
+        for ii, nm in enumerate(names[2:], start=2):
+            dv = float(np.clip(dglob[ii], -0.5, 0.5))
+            if nm == "R":
+                rad += dv
+                rel = max(rel, abs(dv) / max(float(rad.mean()), 1.0))
+            else:
+                s = max(0.3, s + dv)
+                rel = max(rel, abs(dv) / s)
+        # grains whose centre left the volume by more than R - 1 are invisible: drop
+        lim = (rad - 1.0)[:, None]
+        gone = ((cen < -0.5 - lim) | (cen > shape_hi + lim)).any(axis=1)
+        alive &= ~gone
+        smax = np.abs(step[:, :3]).max(axis=1)
+        dmax = float(smax[alive].max()) if alive.any() else 0.0
+        if progress is not None:
+            progress(it, dmax, int((smax[alive] > 0.1).sum()))
+        glob_ok = rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol
+        if dmax < tol and glob_ok:
+            converged = True
+            break
+        if frozen:
+            moved = (smax > 0) & was_alive
+            _update_model_kernel(S, old_cen, cen, rad, s, moved | (was_alive & ~alive),
+                                 moved & alive, nslab, _table_for(rad, s), inv_step)
+            # next: grains still moving and their neighbours
+            big = (smax > 0.25 * tol) & alive
+            active = big | ((adjacency @ big.astype(np.float64)) > 0)
+        elif (it > 2 or not levels_first) and glob_ok and not fit_radius:
+            frozen = True
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(cen)
+            reach = 2.0 * float(rad.max()) + 2.0 * _NSIG * s + 2.0
+            adjacency = tree.sparse_distance_matrix(tree, reach, output_type="coo_matrix").tocsr()
+            adjacency.data[:] = 1.0
+    S = None
+    if not final:
+        nan = np.full(npart, np.nan)
+        return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive,
+                   noise=float("nan"), residual=nan, n_iter=it, converged=converged,
+                   radius_std=float("nan"), s_std=float("nan"),
+                   centre_std=np.full((npart, 3), np.nan), masked=nan.copy())
+    # final quality pass at the converged parameters
+    tab = _table_for(rad, s)
+    S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
+                                 wmask, gmask)
+    nv = gsum[0]
+    noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
+    H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True,
+                         fit_radius, wmask)
+    del S
+    resid = np.sqrt(Q[:, 0] / np.maximum(Q[:, 1], 1.0)) / max(noise, 1e-12)
+    masked = Q[:, 2] / np.maximum(Q[:, 1] + Q[:, 2], 1.0)
+    # standard errors: noise^2 (J^T J)^-1, per grain (3x3); globals from their system
+    cstd = np.full((npart, 3), np.nan)
+    okk = alive & (np.einsum("nii->ni", H[:, :3, :3]).min(axis=1) > 1e-9)
+    if okk.any():
+        cov = np.linalg.inv(H[okk, :3, :3])
+        cstd[okk] = noise * np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
+    Hg, _, names = _global_system(gsum, a, b, not fit_radius, True)
+    try:
+        cg = np.linalg.inv(Hg) * noise**2
+        r_std = math.sqrt(cg[2, 2]) if "R" in names else float("nan")
+        s_std = math.sqrt(cg[names.index("s"), names.index("s")])
+    except np.linalg.LinAlgError:
+        r_std = s_std = float("nan")
+    return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive, noise=noise,
+               residual=resid, n_iter=it, converged=converged, radius_std=r_std, s_std=s_std,
+               centre_std=cstd, masked=masked)
