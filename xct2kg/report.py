@@ -19,8 +19,8 @@ from .packing import Packing
 from .voronoi import CellVolumes
 
 __all__ = ["free_volume_reference", "summarize", "uncertainty_budget", "plot_volume_pdf",
-           "plot_collapse",
-           "write_stats", "write_vtu"]
+           "plot_collapse", "plot_slices", "compute_stats", "write_stats_files", "write_stats",
+           "write_vtu"]
 
 
 def free_volume_reference(packing: Packing, cells: CellVolumes):
@@ -277,24 +277,19 @@ def plot_collapse(x, k, path, *, title: str = "") -> None:
     plt.close(fig)
 
 
-def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
-                laguerre: bool = False, margin: float = 2.0, vtu=None, n_boot: int = 1000,
-                seed: int = 0, progress: bool = True) -> dict:
-    """Tessellate, summarise and write ``cells.csv``, ``summary.json`` and the figures.
+def compute_stats(packing: Packing, *, diameter: float | None = None, laguerre: bool = False,
+                  margin: float = 2.0, n_boot: int = 1000, seed: int = 0,
+                  progress: bool = False) -> tuple[CellVolumes, dict]:
+    """Tessellate and summarise a packing (no files written).
 
     Parameters
     ----------
     packing : Packing
-    out_dir : path-like
-        Output directory; written atomically (nothing appears there on an error).
     diameter : float, optional
         Bead diameter in packing units; overrides the sidecar. Without either the minimum
         pair distance is used and the summary says so.
     laguerre, margin :
         See :func:`xct2kg.voronoi.cell_volumes`.
-    vtu : path-like, optional
-        Also write the beads as a VTU point cloud (meshio): point data ``radius``,
-        ``volume``, ``local_phi``, ``used``.
     n_boot, seed : int
         Bootstrap resamples for ``k_ci95`` and their seed.
     progress : bool
@@ -302,12 +297,14 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
 
     Returns
     -------
-    dict
-        The summary written to ``summary.json``.
+    cells : CellVolumes
+        One cell per bead of ``packing``.
+    summary : dict
+        The ``summary.json`` record (see :func:`summarize`), with ``input`` the packing's
+        source.
     """
     from tqdm.auto import tqdm
 
-    from .io import atomic_dir, write_json, write_table
     from .voronoi import cell_volumes
 
     if diameter is not None:
@@ -316,7 +313,7 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
         diameter, source = packing.diameter, "sidecar"
     else:
         source = "min_pair_distance"
-    bar = tqdm(total=4, desc="stats", disable=not progress, leave=False)
+    bar = tqdm(total=2, desc="stats", disable=not progress, leave=False)
     bar.set_postfix_str("tessellating")
     cells = cell_volumes(packing, laguerre=laguerre, margin=margin, diameter=diameter)
     bar.update()
@@ -324,6 +321,20 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
     summary = summarize(packing, cells, diameter_source=source, n_boot=n_boot, seed=seed)
     summary["input"] = packing.metadata.get("source")
     bar.update()
+    bar.close()
+    return cells, summary
+
+
+def write_stats_files(packing: Packing, cells: CellVolumes, summary: dict, out_dir, *,
+                      vtu=None) -> None:
+    """Write ``cells.csv``, ``summary.json``, ``volume_pdf.png`` and ``collapse.png``.
+
+    ``out_dir`` is written atomically (nothing appears there on an error); ``vtu``, if
+    given, is a VTU point cloud of the beads (meshio) with point data ``radius``,
+    ``volume``, ``local_phi``, ``used``.
+    """
+    from .io import atomic_dir, write_json, write_table
+
     vmin, vs = free_volume_reference(packing, cells)
     with np.errstate(divide="ignore"):
         local_phi = np.where(cells.volume > 0, vs / cells.volume, 0.0)
@@ -336,19 +347,79 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
             "volume_over_vs": cells.volume / vs, "local_phi": local_phi,
             "used": cells.used.astype(np.int64), "reason": cells.reason})
         write_json(tmp / "summary.json", summary)
-        bar.set_postfix_str("figures")
         if summary["n_used"] >= 2:
             used = cells.used
             v_over_vs = cells.volume[used] / vs[used].mean()
             plot_volume_pdf(v_over_vs, summary["k"], summary["phi"], tmp / "volume_pdf.png")
             free = cells.volume[used] - vmin[used]
             plot_collapse(free / free.mean(), summary["k"], tmp / "collapse.png")
-        bar.update()
         if vtu is not None:
             write_vtu(packing, cells, local_phi, vtu)
-        bar.update()
-    bar.close()
+
+
+def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
+                laguerre: bool = False, margin: float = 2.0, vtu=None, n_boot: int = 1000,
+                seed: int = 0, progress: bool = True) -> dict:
+    """Tessellate, summarise and write the files: :func:`compute_stats` then
+    :func:`write_stats_files`.
+
+    Returns
+    -------
+    dict
+        The summary written to ``summary.json``.
+    """
+    cells, summary = compute_stats(packing, diameter=diameter, laguerre=laguerre,
+                                   margin=margin, n_boot=n_boot, seed=seed, progress=progress)
+    write_stats_files(packing, cells, summary, out_dir, vtu=vtu)
     return summary
+
+
+def plot_slices(volume, det, path, offset=(0, 0, 0), n=3) -> None:
+    """Draw ``n`` z slices of ``volume`` with the detected grains' sections as circles.
+
+    Parameters
+    ----------
+    volume : (nz, ny, nx) array
+        The detected (sub-)volume.
+    det : :class:`~xct2kg.detect.Detection`
+        Centres z, y, x in voxels of ``volume``.
+    path : path-like
+        Output PNG.
+    offset : (z, y, x)
+        Added to the slice index in the titles (a crop's origin).
+    n : int
+        Number of slices, evenly spaced in z.
+    """
+    from matplotlib.patches import Circle
+
+    from .detect import FLAG_CUT, FLAG_POOR_FIT
+
+    plt = _plt()
+    nz = volume.shape[0]
+    zs = [int(round(nz * (i + 1) / (n + 1))) for i in range(n)]
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
+    for ax, z in zip(axes[0], zs):
+        sl = np.asarray(volume[z], dtype=np.float32)
+        ax.imshow(sl, cmap="gray", origin="lower", interpolation="nearest")
+        dz = det.centres[:, 0] - z
+        hit = np.abs(dz) < det.radii
+        for (cz, cy, cx), r, f, ddz in zip(det.centres[hit], det.radii[hit], det.flag[hit],
+                                         dz[hit]):
+            rho = np.sqrt(max(r * r - ddz * ddz, 0.0))
+            colour = "red" if f & FLAG_POOR_FIT else ("orange" if f & FLAG_CUT else "lime")
+            ax.add_patch(Circle((cx, cy), rho, fill=False, lw=0.8, color=colour))
+            if abs(ddz) < 0.5:
+                ax.plot(cx, cy, "+", color=colour, ms=4, mew=0.8)
+        ax.set_title(f"z = {z + int(offset[0])}")
+        ax.set_xlim(-0.5, sl.shape[1] - 0.5)
+        ax.set_ylim(-0.5, sl.shape[0] - 0.5)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(f"{int(det.inside.sum())} grains, d = {det.diameter:.3f} voxels "
+                 "(green: whole, orange: cut by a face, red: poor fit)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def write_vtu(packing: Packing, cells: CellVolumes, local_phi, path) -> None:

@@ -26,83 +26,19 @@ def add_parser(subparsers):
     return p
 
 
-def plot_slices(volume, det, path, offset=(0, 0, 0), n=3):
-    """Draw ``n`` z slices of ``volume`` with the detected grains' sections as circles.
-
-    Parameters
-    ----------
-    volume : (nz, ny, nx) array (the detected sub-volume)
-    det : Detection
-    path : output PNG
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.patches import Circle
-
-    from ..detect import FLAG_CUT, FLAG_POOR_FIT
-
-    nz = volume.shape[0]
-    zs = [int(round(nz * (i + 1) / (n + 1))) for i in range(n)]
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
-    for ax, z in zip(axes[0], zs):
-        sl = np.asarray(volume[z], dtype=np.float32)
-        ax.imshow(sl, cmap="gray", origin="lower", interpolation="nearest")
-        dz = det.centres[:, 0] - z
-        hit = np.abs(dz) < det.radii
-        for (cz, cy, cx), r, f, ddz in zip(det.centres[hit], det.radii[hit], det.flag[hit],
-                                         dz[hit]):
-            rho = np.sqrt(max(r * r - ddz * ddz, 0.0))
-            colour = "red" if f & FLAG_POOR_FIT else ("orange" if f & FLAG_CUT else "lime")
-            ax.add_patch(Circle((cx, cy), rho, fill=False, lw=0.8, color=colour))
-            if abs(ddz) < 0.5:
-                ax.plot(cx, cy, "+", color=colour, ms=4, mew=0.8)
-        ax.set_title(f"z = {z + int(offset[0])}")
-        ax.set_xlim(-0.5, sl.shape[1] - 0.5)
-        ax.set_ylim(-0.5, sl.shape[0] - 0.5)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.suptitle(f"{int(det.inside.sum())} grains, d = {det.diameter:.3f} voxels "
-                 "(green: whole, orange: cut by a face, red: poor fit)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def analyse(args, det, pk, volume, out_dir, progress=True):
-    """Write the analyse outputs for a detection into ``out_dir`` atomically; return the
-    stats summary."""
-    from pathlib import Path
-
-    from ..errors import InputError
-    from ..io import atomic_dir
-    from ..packing import write_packing
-    from ..report import write_stats
-
-    if int(pk.n) < 2:
-        raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
-    with atomic_dir(out_dir) as tmp:
-        tmp = Path(tmp)
-        write_packing(pk, tmp / "centres.csv")
-        plot_slices(volume, det, tmp / "slices.png")
-        summary = write_stats(pk, tmp, diameter=det.diameter, laguerre=args.laguerre,
-                              margin=args.margin, n_boot=args.bootstrap, seed=args.seed,
-                              progress=progress)
-    return summary
-
-
 def run(args) -> int:
     import json
 
-    from ..errors import InputError
-    from .detect import run_detection, summary_line
+    from ..analyse import analyse
+    from .detect import summary_line
 
-    if args.bootstrap < 1:
-        raise InputError(f"--bootstrap must be >= 1, got {args.bootstrap}")
-    det, pk, volume = run_detection(args)
-    summary = analyse(args, det, pk, volume, args.out, progress=not args.quiet)
+    res = analyse(args.stack, args.diameter, crop=args.crop, blur=args.blur,
+                  fit_radius=args.fit_radius, threshold=args.threshold,
+                  backend=None if args.fft == "auto" else args.fft,
+                  chunk_slices=args.chunk_slices, scheduler=args.scheduler,
+                  margin=args.margin, laguerre=args.laguerre, n_boot=args.bootstrap,
+                  seed=args.seed, out=args.out, progress=not args.quiet)
+    det, summary = res.detection, res.summary
     print(summary_line(det))
     keys = ("n_cells", "n_used", "diameter", "phi", "k", "k_ci95", "k_mle", "dk_dlnd")
     line = {k: summary.get(k) for k in keys}

@@ -27,17 +27,14 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    import argparse
     import json
     import sys
     import time
     from pathlib import Path
 
-
+    from ..analyse import analyse
     from ..errors import InputError
     from ..io import atomic_dir, write_json
-    from .analyse import analyse
-    from .detect import run_detection
 
     if not 20 <= args.n <= 20000:
         raise InputError(f"--n must be between 20 and 20000, got {args.n}")
@@ -65,20 +62,16 @@ def run(args) -> int:
             f"{plan.voxels_per_diameter:.3f} voxels, blur {args.blur}, SNR {args.snr} "
             f"({time.perf_counter() - t0:.1f} s)")
         # 3. detect + stats, exactly as 'xct2kg analyse stack.tif --diameter auto'
-        t0 = time.perf_counter()
-        ns = argparse.Namespace(stack=str(stack), stack_label=str(Path(args.out) / "stack.tif"),
-                                diameter="auto", blur=None,
-                                fit_radius=False, crop=None, threshold=None, fft="auto",
-                                quiet=True, margin=args.margin, laguerre=False,
-                                bootstrap=1000, seed=args.seed)
-        det, pk, volume = run_detection(ns)
-        t_det = time.perf_counter() - t0
-        summary = analyse(ns, det, pk, volume, tmp / "analysis", progress=False)
+        result = analyse(stack, "auto", margin=args.margin, seed=args.seed,
+                         out=tmp / "analysis", label=str(Path(args.out) / "stack.tif"))
+        det, summary = result.detection, result.summary
+        t_det = det.info["seconds"]
+        volume_shape = det.shape
         # 4. compare with the truth (every rendered sphere, periodic images included)
         d = plan.voxels_per_diameter
         from synthetic.score import score_detection
 
-        sc = score_detection(det.centres[det.inside], plan.centres_zyx, volume.shape, d)
+        sc = score_detection(det.centres[det.inside], plan.centres_zyx, volume_shape, d)
         from ..detect import cramer_rao_rms
 
         res = {

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 
 def add_common(p):
     """Arguments shared by ``detect`` and ``analyse``."""
@@ -43,160 +41,6 @@ def add_parser(subparsers):
     return p
 
 
-def parse_diameter(text):
-    from ..errors import InputError
-
-    if str(text).lower() == "auto":
-        return "auto"
-    try:
-        return float(text)
-    except ValueError:
-        raise InputError(f"--diameter must be a number of voxels or 'auto', got {text!r}") from None
-
-
-def parse_crop(text, shape):
-    """``"z0:z1,y0:y1,x0:x1"`` -> tuple of slices, validated against ``shape``."""
-    from ..errors import InputError
-
-    if text is None:
-        return None
-    parts = text.split(",")
-    if len(parts) != 3:
-        raise InputError(f"--crop needs three ranges Z0:Z1,Y0:Y1,X0:X1, got {text!r}")
-    out = []
-    for part, n, ax in zip(parts, shape, "zyx"):
-        try:
-            lo, hi = (int(v) if v.strip() else None for v in part.split(":"))
-        except ValueError:
-            raise InputError(f"--crop range {part!r} for {ax} is not START:STOP") from None
-        sl = slice(lo, hi)
-        a, b, _ = sl.indices(n)
-        if b - a < 8:
-            raise InputError(f"--crop range {part!r} leaves {max(b - a, 0)} voxels along {ax} "
-                             f"(stack has {n}; need at least 8)")
-        out.append(slice(a, b))
-    return tuple(out)
-
-
-def load_volume(path):
-    """Open a TIFF stack (file or folder of slices) lazily.
-
-    Returns
-    -------
-    data : (nz, ny, nx) array-like (memmap where possible)
-    voxel_size : (dz, dy, dx) or None
-    meta : dict
-    """
-    import numpy as np
-
-    from ..errors import InputError
-
-    path = Path(path)
-    if path.is_dir():
-        import tifffile
-
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff"))
-        if not files:
-            raise InputError(f"{path}: folder holds no .tif/.tiff slices")
-        try:
-            seq = tifffile.TiffSequence([str(f) for f in files], pattern=None)
-            data = seq.asarray()
-        except Exception as exc:  # noqa: BLE001 - any reader failure is bad input
-            raise InputError(f"{path}: cannot read the TIFF slices ({exc})") from None
-        data = np.squeeze(data)
-        if data.ndim != 3:
-            raise InputError(f"{path}: slices do not form a 3-D stack (shape {data.shape})")
-        return data, None, {"source": {"kind": "tiff_folder", "path": str(path)}}
-    from ..stack import read_stack
-
-    try:
-        st = read_stack(path)
-    except InputError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - e.g. a truncated TIFF fails inside tifffile
-        raise InputError(f"{path}: cannot read the TIFF stack (truncated or corrupt file?): "
-                         f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-    data = st.data
-    if data.ndim == 3 and data.shape[0] == 1:
-        raise InputError(f"{path}: a 2-D image ({data.shape[1]} x {data.shape[2]}), "
-                         "need a 3-D stack")
-    return data, st.voxel_size, dict(st.metadata)
-
-
-def read_array(data, crop):
-    """Read (the crop of) a lazily opened stack into memory; truncation -> InputError."""
-    import numpy as np
-
-    from ..errors import InputError
-
-    try:
-        arr = np.asarray(data[crop] if crop is not None else data[...])
-    except Exception as exc:  # noqa: BLE001 - truncated or corrupt data
-        raise InputError(f"cannot read the stack's voxels (truncated or corrupt file?): "
-                         f"{exc}") from None
-    return arr
-
-
-def run_detection(args):
-    """Shared by ``detect`` and ``analyse``: returns (Detection, Packing, volume array)."""
-    import sys
-
-    import numpy as np
-
-    from ..detect import detect
-    from ..errors import InputError
-
-    diameter = parse_diameter(args.diameter)
-    data, voxel_size, meta = load_volume(args.stack)
-    if data.ndim != 3:
-        raise InputError(f"{args.stack}: need a 3-D stack, got shape {data.shape}")
-    crop = parse_crop(args.crop, data.shape)
-    chunk = getattr(args, "chunk_slices", None)
-    if chunk is not None and chunk < 1:
-        raise InputError(f"--chunk-slices must be >= 1, got {chunk}")
-    backend = None if args.fft == "auto" else args.fft
-    if chunk:
-        from ..detect import detect_chunked
-
-        arr = data[tuple(crop)] if crop else data  # stays a lazy memmap view
-        if not args.quiet:
-            print(f"detect: {args.stack} {'x'.join(map(str, arr.shape))} {arr.dtype}, "
-                  f"slabs of {chunk} slices ({args.scheduler})", file=sys.stderr)
-        source = arr
-        if args.scheduler == "processes" and not crop and Path(args.stack).is_file():
-            source = str(args.stack)  # workers memory-map the file themselves
-        det = detect_chunked(source, diameter, chunk_slices=chunk, scheduler=args.scheduler,
-                             blur=1.0 if args.blur is None else args.blur,
-                             fit_radius=args.fit_radius, threshold=args.threshold,
-                             backend=backend, progress=not args.quiet)
-    else:
-        arr = read_array(data, crop)
-        if not args.quiet:
-            print(f"detect: {args.stack} {'x'.join(map(str, arr.shape))} {arr.dtype}",
-                  file=sys.stderr)
-        det = detect(arr, diameter, blur=args.blur, fit_radius=args.fit_radius,
-                     threshold=args.threshold, backend=backend, progress=not args.quiet)
-    offset = np.array([s.start for s in crop], float) if crop else np.zeros(3)
-    pk = det.to_packing(voxel_size=voxel_size, metadata={
-        "source": {"kind": "xct2kg.detect", "stack": str(getattr(args, "stack_label", None)
-                                                          or args.stack),
-                   "crop_zyx": [[s.start, s.stop] for s in crop] if crop else None,
-                   "diameter_argument": args.diameter},
-        "detection": {k: v for k, v in det.info.items() if not isinstance(v, np.ndarray)}
-        | {"diameter": det.diameter, "diameter_std": det.diameter_std, "blur": det.blur,
-           "void_level": det.void_level, "grain_level": det.grain_level,
-           "noise": det.noise, "n_outside_fitted": int((~det.inside).sum())},
-        "stack_units": meta.get("units")})
-    if crop:
-        from ..packing import Box
-
-        shift = offset[::-1]  # x, y, z
-        pk = pk.replace(positions=pk.positions + shift,
-                        domain=Box(np.asarray(pk.domain.lower) + shift,
-                                   np.asarray(pk.domain.upper) + shift))
-    return det, pk, arr
-
-
 def summary_line(det) -> str:
     import json
 
@@ -208,10 +52,17 @@ def summary_line(det) -> str:
 
 
 def run(args) -> int:
+    from ..analyse import detect_stack, read_volume
     from ..packing import write_packing
 
-    det, pk, arr = run_detection(args)
+    vol = read_volume(args.stack, args.crop, lazy=bool(args.chunk_slices))
+    det, pk = detect_stack(vol, args.diameter, blur=args.blur, fit_radius=args.fit_radius,
+                           threshold=args.threshold,
+                           backend=None if args.fft == "auto" else args.fft,
+                           chunk_slices=args.chunk_slices, scheduler=args.scheduler,
+                           progress=not args.quiet)
     if args.labels:
+        arr = vol.data
         import numpy as np
         import tifffile
 

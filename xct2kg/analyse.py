@@ -1,0 +1,332 @@
+"""The whole chain in one call: stack -> detection -> Voronoi cells -> kGamma summary.
+
+What ``xct2kg detect`` and ``xct2kg analyse`` do, as library functions:
+
+- :func:`read_volume` opens a TIFF stack (a multi-page file or a folder of 2-D slices) and
+  reads it, or a crop of it, into memory (or keeps it memory-mapped with ``lazy=True``);
+- :func:`detect_stack` finds the grain centres and returns them as a
+  :class:`~xct2kg.packing.Packing` in voxel coordinates of the whole stack;
+- :func:`analyse` does both, tessellates, computes the statistics and returns a frozen
+  :class:`Analysis`; with ``out=DIR`` it also writes the files of ``xct2kg analyse``.
+
+Example
+-------
+>>> import xct2kg
+>>> result = xct2kg.analyse("stack.tif", diameter="auto")       # doctest: +SKIP
+>>> result.summary["k"], result.summary["phi"]                   # doctest: +SKIP
+
+Lengths of the detection are voxels; the packing's positions are x, y, z in voxels of the
+stack (a crop is shifted back to stack coordinates).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .stack import Stack
+
+__all__ = ["Analysis", "analyse", "detect_stack", "read_volume", "parse_crop"]
+
+
+@dataclass(frozen=True, eq=False)
+class Analysis:
+    """Result of :func:`analyse`.
+
+    Attributes
+    ----------
+    detection : :class:`~xct2kg.detect.Detection`
+        The detected grains (voxel units, centres z, y, x of the analysed volume).
+    packing : :class:`~xct2kg.packing.Packing`
+        Grains with centres inside the volume, x, y, z in voxels of the stack.
+    cells : :class:`~xct2kg.voronoi.CellVolumes`
+        One cell per row of ``packing``, with the flags of the cells left out.
+    summary : dict
+        The ``summary.json`` record (DESIGN.md section 5): ``k``, ``k_ci95``, ``phi``, ...
+    """
+
+    detection: object
+    packing: object
+    cells: object
+    summary: dict
+
+
+def parse_crop(crop, shape):
+    """A crop as a tuple of three slices, validated against ``shape``.
+
+    Parameters
+    ----------
+    crop : str, sequence of three slices or ``(start, stop)`` pairs, or None
+        ``"z0:z1,y0:y1,x0:x1"`` (Python slice syntax, ends may be left out).
+    shape : (nz, ny, nx)
+
+    Returns
+    -------
+    tuple of three slices with explicit bounds, or None
+
+    Raises
+    ------
+    InputError
+        Not three ranges, or a range leaving fewer than 8 voxels.
+    """
+    if crop is None:
+        return None
+    if isinstance(crop, str):
+        parts = crop.split(",")
+        if len(parts) != 3:
+            raise InputError(f"--crop needs three ranges Z0:Z1,Y0:Y1,X0:X1, got {crop!r}")
+        ranges = []
+        for part, ax in zip(parts, "zyx"):
+            try:
+                lo, hi = (int(v) if v.strip() else None for v in part.split(":"))
+            except ValueError:
+                raise InputError(f"--crop range {part!r} for {ax} is not START:STOP") from None
+            ranges.append(slice(lo, hi))
+    else:
+        ranges = [r if isinstance(r, slice) else slice(*r) for r in crop]
+        if len(ranges) != 3:
+            raise InputError(f"crop needs three ranges (z, y, x), got {crop!r}")
+    out = []
+    for sl, n, ax in zip(ranges, shape, "zyx"):
+        a, b, _ = sl.indices(n)
+        if b - a < 8:
+            raise InputError(f"--crop range {sl.start}:{sl.stop} leaves {max(b - a, 0)} voxels "
+                             f"along {ax} (stack has {n}; need at least 8)")
+        out.append(slice(a, b))
+    return tuple(out)
+
+
+def _open_stack(path) -> Stack:
+    """A TIFF stack (file or folder of slices) opened lazily; unreadable -> InputError."""
+    path = Path(path)
+    if path.is_dir():
+        import tifffile
+
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff"))
+        if not files:
+            raise InputError(f"{path}: folder holds no .tif/.tiff slices")
+        try:
+            seq = tifffile.TiffSequence([str(f) for f in files], pattern=None)
+            data = seq.asarray()
+        except Exception as exc:  # noqa: BLE001 - any reader failure is bad input
+            raise InputError(f"{path}: cannot read the TIFF slices ({exc})") from None
+        data = np.squeeze(data)
+        if data.ndim != 3:
+            raise InputError(f"{path}: slices do not form a 3-D stack (shape {data.shape})")
+        return Stack(data, None, {"source": {"kind": "tiff_folder", "path": str(path)}})
+    from .stack import read_stack
+
+    try:
+        st = read_stack(path)
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - e.g. a truncated TIFF fails inside tifffile
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"{path}: cannot read the TIFF stack (truncated or corrupt file?): "
+                         f"{msg}") from None
+    data = st.data
+    if data.ndim == 3 and data.shape[0] == 1:
+        raise InputError(f"{path}: a 2-D image ({data.shape[1]} x {data.shape[2]}), "
+                         "need a 3-D stack")
+    if data.ndim != 3:
+        raise InputError(f"{path}: need a 3-D stack, got shape {data.shape}")
+    return Stack(data, st.voxel_size, dict(st.metadata))
+
+
+def read_volume(path, crop=None, *, lazy: bool = False) -> Stack:
+    """Read a TIFF stack, or a crop of it.
+
+    Parameters
+    ----------
+    path : path-like
+        A multi-page TIFF file or a folder of 2-D TIFF slices (sorted by name).
+    crop : str or three slices, optional
+        Sub-volume, see :func:`parse_crop` (``"z0:z1,y0:y1,x0:x1"``).
+    lazy : bool
+        Keep the data memory-mapped where the file allows it (a view, nothing read).
+
+    Returns
+    -------
+    Stack
+        ``data`` (nz, ny, nx) -- an in-memory array unless ``lazy`` --, ``voxel_size``
+        (dz, dy, dx) or None, and ``metadata`` with ``path`` and ``crop_zyx``
+        (``[[z0, z1], [y0, y1], [x0, x1]]`` or None) added.
+
+    Raises
+    ------
+    InputError
+        Missing, unreadable, truncated or not 3-D; a bad crop.
+    """
+    st = _open_stack(path)
+    sl = parse_crop(crop, st.data.shape)
+    data = st.data[sl] if sl is not None else st.data
+    if not lazy:
+        try:
+            data = np.asarray(data[...])
+        except Exception as exc:  # noqa: BLE001 - truncated or corrupt data
+            raise InputError(f"cannot read the stack's voxels (truncated or corrupt file?): "
+                             f"{exc}") from None
+    meta = dict(st.metadata, path=str(path),
+                crop_zyx=[[s.start, s.stop] for s in sl] if sl is not None else None)
+    return Stack(data, st.voxel_size, meta)
+
+
+def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
+                 fit_radius: bool = False, threshold: float | None = None, backend=None,
+                 chunk_slices: int | None = None, scheduler="threads", label=None,
+                 progress: bool = False):
+    """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
+
+    Parameters
+    ----------
+    volume : path-like, :class:`~xct2kg.stack.Stack` (from :func:`read_volume`) or array
+        A path is read with :func:`read_volume` (memory-mapped when ``chunk_slices``).
+    diameter : float or "auto"
+        Bead diameter, voxels (see :func:`xct2kg.detect.detect`).
+    crop : str or three slices, optional
+        Only with a path: detect in this sub-volume (:func:`parse_crop`).
+    blur, fit_radius, threshold, backend :
+        See :func:`xct2kg.detect.detect` (``backend`` None is "auto": note its one-off
+        first-call measurement).
+    chunk_slices : int, optional
+        Out-of-core: z slabs of this many slices with halos, scheduled by dask
+        (:func:`xct2kg.detect.detect_chunked`); default the whole volume at once.
+    scheduler : str or dask.distributed.Client
+        For ``chunk_slices``.
+    label : str, optional
+        Name of the stack recorded in the packing's metadata (default the path).
+    progress : bool
+        Progress messages on stderr.
+
+    Returns
+    -------
+    detection : :class:`~xct2kg.detect.Detection`
+        Voxel units, centres z, y, x of the (cropped) volume.
+    packing : :class:`~xct2kg.packing.Packing`
+        Grains centred inside the volume, x, y, z in voxels of the whole stack; the detection
+        figures in ``metadata["detection"]``.
+
+    Raises
+    ------
+    InputError
+        Unreadable stack, bad crop or diameter, ``chunk_slices < 1``, no grains.
+    """
+    from .detect import detect, detect_chunked
+    from .packing import Box
+
+    diameter_argument = str(diameter)
+    if isinstance(diameter, str):
+        if diameter.lower() != "auto":
+            try:
+                diameter = float(diameter)
+            except ValueError:
+                raise InputError(f"--diameter must be a number of voxels or 'auto', got "
+                                 f"{diameter!r}") from None
+        else:
+            diameter = "auto"
+    if chunk_slices is not None and chunk_slices < 1:
+        raise InputError(f"--chunk-slices must be >= 1, got {chunk_slices}")
+    if isinstance(volume, (str, Path)):
+        volume = read_volume(volume, crop, lazy=bool(chunk_slices))
+    elif crop is not None:
+        raise InputError("crop needs a stack path; crop an array yourself")
+    st = volume if isinstance(volume, Stack) else Stack(volume, None, {})
+    meta = st.metadata
+    arr = st.data
+    name = label or meta.get("path") or "array"
+    if progress:
+        mode = f", slabs of {chunk_slices} slices ({scheduler})" if chunk_slices else ""
+        print(f"detect: {name} {'x'.join(map(str, arr.shape))} {arr.dtype}{mode}",
+              file=sys.stderr)
+    if chunk_slices:
+        source = arr
+        if scheduler == "processes" and meta.get("path") and Path(meta["path"]).is_file() \
+                and meta.get("crop_zyx") is None:
+            source = str(meta["path"])  # workers memory-map the file themselves
+        det = detect_chunked(source, diameter, chunk_slices=chunk_slices, scheduler=scheduler,
+                             blur=1.0 if blur is None else blur, fit_radius=fit_radius,
+                             threshold=threshold, backend=backend, progress=progress)
+    else:
+        det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius,
+                     threshold=threshold, backend=backend, progress=progress)
+    crop_zyx = meta.get("crop_zyx")
+    pk = det.to_packing(voxel_size=st.voxel_size, metadata={
+        "source": {"kind": "xct2kg.detect", "stack": str(name), "crop_zyx": crop_zyx,
+                   "diameter_argument": diameter_argument},
+        "detection": {k: v for k, v in det.info.items() if not isinstance(v, np.ndarray)}
+        | {"diameter": det.diameter, "diameter_std": det.diameter_std, "blur": det.blur,
+           "void_level": det.void_level, "grain_level": det.grain_level,
+           "noise": det.noise, "n_outside_fitted": int((~det.inside).sum())},
+        "stack_units": meta.get("units")})
+    if crop_zyx:
+        shift = np.array([lo for lo, _ in crop_zyx], float)[::-1]  # x, y, z
+        pk = pk.replace(positions=pk.positions + shift,
+                        domain=Box(np.asarray(pk.domain.lower) + shift,
+                                   np.asarray(pk.domain.upper) + shift))
+    return det, pk
+
+
+def analyse(volume, diameter, *, crop=None, blur: float | None = None,
+            fit_radius: bool = False, threshold: float | None = None, backend=None,
+            chunk_slices: int | None = None, scheduler="threads", margin: float = 2.0,
+            laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
+            label=None, progress: bool = False) -> Analysis:
+    """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
+
+    Parameters
+    ----------
+    volume : path-like, :class:`~xct2kg.stack.Stack` or (nz, ny, nx) array
+    diameter : float or "auto"
+        Bead diameter, voxels.
+    crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label :
+        See :func:`detect_stack`.
+    margin : float
+        Leave out cells within this many diameters of the volume faces.
+    laguerre : bool
+        Radical tessellation from the fitted radii (with ``fit_radius``).
+    n_boot, seed : int
+        Bootstrap resamples of ``k_ci95`` and their seed.
+    out : path-like, optional
+        Also write ``out/centres.csv`` (+ .json), ``cells.csv``, ``summary.json``,
+        ``volume_pdf.png``, ``collapse.png`` and ``slices.png``, atomically (nothing appears
+        there on an error).
+    progress : bool
+        Progress messages on stderr.
+
+    Returns
+    -------
+    Analysis
+
+    Raises
+    ------
+    InputError
+        Bad input (see :func:`detect_stack`), ``n_boot < 1``, fewer than 2 grains found.
+    """
+    from .io import atomic_dir
+    from .packing import write_packing
+    from .report import compute_stats, plot_slices, write_stats_files
+
+    if n_boot < 1:
+        raise InputError(f"--bootstrap must be >= 1, got {n_boot}")
+    if isinstance(volume, (str, Path)):
+        volume = read_volume(volume, crop, lazy=bool(chunk_slices))
+        crop = None
+    det, pk = detect_stack(volume, diameter, crop=crop, blur=blur, fit_radius=fit_radius,
+                           threshold=threshold, backend=backend, chunk_slices=chunk_slices,
+                           scheduler=scheduler, label=label, progress=progress)
+    if int(pk.n) < 2:
+        raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
+    cells, summary = compute_stats(pk, diameter=det.diameter, laguerre=laguerre,
+                                   margin=margin, n_boot=n_boot, seed=seed, progress=progress)
+    if out is not None:
+        data = volume.data if isinstance(volume, Stack) else volume
+        with atomic_dir(out) as tmp:
+            tmp = Path(tmp)
+            write_packing(pk, tmp / "centres.csv")
+            plot_slices(data, det, tmp / "slices.png")
+            write_stats_files(pk, cells, summary, tmp)
+    return Analysis(detection=det, packing=pk, cells=cells, summary=summary)
