@@ -66,7 +66,7 @@ def score(det, truth, shape, d):
     out = {"n_truth_needed": r["n_needed"], "n_found_needed": r["n_found"],
            "false_positives": r["false_pos"], "n_detected_inside": r["n_detected"]}
     for name, band in (("rms_ge_d", "inner"), ("rms_half_to_d", "band")):
-        out[name] = None if np.isnan(r[f"rms_{band}"]) else r[f"rms_{band}"]
+        out[name] = None if np.isnan(r[f"rms3d_{band}"]) else r[f"rms3d_{band}"]
         out["n_" + name] = r[f"n_{band}"]
     return out
 

@@ -6,17 +6,12 @@ that changes them, so a re-run only generates what is missing.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as `python pipelines/x.py` from anywhere
-    sys.path.insert(0, str(REPO))
-
-from xct2kg.io import atomic_path, write_table  # noqa: E402
-from xct2kg.packing import Packing, read_packing, write_packing  # noqa: E402
+from xct2kg.io import atomic_path, write_table
+from xct2kg.packing import Packing, read_packing, write_packing
 
 
 def ls_packing(cache: Path, n: int, growth_rate: float, seed: int,
@@ -59,8 +54,7 @@ def as_periodic(det, plan, packing: Packing) -> Packing:
     sides of a face (closer than half a diameter after wrapping) are merged, keeping the
     higher ``score``. Radii and diameter come back in packing units too.
     """
-    from scipy.spatial import cKDTree
-
+    from xct2kg.detect import suppress_close
     from xct2kg.packing import PeriodicBox
 
     L = np.asarray(packing.domain.lengths)
@@ -71,11 +65,7 @@ def as_periodic(det, plan, packing: Packing) -> Packing:
     pos = np.mod(pos[near], L)
     pos = np.where(pos >= L, pos - L, pos)
     score = np.asarray(det.score, dtype=float)[near]
-    pairs = cKDTree(pos, boxsize=L).query_pairs(0.5 * d, output_type="ndarray")
-    keep = np.ones(len(pos), bool)
-    for i, j in pairs:
-        if keep[i] and keep[j]:
-            keep[j if score[i] >= score[j] else i] = False
+    keep = suppress_close(pos, 0.5 * d, order=np.argsort(-score, kind="stable"), box=L)
     return Packing(pos[keep], np.asarray(det.radii)[near][keep] * s, PeriodicBox(L),
                    units=packing.units, diameter=d,
                    extras={"score": score[keep], "flag": np.asarray(det.flag)[near][keep]},

@@ -9,7 +9,7 @@ correction :func:`xct2kg.kgamma.k_corrected_for_centre_noise`.
 Writes ``OUT/centre_noise.csv|.md`` (one row per packing and eps), ``OUT/centre_noise_c.csv|.md``
 (c per packing) and ``OUT/centre_noise.png`` (k_obs/k_0 vs eps with the model, and c vs phi).
 
-    python pipelines/accuracy_centre_noise.py --out OUT [--full] [--cache DIR]
+    python -m pipelines.accuracy_centre_noise --out OUT [--full] [--cache DIR]
 
 Default: N = 2000, 2 seeds, 3 realisations (a few minutes on 2 cores); ``--full``: N = 10000,
 3 seeds, 5 realisations.
@@ -21,11 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    from pipelines._common import (ls_packing, pipeline_parser, pyplot, save_figure,
-                                   write_tables)
-except ImportError:  # run as a script
-    from _common import ls_packing, pipeline_parser, pyplot, save_figure, write_tables
+from pipelines._common import (ls_packing, pipeline_parser, pyplot, save_figure,
+                               write_tables)
 
 from tqdm.auto import tqdm
 
@@ -139,8 +136,10 @@ def main(argv=None):
     rows = res["rows"]
     for eps in EPS:
         sel = np.asarray(rows["eps_d"]) == eps
-        print(f"eps = {eps:<6g} k bias {np.mean(np.asarray(rows['k_bias'])[sel]) * 100:+.1f} %, "
-              f"after correction {np.mean(np.asarray(rows['k_corrected'])[sel] / np.asarray(rows['k0'])[sel] - 1) * 100:+.1f} %")
+        bias = np.mean(np.asarray(rows['k_bias'])[sel])
+        after = np.mean(np.asarray(rows['k_corrected'])[sel] / np.asarray(rows['k0'])[sel] - 1)
+        print(f"eps = {eps:<6g} k bias {bias * 100:+.1f} %, "
+              f"after correction {after * 100:+.1f} %")
     print(f"wrote {args.out}/centre_noise.csv, .md, centre_noise_c.csv, .md, centre_noise.png")
 
 

@@ -9,7 +9,7 @@ and the detection rate.
 
 Writes ``OUT/accuracy_image.csv|.md`` and ``OUT/accuracy_image.png``.
 
-    python pipelines/accuracy_image.py --out OUT [--full] [--cache DIR]
+    python -m pipelines.accuracy_image --out OUT [--full] [--cache DIR]
 
 Default: one parameter at a time around d = 16, blur 1, SNR 10, CV 0 (N = 500, a few
 minutes); ``--full``: the whole grid d in {8, 12, 16, 20, 30} x blur {0.5, 1, 1.5, 2, 2.5} x
@@ -24,12 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    from pipelines._common import (as_periodic, ls_packing, periodic_plan, pipeline_parser,
-                                   pyplot, save_figure, write_tables)
-except ImportError:  # run as a script
-    from _common import (as_periodic, ls_packing, periodic_plan, pipeline_parser, pyplot,
-                         save_figure, write_tables)
+from pipelines._common import (as_periodic, ls_packing, periodic_plan, pipeline_parser,
+                               pyplot, save_figure, write_tables)
 
 from tqdm.auto import tqdm
 
@@ -66,10 +62,13 @@ def k_of(packing, laguerre):
 
 
 def one_case(packing, case, seed):
-    """Render, detect and compare one case; returns a dict of measured figures."""
-    from scipy.spatial import cKDTree
+    """Render, detect and compare one case; returns a dict of measured figures.
 
+    ``rms_axis_err_d`` is the per-coordinate RMS centre error in units of d (the 3-D RMS of
+    :func:`synthetic.score.score_detection` over sqrt 3).
+    """
     from synthetic.render import Imaging, render
+    from synthetic.score import score_detection
     from xct2kg.detect import detect
 
     plan = periodic_plan(packing, case["d"])
@@ -81,18 +80,13 @@ def one_case(packing, case, seed):
     seconds = time.perf_counter() - t0
     found = as_periodic(det, plan, packing)
     truth = packing
-    L = np.asarray(truth.domain.lengths)
-    tree = cKDTree(np.mod(found.positions, L), boxsize=L)
-    dist, idx = tree.query(np.mod(truth.positions, L))
     d = float(truth.diameter)
-    matched = dist < 0.25 * d
-    tree_t = cKDTree(np.mod(truth.positions, L), boxsize=L)
-    dist_f, _ = tree_t.query(np.mod(found.positions, L))
+    sc = score_detection(found.positions, truth.positions, None, d,
+                         box=truth.domain.lengths)
     k_true, phi_true = k_of(truth, laguerre)
     k_meas, phi_meas = k_of(found, laguerre) if found.n >= 2 else (np.nan, np.nan)
-    return {**case, "n_true": truth.n, "found": int(matched.sum()),
-            "false_pos": int(np.sum(dist_f >= 0.25 * d)),
-            "rms_err_d": float(np.sqrt(np.mean(dist[matched] ** 2) / 3) / d),
+    return {**case, "n_true": truth.n, "found": sc["n_found"], "false_pos": sc["false_pos"],
+            "rms_axis_err_d": sc["rms3d_all"] / np.sqrt(3.0),
             "diameter_err": float(found.diameter / d - 1) if found.diameter else
             float(2 * np.mean(found.radii) / (2 * np.mean(truth.radii)) - 1),
             "k_true": k_true, "k_measured": k_meas, "k_ratio": k_meas / k_true,

@@ -11,7 +11,7 @@ LS packings with log-normal diameters of coefficient of variation CV are analyse
 Writes ``OUT/polydispersity.csv|.md`` and ``OUT/polydispersity.png`` (k vs CV), and prints
 how much of the experimental k spread (11-15) polydispersity of 1-3 % can explain.
 
-    python pipelines/accuracy_polydispersity.py --out OUT [--full] [--cache DIR]
+    python -m pipelines.accuracy_polydispersity --out OUT [--full] [--cache DIR]
 
 Default: N = 2000, CV in {0, 0.01, 0.02, 0.03, 0.05, 0.10, 0.20}, 2 seeds, G = 0.002;
 ``--full``: N = 10000, 3 seeds.
@@ -23,11 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    from pipelines._common import (ls_packing, pipeline_parser, pyplot, save_figure,
-                                   write_tables)
-except ImportError:  # run as a script
-    from _common import ls_packing, pipeline_parser, pyplot, save_figure, write_tables
+from pipelines._common import (ls_packing, pipeline_parser, pyplot, save_figure,
+                               write_tables)
 
 from tqdm.auto import tqdm
 

@@ -12,7 +12,7 @@ killed sweep resumes and finished pours are reused.
 Checks (issue 4): phi falls monotonically with mu, >= 0.63 at mu = 0.01, <= 0.60 at mu >= 1,
 k in 11..15, time outside LAMMPS <= 5 %.
 
-    python pipelines/dem_friction_sweep.py --out OUT [--n 9614] [--frictions ...] [--workers 1]
+    python -m pipelines.dem_friction_sweep --out OUT [--n 9614] [--frictions ...] [--workers 1]
 """
 
 from __future__ import annotations
@@ -23,12 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+from synthetic import dem
+from xct2kg.packing import read_packing
 
-from synthetic import dem  # noqa: E402
-from xct2kg.packing import read_packing  # noqa: E402
+from pipelines._common import write_tables
 
 
 def voronoi_interior(pk, region):
@@ -79,11 +77,6 @@ def main() -> int:
                          ("phi_voronoi", round(phi_v, 4)), ("k", round(k, 2)),
                          ("n_cells", nc), ("file", r["file"])):
             cols[key].append(val)
-    try:
-        from pipelines._common import write_tables
-    except ImportError:
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from _common import write_tables
     write_tables(args.out, "dem_friction_sweep", cols)
     print((args.out / "dem_friction_sweep.md").read_text())
     phi = np.array(cols["phi_voronoi"])

@@ -13,8 +13,8 @@ per-sample statistics directories, keyed by their parameters, so a re-run only r
 what changed. Every row of the table names the packing file and the ``xct2kg stats`` command
 that regenerates its numbers.
 
-    python pipelines/reproduce_paper.py --quick --out OUT      # < 15 min on 2 cores
-    python pipelines/reproduce_paper.py --full --out OUT       # paper size (hours)
+    python -m pipelines.reproduce_paper --quick --out OUT      # < 15 min on 2 cores
+    python -m pipelines.reproduce_paper --full --out OUT       # paper size (hours)
 """
 
 from __future__ import annotations
@@ -28,12 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    from pipelines._common import (as_periodic, ls_packing, periodic_plan, pyplot,
-                                   save_figure, write_tables)
-except ImportError:  # run as a script
-    from _common import (as_periodic, ls_packing, periodic_plan, pyplot, save_figure,
-                         write_tables)
+from pipelines._common import (as_periodic, ls_packing, periodic_plan, pyplot,
+                               save_figure, write_tables)
 
 from tqdm.auto import tqdm
 
@@ -311,9 +307,11 @@ def verdicts(rows: list[dict]) -> list[str]:
     amorphous = fin & (phis <= 0.64)
     out = []
     inside = np.mean((ks[amorphous] >= 11) & (ks[amorphous] <= 15)) if amorphous.any() else np.nan
-    out.append(f"k in 11..15 (phi <= 0.64): {'YES' if inside == 1 else 'PARTLY' if inside > 0 else 'NO'}"
+    verdict = 'YES' if inside == 1 else 'PARTLY' if inside > 0 else 'NO'
+    out.append(f"k in 11..15 (phi <= 0.64): {verdict}"
                f" -- {np.sum((ks[amorphous] >= 11) & (ks[amorphous] <= 15))} of "
-               f"{amorphous.sum()} samples; k range {np.nanmin(ks[fin]):.2f}..{np.nanmax(ks[fin]):.2f}")
+               f"{amorphous.sum()} samples; "
+               f"k range {np.nanmin(ks[fin]):.2f}..{np.nanmax(ks[fin]):.2f}")
     med = float(np.median(ks[amorphous])) if amorphous.any() else np.nan
     out.append(f"k ~ 13: median k = {med:.2f} ({'YES' if abs(med - 13) <= 1.5 else 'NO'}, "
                f"|median - 13| {'<=' if abs(med - 13) <= 1.5 else '>'} 1.5)")

@@ -75,7 +75,8 @@ def load_lammps():
         missing = [p for p in ("GRANULAR",) if p not in probe.installed_packages]
         probe.close()
     except Exception as exc:
-        raise LammpsUnavailable(f"the LAMMPS library cannot start ({exc}); {INSTALL_HINT}") from None
+        raise LammpsUnavailable(f"the LAMMPS library cannot start ({exc}); "
+                                f"{INSTALL_HINT}") from None
     if missing:
         raise LammpsUnavailable(f"this LAMMPS build lacks the {', '.join(missing)} package; "
                                 f"{INSTALL_HINT}")

@@ -72,7 +72,7 @@ import numpy as np
 
 from xct2kg import __version__
 from xct2kg.errors import InputError
-from xct2kg.io import read_json, write_json, write_table
+from xct2kg.io import jsonable, read_json, write_json, write_table
 from xct2kg.packing import Cylinder, Packing, read_packing, sidecar_path, write_packing
 
 from ._dem_lammps import LammpsUnavailable, load_lammps
@@ -247,7 +247,8 @@ def _validate(p: PourParams) -> None:
             raise InputError(
                 f"a fill height of {h:g} d cannot hold {p.n} beads at the initial packing "
                 f"fraction {p.initial_phi:g} in a {p.container_diameter:g} d cylinder (holds "
-                f"{max(int(cap), 0)}; needs at least {p.floor_top + p.n * VS / (p.initial_phi * math.pi * p.inner_radius**2):.4g} d)")
+                f"{max(int(cap), 0)}; needs at least "
+                f"{p.floor_top + p.n * VS / (p.initial_phi * math.pi * p.inner_radius**2):.4g} d)")
 
 
 # ------------------------------------------------------------------------ initial state
@@ -583,18 +584,12 @@ def _load_state(work: Path, params: PourParams) -> dict | None:
     if state.get("state_version") != _STATE_VERSION:
         raise InputError(f"{sp}: checkpoint of an unknown version; remove {work} or pass "
                          f"resume=False")
-    if state.get("physics") != _jsonable(params.physics()):
-        diff = sorted(k for k, v in _jsonable(params.physics()).items()
+    if state.get("physics") != jsonable(params.physics()):
+        diff = sorted(k for k, v in jsonable(params.physics()).items()
                       if state.get("physics", {}).get(k) != v)
         raise InputError(f"{work} holds a checkpoint of a pour with other parameters "
                          f"({', '.join(diff)}); use another directory or start afresh")
     return state
-
-
-def _jsonable(d: dict) -> dict:
-    return {k: (float(v) if isinstance(v, (float, np.floating)) else
-                int(v) if isinstance(v, (int, np.integer)) and not isinstance(v, bool) else v)
-            for k, v in d.items()}
 
 
 def _pour(params: PourParams, work: Path, *, resume: bool, progress, t_start: float,
@@ -604,7 +599,7 @@ def _pour(params: PourParams, work: Path, *, resume: bool, progress, t_start: fl
         for name in ("restart.bin", "state.json", "log.lammps"):
             with contextlib.suppress(FileNotFoundError):
                 (work / name).unlink()
-        state = {"state_version": _STATE_VERSION, "physics": _jsonable(params.physics()),
+        state = {"state_version": _STATE_VERSION, "physics": jsonable(params.physics()),
                  "steps": 0, "ke_peak": 0.0, "history": [], "reason": None, "resumes": 0,
                  "time_lammps_s": 0.0, "cpu_s": 0.0, "version": __version__}
         fresh = True
@@ -712,7 +707,8 @@ def max_overlap(positions: np.ndarray, diameter: float, wall: np.ndarray | None 
     pairs = cKDTree(pos).query_pairs(diameter, output_type="ndarray")
     if len(pairs):
         pairs = pairs[~(wall[pairs[:, 0]] & wall[pairs[:, 1]])]
-    dist = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1) if len(pairs) else np.zeros(0)
+    dist = (np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1) if len(pairs)
+            else np.zeros(0))
     ov = (diameter - dist) / diameter
     extra = []
     if backstop_radius is not None:
@@ -766,8 +762,9 @@ def _assemble(params, state, ids, typ, x, r, lammps_version, time_total) -> Pack
                  metadata={"seed": int(params.seed),
                            "source": {"generator": "synthetic.dem.pour", "engine": "LAMMPS",
                                       "lammps_version": lammps_version,
-                                      "pair_style": "granular hertz + tangential mindlin, damping viscoelastic, limit_damping",
-                                      "params": _jsonable(dataclasses.asdict(params)),
+                                      "pair_style": "granular hertz + tangential mindlin, "
+                                                    "damping viscoelastic, limit_damping",
+                                      "params": jsonable(dataclasses.asdict(params)),
                                       "Kn_lammps": params.kn / math.sqrt(d / 4),
                                       "Kt_lammps": params.kt / math.sqrt(d / 4)},
                            "dem": dem})

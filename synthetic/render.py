@@ -545,7 +545,8 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
             cont = {"kind": "box", "lower_xyz": [float(v) for v in bl],
                     "upper_xyz": [float(v) for v in bu], "thickness": float(t / s)}
         if isinstance(dom, Cylinder) and container and t > 0:
-            cont = {"kind": "cylinder", "center_yx": [float((cy - origin[1]) / s), float((cx - origin[0]) / s)],
+            cont = {"kind": "cylinder",
+                    "center_yx": [float((cy - origin[1]) / s), float((cx - origin[0]) / s)],
                     "r_in": float(dom.radius / s), "r_out": float((dom.radius + t) / s),
                     "z_floor": float((dom.z_min - t - origin[2]) / s),
                     "z_in": float((dom.z_min - origin[2]) / s),
@@ -891,11 +892,14 @@ def render(packing_or_plan, voxels_per_diameter: float | None = None, *,
 # ============================================================================ files
 
 def stack_paths(path) -> dict:
-    """The files of a stack ``STACK.tif``: tif, truth csv/json, metadata json."""
+    """The files of a stack ``STACK.tif``: tif, truth csv/json, metadata json (the names
+    :mod:`xct2kg.stack` reads)."""
+    from xct2kg.packing import sidecar_path
+    from xct2kg.stack import stack_sidecar_path, truth_path
+
     path = Path(path)
-    stem = path.with_suffix("") if path.suffix.lower() in (".tif", ".tiff") else path
-    return {"tif": path, "truth_csv": Path(f"{stem}.truth.csv"),
-            "truth_json": Path(f"{stem}.truth.json"), "json": Path(f"{stem}.json")}
+    return {"tif": path, "truth_csv": truth_path(path),
+            "truth_json": sidecar_path(truth_path(path)), "json": stack_sidecar_path(path)}
 
 
 def write_stack(packing_or_plan, path, voxels_per_diameter: float | None = None, *,

@@ -27,7 +27,7 @@ def test_plan_covers_every_slice_once():
 
 
 @pytest.mark.parametrize("scheduler", ["threads", "synchronous"])
-def test_chunked_equals_whole_volume(volume, scheduler, tmp_path):
+def test_chunked_agrees_with_whole_volume_to_fit_tolerance(volume, scheduler, tmp_path):
     volume, truth = volume
     whole = detect(volume, 12.0, blur=1.0)
     chunked = detect_chunked(volume, 12.0, chunk_slices=24, scheduler=scheduler)

@@ -1,4 +1,5 @@
-"""``xct2kg detect`` / ``analyse`` / ``demo``: files, formats, bad input (exit 2, nothing written)."""
+"""``xct2kg detect`` / ``analyse`` / ``demo``: files, formats, bad input (exit 2, nothing
+written)."""
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from xct2kg.cli import main
 from xct2kg.io import read_table
 from xct2kg.packing import read_packing
 
-from .test_detect import REF
+from ._common import REFERENCE_XYZD as REF
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +149,7 @@ def test_demo_small(tmp_path, capsys):
     out = tmp_path / "demo"
     rc, stdout, err = run_cli(["demo", "--out", out, "--n", "150", "--quiet"], capsys)
     assert rc == 0, err
-    assert "k = " in stdout and "centre error: RMS" in stdout
+    assert "k = " in stdout and "centre error: 3-D RMS" in stdout
     import json
 
     res = json.loads((out / "demo.json").read_text())

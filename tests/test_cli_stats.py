@@ -12,7 +12,7 @@ from xct2kg.io import write_json
 from xct2kg.packing import Cylinder, Packing, PeriodicBox, read_xyzd, write_packing
 from xct2kg.voronoi import cell_volumes
 from xct2kg import kgamma as kg
-from tests.conftest import REFERENCE_XYZD
+from tests._common import REFERENCE_XYZD
 
 
 def test_stats_example_writes_everything(tmp_path):

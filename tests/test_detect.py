@@ -9,43 +9,19 @@ same d, blur and SNR keep the default suite fast (the 192^3 case is in the bench
 slow test).
 """
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-import xct2kg
 from xct2kg import detect as D
 from xct2kg.detect import _kernels as K
 from xct2kg.errors import InputError
-from synthetic.score import score_detection
 
-REF = str(Path(xct2kg.__file__).parent / "data" / "baranau_ls_N10000.xyzd")
+from ._common import (REFERENCE_XYZD, TOL_DIAMETER_D20, TOL_RMS_BAND_D20_BLUR1_SNR10,
+                      TOL_RMS_D10_BLUR1_SNR10, TOL_RMS_D20_BLUR1_SNR10, TOL_RMS_D20_BLUR2_SNR3,
+                      evaluate, make_case)
 
-
-def make_case(size, diameter, blur, snr, seed=1, offset=(0.37, 1.71, 2.93)):
-    """Render a size^3 crop of the LS packing; return (volume float32, truth z, y, x)."""
-    from synthetic.render import Imaging, plan_render, render, truth_packing
-    from xct2kg.packing import read_xyzd
-
-    pk = read_xyzd(REF)
-    dmin = pk.min_pair_distance()
-    pk = pk.replace(radii=np.full(pk.n, 0.5 * dmin), diameter=dmin)
-    lo = np.asarray(offset, float)
-    plan = plan_render(pk, voxels_per_diameter=diameter,
-                       crop=(lo, lo + size * dmin / diameter))
-    vol = render(plan, imaging=Imaging(blur=blur, snr=snr, dtype="float32"), seed=seed)
-    zyx = np.asarray(truth_packing(plan).positions)[:, ::-1]
-    near = np.all((zyx > -diameter) & (zyx < np.array(vol.shape) + diameter), axis=1)
-    return vol, zyx[near]
-
-
-def evaluate(det, truth, shape, d):
-    r = score_detection(det.centres[det.inside], truth, shape, d)
-    return {"missed": r["n_needed"] - r["n_found"], "n_needed": r["n_needed"],
-            "false_pos": r["false_pos"], "inner": r["rms_inner"], "n_inner": r["n_inner"],
-            "band": r["rms_band"], "n_band": r["n_band"]}
+REF = str(REFERENCE_XYZD)
 
 
 def report(name, res, d, blur, snr, det):
@@ -107,9 +83,9 @@ def test_d20_blur1_snr10(case_d20):
     report("d=20 blur 1 SNR 10 (96^3)", res, 20.0, 1.0, 10.0, det)
     assert res["missed"] == 0 and res["false_pos"] == 0
     assert res["n_inner"] >= 20 and res["n_band"] >= 20
-    assert res["inner"] <= 0.0010
-    assert res["band"] <= 0.003
-    assert det.diameter == pytest.approx(20.0, rel=1e-3)
+    assert res["inner"] <= TOL_RMS_D20_BLUR1_SNR10
+    assert res["band"] <= TOL_RMS_BAND_D20_BLUR1_SNR10
+    assert det.diameter == pytest.approx(20.0, rel=TOL_DIAMETER_D20)
     assert det.blur == pytest.approx(1.0, abs=0.05)
     # flags: cut grains flagged, the table keeps centres inside the volume only
     pk = det.to_packing()
@@ -126,7 +102,7 @@ def test_d20_blur2_snr3():
     res = evaluate(det, truth, vol.shape, 20.0)
     report("d=20 blur 2 SNR 3 (96^3)", res, 20.0, 2.0, 3.0, det)
     assert res["missed"] == 0 and res["false_pos"] == 0
-    assert res["inner"] <= 0.0060
+    assert res["inner"] <= TOL_RMS_D20_BLUR2_SNR3
 
 
 def test_d10_blur1_snr10():
@@ -139,7 +115,7 @@ def test_d10_blur1_snr10():
     # sphere (0.0034 d) for SNR = contrast / noise sigma: unreachable by any unbiased
     # estimator. We hold the measured regression level instead (see the issue note).
     assert D.cramer_rao_rms(10, 1, 10) > 0.003
-    assert res["inner"] <= 0.0060
+    assert res["inner"] <= TOL_RMS_D10_BLUR1_SNR10
     assert abs(det.diameter / 10.0 - 1) <= 5e-3, det.diameter
 
 
@@ -150,7 +126,7 @@ def test_auto_diameter(case_d20):
           f"{det.diameter:.4f} +- {det.diameter_std:.4f} (truth 20), g(r) contact peak "
           f"{det.info['diameter_gr']:.3f}")
     assert det.info["diameter_initial"] == pytest.approx(20.0, rel=0.1)
-    assert abs(det.diameter / 20.0 - 1) <= 1e-3
+    assert abs(det.diameter / 20.0 - 1) <= TOL_DIAMETER_D20
     assert det.info["diameter_gr"] == pytest.approx(20.0, rel=0.02)
     whole = lambda x: x.centres[(x.flag & D.FLAG_CUT) == 0]  # noqa: E731
     dd, _ = cKDTree(whole(det_given)).query(whole(det))
@@ -220,7 +196,8 @@ def test_d20_blur1_snr10_192():
     res = evaluate(det, truth, vol.shape, 20.0)
     report("d=20 blur 1 SNR 10 (192^3)", res, 20.0, 1.0, 10.0, det)
     assert res["missed"] == 0 and res["false_pos"] == 0
-    assert res["inner"] <= 0.0010 and res["band"] <= 0.003
+    assert res["inner"] <= TOL_RMS_D20_BLUR1_SNR10
+    assert res["band"] <= TOL_RMS_BAND_D20_BLUR1_SNR10
 
 
 def test_slab_correlation_equals_whole_volume(case_d20):

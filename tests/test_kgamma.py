@@ -92,7 +92,7 @@ def test_centre_noise_correction_recovers_k_on_the_reference_packing():
     # of k at this eps) plus sampling noise of one realisation (~0.5 %).
     from xct2kg.packing import read_xyzd
     from xct2kg.voronoi import cell_volumes
-    from tests.conftest import REFERENCE_XYZD
+    from tests._common import REFERENCE_XYZD
 
     p = read_xyzd(REFERENCE_XYZD, diameter=1.0)
     k0 = kg.k_moment(cell_volumes(p).volume)

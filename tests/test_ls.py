@@ -17,7 +17,7 @@ from synthetic.ls import (OVERLAP_TOL, LSSimulation, carnahan_starling,
                           lubachevsky_stillinger, random_start)
 from xct2kg.cli import main
 from xct2kg.packing import PeriodicBox, read_packing, write_packing
-from tests.conftest import periodic_volumes_by_qhull
+from tests._common import periodic_volumes_by_qhull
 
 VMIN = 5 ** 1.25 / np.sqrt(2 * (29 + 13 * np.sqrt(5)))   # d^3, regular dodecahedron
 

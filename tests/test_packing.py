@@ -7,7 +7,7 @@ from xct2kg.errors import InputError
 from xct2kg.packing import (Box, Cylinder, Packing, PeriodicBox, read_lammps_dump,
                             read_packing, read_xyzd, write_packing)
 from xct2kg.io import write_json
-from tests.conftest import REFERENCE_XYZD
+from tests._common import REFERENCE_XYZD
 
 
 def test_round_trip_is_exact(tmp_path):

@@ -20,7 +20,7 @@ from xct2kg.errors import InputError
 from xct2kg.packing import Box, Cylinder, Packing, PeriodicBox, read_packing, read_xyzd
 from xct2kg.stack import read_stack, truth_path
 
-from .conftest import REFERENCE_XYZD
+from ._common import REFERENCE_XYZD
 
 SPHERE_VOLUME_RTOL = 1e-4      # issue 5: summed partial volume vs 4/3 pi r^3, r >= 3
 PHI_TOL = 1e-3                 # issue 5: image volume fraction vs packing phi

@@ -7,7 +7,7 @@ from xct2kg import kgamma as kg
 from xct2kg.errors import InputError
 from xct2kg.packing import Box, Cylinder, Packing, PeriodicBox, read_xyzd
 from xct2kg.voronoi import cell_volumes
-from tests.conftest import REFERENCE_XYZD, periodic_volumes_by_qhull
+from tests._common import REFERENCE_XYZD, periodic_volumes_by_qhull
 
 
 @pytest.fixture(scope="module")

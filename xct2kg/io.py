@@ -166,7 +166,8 @@ def write_table(path: str | os.PathLike, columns: Mapping[str, Sequence]) -> Non
     arrays = [np.asarray(columns[n]) for n in names]
     n = {a.shape[0] for a in arrays}
     if len(n) > 1:
-        raise ValueError(f"columns of unequal length: {dict(zip(names, [a.shape for a in arrays]))}")
+        shapes = dict(zip(names, [a.shape for a in arrays]))
+        raise ValueError(f"columns of unequal length: {shapes}")
     formatted = []
     for a in arrays:
         if a.dtype.kind == "b":

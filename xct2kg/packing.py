@@ -87,7 +87,7 @@ class Box:
     def __post_init__(self):
         object.__setattr__(self, "lower", _vec(self.lower, 3, "box lower"))
         object.__setattr__(self, "upper", _vec(self.upper, 3, "box upper"))
-        if any(u <= l for l, u in zip(self.lower, self.upper)):
+        if any(u <= lo for lo, u in zip(self.lower, self.upper)):
             raise InputError(f"box upper {self.upper} must exceed lower {self.lower}")
 
     @property
@@ -134,7 +134,8 @@ class Cylinder:
         """Distance of each point to the nearest of wall, floor and top; negative outside."""
         xyz = np.asarray(xyz, dtype=np.float64)
         rho = np.hypot(xyz[:, 0] - self.center[0], xyz[:, 1] - self.center[1])
-        return np.minimum.reduce([self.radius - rho, xyz[:, 2] - self.z_min, self.z_max - xyz[:, 2]])
+        return np.minimum.reduce([self.radius - rho, xyz[:, 2] - self.z_min,
+                                  self.z_max - xyz[:, 2]])
 
     def bounds(self) -> tuple[tuple[float, float], ...]:
         cx, cy = self.center

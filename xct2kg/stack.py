@@ -42,16 +42,21 @@ class Stack(NamedTuple):
     metadata: dict
 
 
-def stack_sidecar_path(path: str | Path) -> Path:
-    """``STACK.tif`` -> ``STACK.json``."""
+def _stem(path: str | Path) -> str:
+    """``STACK.tif`` / ``STACK.tiff`` -> ``STACK``; any other name is its own stem."""
     path = Path(path)
-    return path.with_suffix(".json")
+    return str(path.with_suffix("") if path.suffix.lower() in (".tif", ".tiff") else path)
+
+
+def stack_sidecar_path(path: str | Path) -> Path:
+    """``STACK.tif`` -> ``STACK.json`` (the one rule for a stack's file names)."""
+    return Path(_stem(path) + ".json")
 
 
 def truth_path(path: str | Path) -> Path:
-    """``STACK.tif`` -> ``STACK.truth.csv`` (read it with :func:`xct2kg.packing.read_packing`)."""
-    path = Path(path)
-    return path.with_name(path.with_suffix("").name + ".truth.csv")
+    """``STACK.tif`` -> ``STACK.truth.csv`` (read it with :func:`xct2kg.packing.read_packing`;
+    its sidecar is ``STACK.truth.json``)."""
+    return Path(_stem(path) + ".truth.csv")
 
 
 def _tag_voxel_size(tif) -> tuple[tuple[float, float, float] | None, str | None]:

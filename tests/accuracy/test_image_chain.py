@@ -18,7 +18,8 @@ def cache(tmp_path_factory):
 
 def _report(r):
     print(f"\nd={r['d']:g} blur={r['blur']:g} SNR={r['snr']:g} CV={r['cv']:g}: found "
-          f"{r['found']}/{r['n_true']}, false {r['false_pos']}, RMS {r['rms_err_d']:.5f} d, "
+          f"{r['found']}/{r['n_true']}, false {r['false_pos']}, "
+          f"per-coordinate RMS {r['rms_axis_err_d']:.5f} d, "
           f"diameter {r['diameter_err'] * 100:+.3f} %, k {r['k_measured']:.3f} vs "
           f"{r['k_true']:.3f} (ratio {r['k_ratio']:.4f}), phi error {r['phi_err']:+.5f}")
 

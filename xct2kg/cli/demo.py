@@ -81,7 +81,7 @@ def run(args) -> int:
             "d_contact_peak_voxels": det.info.get("diameter_gr"),
             "found": sc["n_found"], "needed": sc["n_needed"],
             "false_positives": sc["false_pos"],
-            "rms_centre_error_d": sc["rms_inner"], "n_rms": sc["n_inner"],
+            "rms_centre_error_d": sc["rms3d_inner"], "n_rms": sc["n_inner"],
             "cramer_rao_isolated_d": cramer_rao_rms(d, args.blur, args.snr),
             "detect_seconds": t_det,
             "k": summary.get("k"), "k_ci95": summary.get("k_ci95"),
@@ -96,7 +96,7 @@ def run(args) -> int:
     print(f"  detection: {res['found']}/{res['needed']} grains found, "
           f"{res['false_positives']} false positives, d fitted {det.diameter:.3f} "
           f"+- {det.diameter_std:.3f} voxels (true {d:.3f}), in {t_det:.1f} s")
-    print(f"  centre error: RMS {res['rms_centre_error_d']:.5f} d over {res['n_rms']} grains "
+    print(f"  centre error: 3-D RMS {res['rms_centre_error_d']:.5f} d over {res['n_rms']} grains "
           f">= d from the faces "
           f"(Cramer-Rao bound of an isolated sphere {res['cramer_rao_isolated_d']:.5f} d)")
     k = res["k"]

@@ -60,7 +60,8 @@ from .diameter import contact_peak, estimate_diameter
 from .fit import Fit, refine
 from .labels import watershed_labels
 from .levels import normalise, unmodelled_mask, validate_volume
-from .locate import Template, find_peaks, locate, template_score, visible_fraction_axes
+from .locate import (Template, find_peaks, locate, suppress_close, template_score,
+                     visible_fraction_axes)
 from .model import (PV_VARIANCE, cramer_rao_rms, model_width, psf_sigma, render_model,
                     sphere_profile)
 from .pipeline import (FLAG_ADDED, FLAG_CUT, FLAG_OUTSIDE, FLAG_POOR_FIT, FLAG_UNMODELLED,
@@ -72,5 +73,5 @@ __all__ = [
     "cramer_rao_rms", "validate_volume", "visible_fraction_axes", "FLAG_CUT", "FLAG_OUTSIDE",
     "FLAG_POOR_FIT", "FLAG_ADDED", "FLAG_UNMODELLED", "PV_VARIANCE", "unmodelled_mask",
     "Fit", "Template", "model_width", "psf_sigma", "face_distance", "face_flags",
-    "detect_chunked", "plan_slabs",
+    "detect_chunked", "plan_slabs", "suppress_close",
 ]

@@ -9,7 +9,8 @@ a core grain and its blur footprint, so each core grain is fitted in the same co
 the whole volume; what differs is the slab's own fit of the common radius, blur and grey
 levels, and where the fit stops (5e-3 voxel step tolerance): measured, centres differ from
 the whole-volume fit by 0.006 voxel RMS (0.017 max) where their 3-D error against the
-truth is 0.08 voxel RMS (d = 12, blur 1, SNR 10), and the diameter by 2e-4 (``tests/test_chunked.py``).
+truth is 0.08 voxel RMS (d = 12, blur 1, SNR 10), and the diameter by 2e-4
+(``tests/test_chunked.py``).
 
 Scheduling goes through dask: the local threaded scheduler by default (numba kernels release
 no GIL here, so ``"processes"`` or a ``dask.distributed.Client`` is what scales across

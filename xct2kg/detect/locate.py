@@ -17,7 +17,8 @@ import numpy as np
 from ._kernels import _apply_template, _divide_visible
 from .model import model_width, sphere_profile
 
-__all__ = ["Template", "template_score", "find_peaks", "locate", "visible_fraction_axes"]
+__all__ = ["Template", "template_score", "find_peaks", "locate", "visible_fraction_axes",
+           "suppress_close"]
 
 
 @dataclass(frozen=True)
@@ -172,11 +173,51 @@ def _local_maxima(score, size, floor):
     return pos, vals
 
 
+def suppress_close(points, distance, *, order=None, box=None) -> np.ndarray:
+    """Greedy suppression of close points: the keep-mask of the strongest-first rule.
+
+    Points are visited strongest first; each kept point suppresses every weaker point
+    closer than ``distance``; a suppressed point suppresses nothing. (The same rule as
+    non-maximum suppression of peaks.)
+
+    Parameters
+    ----------
+    points : (N, k) array
+    distance : float
+        Suppression distance, in the units of ``points``.
+    order : (N,) int array, optional
+        Indices of the points strongest first (e.g. ``np.argsort(-score, kind="stable")``);
+        default: the points are already in that order.
+    box : (k,) array, optional
+        Periodic box lengths (minimum-image distances); points must lie in ``[0, L)``.
+
+    Returns
+    -------
+    (N,) bool
+        True for the points kept, in the order of ``points``.
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    keep = np.ones(n, bool)
+    if n < 2:
+        return keep
+    order = np.arange(n) if order is None else np.asarray(order)
+    pairs = cKDTree(pts[order], boxsize=box).query_pairs(distance, output_type="ndarray")
+    if len(pairs):
+        dead = np.zeros(n, bool)
+        pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+        for i, j in pairs:  # pairs (i < j) in priority order: j is weaker
+            if not dead[i]:
+                dead[j] = True
+        keep[order[dead]] = False
+    return keep
+
+
 def _select_peaks(pos, vals, diameter, shape, *, threshold=None, min_separation=None,
                   max_outside=None, floor=0.15):
     """Adaptive threshold, centres allowed outside the volume, minimum separation."""
-    from scipy.spatial import cKDTree
-
     d = float(diameter)
     sep = 0.7 * d if min_separation is None else float(min_separation)
     if max_outside is None:
@@ -196,14 +237,8 @@ def _select_peaks(pos, vals, diameter, shape, *, threshold=None, min_separation=
     if len(pos) > 1:
         order = np.argsort(vals)[::-1]
         pos, vals = pos[order], vals[order]
-        pairs = cKDTree(pos).query_pairs(sep, output_type="ndarray")
-        if len(pairs):
-            dead = np.zeros(len(pos), bool)
-            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-            for i, j in pairs:  # pairs (i < j): j is weaker; greedy in strength order
-                if not dead[i]:
-                    dead[j] = True
-            pos, vals = pos[~dead], vals[~dead]
+        keep = suppress_close(pos, sep)
+        pos, vals = pos[keep], vals[keep]
     return pos, vals, float(threshold)
 
 

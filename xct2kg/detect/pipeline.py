@@ -17,7 +17,7 @@ from ..errors import InputError
 from .diameter import contact_peak, estimate_diameter
 from .fit import refine
 from .levels import normalise, unmodelled_mask, validate_volume
-from .locate import locate
+from .locate import locate, suppress_close
 from .model import psf_sigma, render_model
 
 __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FLAG_OUTSIDE",
@@ -138,21 +138,6 @@ class Detection:
 
 
 
-def _drop_duplicates(cen, score, radius):
-    """Keep-mask dropping the weaker of every pair of centres closer than ``radius``."""
-    from scipy.spatial import cKDTree
-
-    if len(cen) < 2:
-        return np.ones(len(cen), bool)
-    tree = cKDTree(cen)
-    pairs = tree.query_pairs(0.5 * 2 * radius, output_type="ndarray")
-    keep = np.ones(len(cen), bool)
-    for i, j in pairs:
-        if keep[i] and keep[j]:
-            keep[j if score[j] < score[i] else i] = False
-    return keep
-
-
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
            levels=None, threshold=None, max_iter: int = 30, tol: float = 5e-3,
            residual_pass: bool = True, mask_unmodelled: bool = True, backend=None,
@@ -247,7 +232,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                          "check the diameter")
     if residual_pass:
         rmed = float(np.median(fit.radii[fit.alive]))
-        keep = fit.alive & _drop_duplicates(fit.centres, sc, rmed)
+        # duplicates: of two live centres closer than a radius, the weaker peak goes
+        keep = fit.alive.copy()
+        live = np.flatnonzero(keep)
+        keep[live] = suppress_close(fit.centres[live], rmed,
+                                    order=np.argsort(-sc[live], kind="stable"))
         model = render_model(norm.shape, fit.centres[keep], fit.radii[keep], fit.s,
                              levels=(fit.void, fit.grain))
         np.subtract(norm, model, out=model)
