@@ -244,7 +244,8 @@ def write_readme(out: Path, records: dict) -> None:
              "To rescan any slab with an effect switched off (the scans are deterministic):",
              "  sc = synthetic.scanner.Scanner.from_json(read_stack(tif).metadata['imaging'])",
              "  plan = synthetic.render.plan_render(load_packing(packing), vpd, margin=m)",
-             "  synthetic.scanner.scan_block(plan, dataclasses.replace(sc, flux=None), seed, z0, z1)",
+             "  synthetic.scanner.scan_block(plan, dataclasses.replace(sc, flux=None), seed,",
+             "                               z0, z1)",
              ""]
     for name, rec in records.items():
         lines.append(f"== {name}")

@@ -54,8 +54,8 @@ def add_parser(subparsers):
         "simulate projections, a polychromatic beam, detector gain errors (rings), Poisson "
         "photons, flat field + log, detector blur and filtered back projection, slice by "
         "slice; --blur is then the point spread of the reconstruction (one value or z y x), "
-        "--grey gives VOID GRAIN (its WALL value is ignored: the wall's grey follows from its attenuation), and --snr, --photons, "
-        "--cupping, --rings do not apply")
+        "--grey gives VOID GRAIN (its WALL value is ignored: the wall's grey follows from "
+        "its attenuation), and --snr, --photons, --cupping, --rings do not apply")
     ct.add_argument("--ct", action="store_true", help="scanner mode")
     ct.add_argument("--ct-geometry", choices=("parallel", "fan"), default="parallel",
                     help="parallel beam over 180 deg or flat-detector fan beam over 360 deg "
