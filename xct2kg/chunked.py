@@ -58,9 +58,9 @@ def plan_slabs(nz: int, chunk_slices: int, halo: int,
 
 def _open(source):
     if isinstance(source, (str, Path)):
-        from .stack import read_stack
+        from .stack import open_volume
 
-        return read_stack(source).data
+        return open_volume(source).data
     return source
 
 
@@ -91,8 +91,9 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     Parameters
     ----------
     source : path-like or (nz, ny, nx) array
-        A TIFF stack path (each task memory-maps it; required for process or distributed
-        schedulers) or an array (a numpy memmap is fine).
+        A volume path as :func:`xct2kg.stack.open_volume` takes it (TIFF, ``FILE.h5:/data``,
+        Zarr; each task opens it and reads its slab) or an array (a numpy memmap or a
+        :class:`xct2kg.stack.LazyVolume` is fine; both read only the slabs).
     diameter : float or "auto"
         Bead diameter in voxels; ``"auto"`` is estimated once on the middle slab.
     chunk_slices : int, optional

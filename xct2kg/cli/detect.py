@@ -7,8 +7,9 @@ from pathlib import Path
 
 def add_common(p):
     """Arguments shared by ``detect`` and ``analyse``."""
-    p.add_argument("stack", help="multi-page TIFF stack, or a folder of 2-D TIFF slices "
-                   "(sorted by name)")
+    p.add_argument("stack", help="multi-page TIFF stack, a folder of 2-D TIFF slices (sorted "
+                   "by name), an HDF5 dataset FILE.h5[:/exchange/data] or a Zarr array "
+                   "FILE.zarr[:path] (OME-Zarr: level 0); HDF5/Zarr are read by z slab")
     p.add_argument("--diameter", required=True, metavar="D|auto",
                    help="bead diameter in voxels, or 'auto' to estimate and fit it")
     p.add_argument("--blur", type=float, default=None,
@@ -79,42 +80,23 @@ def parse_crop(text, shape):
 
 
 def load_volume(path):
-    """Open a TIFF stack (file or folder of slices) lazily.
+    """Open a volume lazily (TIFF stack or folder, HDF5 ``FILE:/dataset``, Zarr).
 
     Returns
     -------
-    data : (nz, ny, nx) array-like (memmap where possible)
+    data : (nz, ny, nx) array-like (memmap or lazy HDF5/Zarr view where possible)
     voxel_size : (dz, dy, dx) or None
     meta : dict
     """
-    import numpy as np
-
     from ..errors import InputError
-
-    path = Path(path)
-    if path.is_dir():
-        import tifffile
-
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff"))
-        if not files:
-            raise InputError(f"{path}: folder holds no .tif/.tiff slices")
-        try:
-            seq = tifffile.TiffSequence([str(f) for f in files], pattern=None)
-            data = seq.asarray()
-        except Exception as exc:  # noqa: BLE001 - any reader failure is bad input
-            raise InputError(f"{path}: cannot read the TIFF slices ({exc})") from None
-        data = np.squeeze(data)
-        if data.ndim != 3:
-            raise InputError(f"{path}: slices do not form a 3-D stack (shape {data.shape})")
-        return data, None, {"source": {"kind": "tiff_folder", "path": str(path)}}
-    from ..stack import read_stack
+    from ..stack import open_volume
 
     try:
-        st = read_stack(path)
+        st = open_volume(path)
     except InputError:
         raise
     except Exception as exc:  # noqa: BLE001 - e.g. a truncated TIFF fails inside tifffile
-        raise InputError(f"{path}: cannot read the TIFF stack (truncated or corrupt file?): "
+        raise InputError(f"{path}: cannot read the volume (truncated or corrupt file?): "
                          f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
     data = st.data
     if data.ndim == 3 and data.shape[0] == 1:
