@@ -46,22 +46,6 @@ def test_laguerre_polydisperse_sums_to_box_and_favours_big_beads():
     assert (lag.volume - vor.volume)[big].mean() > 0 > (lag.volume - vor.volume)[small].mean()
 
 
-def test_public_pyvoro2_agrees_with_our_core_path():
-    # We call pyvoro2's compiled core directly; check it against the public API.
-    import pyvoro2
-
-    rng = np.random.default_rng(2)
-    L = 6.0
-    pts = rng.random((300, 3)) * L
-    ours = cell_volumes(Packing(pts, 0.1, PeriodicBox((L, L, L))), diameter=0.2).volume
-    res = pyvoro2.compute(pts, domain=pyvoro2.OrthorhombicCell(bounds=((0, L),) * 3,
-                                                                periodic=(True,) * 3),
-                          return_vertices=False, return_adjacency=False, return_faces=False,
-                          output="cells")
-    theirs = np.array([c["volume"] for c in sorted(res, key=lambda c: c["id"])])
-    np.testing.assert_allclose(ours, theirs, rtol=1e-12)
-
-
 def test_poisson_voronoi_reduced_variance():
     # 3-D Poisson-Voronoi: var(V)/<V>^2 = 0.1790 (Kiang; Ferenc & Neda). N = 20,000 gives a
     # statistical error of ~0.9 % (1 sigma, from the 4th moment), so 2 % is ~2 sigma.

@@ -1,13 +1,10 @@
 """Voronoi and Laguerre (radical) cell volumes with boundary flags.
 
 Backend: voro++ through the ``pyvoro2`` binding (double precision; periodic boxes, walled
-boxes and power/Laguerre diagrams in one library). We call its compiled ``_core`` functions
-directly after doing our own input validation: the public ``pyvoro2.compute`` spends about
-three quarters of its time in a pure-Python near-duplicate scan that
-:meth:`xct2kg.packing.Packing.check` already does with a k-d tree (measured: 150,000 periodic
-cells, 13.6 s of 21.9 s). ``tests/test_voronoi.py`` checks this path against the public
-``pyvoro2.compute`` on the same points, so a binding change that breaks it cannot pass
-silently; ``pyproject.toml`` pins ``pyvoro2<0.9``.
+boxes and power/Laguerre diagrams in one library), called through
+:mod:`xct2kg._voro_adapter` -- the one module that uses pyvoro2's private compiled core (for
+speed; its version pin and its equality test against the public ``pyvoro2.compute`` live
+with it) -- after our own input validation (:meth:`xct2kg.packing.Packing.check`).
 
 Bounded samples (box or cylinder) are tessellated inside the domain's bounding box with plain
 walls. A cell enters the statistics only if its bead is not a wall bead, its centre is at
@@ -18,11 +15,11 @@ tessellation, whatever the walls. Every other cell keeps its (clipped) volume an
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
 
+from ._voro_adapter import tessellate
 from .errors import InputError
 from .packing import Box, Cylinder, Packing, PeriodicBox
 
@@ -30,9 +27,6 @@ __all__ = ["CellVolumes", "cell_volumes", "REASONS"]
 
 #: Why a cell is left out of the statistics, in order of precedence ("" = used).
 REASONS = ("wall", "empty_cell", "cell_reaches_boundary", "near_boundary")
-
-_PARTICLES_PER_BLOCK = 5.0
-
 
 @dataclass(frozen=True, eq=False)
 class CellVolumes:
@@ -75,35 +69,6 @@ class CellVolumes:
         return out
 
 
-def _core():
-    try:
-        from pyvoro2 import api
-        return api._require_core()
-    except Exception as exc:  # pragma: no cover - install problem
-        raise ImportError(f"the voro++ backend (pyvoro2) is unavailable: {exc}") from exc
-
-
-def _blocks(lengths, n) -> tuple[int, int, int]:
-    spacing = (float(np.prod(lengths)) * _PARTICLES_PER_BLOCK / max(n, 1)) ** (1.0 / 3.0)
-    return tuple(max(1, int(round(L / spacing))) for L in lengths)
-
-
-def _run_voro(points, radii, bounds, periodic, with_vertices):
-    """Call voro++; returns the list of per-cell dicts (sorted by id is not guaranteed)."""
-    core = _core()
-    n = points.shape[0]
-    lengths = [b[1] - b[0] for b in bounds]
-    blocks = _blocks(lengths, n)
-    ids = np.arange(n, dtype=np.int32)
-    opts = (bool(with_vertices), False, False)
-    pts = np.ascontiguousarray(points, dtype=np.float64)
-    bnds = tuple((float(a), float(b)) for a, b in bounds)
-    if radii is None:
-        return core.compute_box_standard(pts, ids, bnds, blocks, periodic, 8, opts)
-    rr = np.ascontiguousarray(radii, dtype=np.float64)
-    return core.compute_box_power(pts, ids, rr, bnds, blocks, periodic, 8, opts)
-
-
 def _wrap(points, lengths):
     lengths = np.asarray(lengths, dtype=np.float64)
     w = np.mod(points, lengths)
@@ -123,25 +88,19 @@ def _bounded_cells(points, radii, bounds, domain):
     zlo, zhi : (n,) float64
         Lowest and highest z of the cell's vertices.
     """
+    cells = tessellate(points, radii, bounds, (False, False, False), with_vertices=True)
     n = points.shape[0]
-    cells = _run_voro(points, radii, bounds, (False, False, False), with_vertices=True)
-    ids = np.fromiter((c["id"] for c in cells), np.int64, len(cells))
-    nvert = np.fromiter((len(c["vertices"]) for c in cells), np.int64, len(cells))
-    verts = np.fromiter(itertools.chain.from_iterable(
-        itertools.chain.from_iterable(c["vertices"] for c in cells)), np.float64,
-        3 * int(nvert.sum())).reshape(-1, 3)
-    vdist = domain.distance_to_boundary(verts)
-    starts = np.concatenate([[0], np.cumsum(nvert)[:-1]]).astype(np.int64)
-    has = nvert > 0
-    volume = np.zeros(n)
+    volume = cells.volume
     mind = np.full(n, np.inf)
     zlo = np.full(n, np.inf)
     zhi = np.full(n, -np.inf)
-    volume[ids] = np.fromiter((c["volume"] for c in cells), np.float64, len(cells))
-    sel = ids[has]
-    mind[sel] = np.minimum.reduceat(vdist, starts[has])
-    zlo[sel] = np.minimum.reduceat(verts[:, 2], starts[has])
-    zhi[sel] = np.maximum.reduceat(verts[:, 2], starts[has])
+    has = cells.block_counts > 0
+    if has.any():
+        vdist = domain.distance_to_boundary(cells.vertices)
+        st, sel = cells.block_starts[has], cells.block_ids[has]
+        mind[sel] = np.minimum.reduceat(vdist, st)
+        zlo[sel] = np.minimum.reduceat(cells.vertices[:, 2], st)
+        zhi[sel] = np.maximum.reduceat(cells.vertices[:, 2], st)
     return volume, mind, zlo, zhi
 
 
@@ -244,16 +203,12 @@ def cell_volumes(packing: Packing, *, laguerre: bool = False, margin: float = 2.
     n = packing.n
     dom = packing.domain
     radii = packing.radii if laguerre else None
-    volume = np.zeros(n)
-    present = np.zeros(n, bool)
     reach = np.zeros(n, bool)
     if isinstance(dom, PeriodicBox):
         bounds = tuple((0.0, L) for L in dom.lengths)
-        cells = _run_voro(_wrap(packing.positions, dom.lengths), radii, bounds,
-                          (True, True, True), with_vertices=False)
-        ids = np.fromiter((c["id"] for c in cells), np.int64, len(cells))
-        volume[ids] = np.fromiter((c["volume"] for c in cells), np.float64, len(cells))
-        present[ids] = True
+        cells = tessellate(_wrap(packing.positions, dom.lengths), radii, bounds,
+                           (True, True, True))
+        volume, present = cells.volume, cells.present
         near = np.zeros(n, bool)
         margin = 0.0
         total = dom.volume
