@@ -1,8 +1,10 @@
 """Voronoi benchmark: our cell_volumes path vs a direct freud call on the same points.
 
 Prints cells/s for 10^4 and 1.5x10^5 cells, periodic and cylinder, plain and Laguerre, and
-the ratio to freud (periodic, 2 threads, float32) measured in the same run. Machines here
-are noisy, so only the ratios measured in one process mean anything.
+the ratio to freud (periodic, 2 threads, float32) measured in the same run, both in wall time
+and in CPU time (this process and its children: freud's threads, our slab processes), per
+cell. Machines here are noisy and shared, so only the ratios measured in one process mean
+anything, and on a loaded machine the CPU-time ratio is the one to read.
 
     python benchmarks/bench_voronoi.py [--sizes 10000 150000] [--repeat 2]
 """
@@ -10,6 +12,7 @@ are noisy, so only the ratios measured in one process mean anything.
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 
 import numpy as np
@@ -25,13 +28,21 @@ def dense_points(n, seed):
     return rng.random((n, 3)) * L, L
 
 
+def _cpu():
+    own = time.process_time()
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own + ch.ru_utime + ch.ru_stime
+
+
 def best_of(fn, repeat):
-    best = np.inf
+    """Best (wall, cpu) seconds of ``repeat`` calls."""
+    wall = cpu = np.inf
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), _cpu()
         fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+        wall = min(wall, time.perf_counter() - t)
+        cpu = min(cpu, _cpu() - c)
+    return wall, cpu
 
 
 def main():
@@ -42,7 +53,8 @@ def main():
     import freud
 
     freud.parallel.set_num_threads(2)
-    print(f"{'N':>8} {'case':<22} {'s':>7} {'cells/s':>10} {'freud s':>8} {'ours/freud':>10}")
+    print(f"{'N':>8} {'case':<20} {'wall s':>7} {'cells/s':>9} {'freud s':>8} "
+          f"{'wall ratio':>10} {'cpu s':>7} {'freud cpu':>9} {'cpu ratio':>9}")
     for n in args.sizes:
         pts, L = dense_points(n, seed=n)
         box = freud.box.Box.cube(L)
@@ -53,7 +65,7 @@ def main():
             v.compute((box, shifted))
             return np.asarray(v.volumes)
 
-        t_freud = best_of(run_freud, args.repeat)
+        t_freud, c_freud = best_of(run_freud, args.repeat)
         rng = np.random.default_rng(1)
         radii = 0.5 * rng.lognormal(0, 0.05, n)
         periodic = Packing(pts, radii, PeriodicBox((L, L, L)), diameter=1.0)
@@ -63,9 +75,10 @@ def main():
         cases = [("periodic", periodic, False), ("periodic laguerre", periodic, True),
                  ("cylinder", cylinder, False), ("cylinder laguerre", cylinder, True)]
         for name, pk, lag in cases:
-            t = best_of(lambda: cell_volumes(pk, laguerre=lag), args.repeat)
-            print(f"{pk.n:>8} {name:<22} {t:7.2f} {pk.n / t:10.0f} {t_freud * pk.n / n:8.2f} "
-                  f"{t / (t_freud * pk.n / n):10.2f}", flush=True)
+            t, c = best_of(lambda: cell_volumes(pk, laguerre=lag), args.repeat)
+            tf, cf = t_freud * pk.n / n, c_freud * pk.n / n   # freud for the same cell count
+            print(f"{pk.n:>8} {name:<20} {t:7.2f} {pk.n / t:9.0f} {tf:8.2f} {t / tf:10.2f} "
+                  f"{c:7.2f} {cf:9.2f} {c / cf:9.2f}", flush=True)
 
 
 if __name__ == "__main__":

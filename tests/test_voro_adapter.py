@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import pyvoro2
+
 from xct2kg._voro_adapter import PYVORO2_REQUIREMENT, tessellate
 
 TOL_V = 1e-12  # relative: the same voro++ code on the same doubles (only block grids differ)
@@ -30,7 +30,7 @@ def test_pin_matches_pyproject_and_installed_version():
 def _public(pts, L, periodic, radii=None, vertices=False):
     dom = (pyvoro2.OrthorhombicCell(bounds=((0, L),) * 3, periodic=(True,) * 3) if periodic
            else pyvoro2.Box(bounds=((0, L),) * 3))
-    kw = dict(mode="power", radii=radii) if radii is not None else {}
+    kw = {"mode": "power", "radii": radii} if radii is not None else {}
     res = pyvoro2.compute(pts, domain=dom, return_vertices=vertices, return_adjacency=False,
                           return_faces=False, output="cells", **kw)
     return sorted(res, key=lambda c: c["id"])
