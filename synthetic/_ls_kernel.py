@@ -7,7 +7,9 @@ r.m.s. speed is ``v_rms``.
 Scheme
 ------
 Each sphere holds exactly one scheduled event (a collision, a cell transfer or a *check*);
-a 4-ary min-heap over the N spheres (keys stored inline) orders them. Scheduling follows the
+a 4-ary min-heap over the N spheres orders them, its (key, sphere) pairs interleaved in one
+float64 array so that a sift reads one cache line per level (the heap's random access is
+what grows the cost per collision with N). Index arrays are int32 (half the memory traffic). Scheduling follows the
 Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is accepted only if their
 collision comes before ``j``'s own event; the collision is then given to both (``j``'s
 former partner ``k`` keeps its time but becomes a check), so collisions are always
@@ -63,59 +65,63 @@ N_LOG = 7
 
 
 # ----------------------------------------------------------------------------- heap
-# 4-ary min-heap of sphere indices ``heap`` with their event times stored beside them in
-# ``hkey`` (children of slot k are 4k+1 .. 4k+4, one cache line of keys), ``hpos`` the slot of
-# each sphere. ``ev_t`` is the authority; a sift places ``ev_t[i]`` of the moving sphere.
+# 4-ary min-heap: slot k holds (event time, sphere index) at hkey[2 (k + 3)], hkey[2 (k + 3) + 1]
+# (the index stored as a float, exact below 2^53); the offset of 3 slots puts the four
+# children 4k+1 .. 4k+4 of a slot in one aligned 64-byte block. ``hpos`` is the slot of each
+# sphere. ``ev_t`` is the authority; a sift places ``ev_t[i]`` of the moving sphere. (The
+# ``heap`` argument is unused, kept so the call sites read as before.)
 @njit(cache=True, error_model="numpy")
 def _sift_up(heap, hkey, hpos, ev_t, k):
-    i = heap[k]
+    i = int(hkey[2 * k + 7])
     ti = ev_t[i]
     while k > 0:
         parent = (k - 1) >> 2
-        if hkey[parent] <= ti:
+        pk = hkey[2 * parent + 6]
+        if pk <= ti:
             break
-        j = heap[parent]
-        heap[k] = j
-        hkey[k] = hkey[parent]
-        hpos[j] = k
+        j = hkey[2 * parent + 7]
+        hkey[2 * k + 6] = pk
+        hkey[2 * k + 7] = j
+        hpos[int(j)] = k
         k = parent
-    heap[k] = i
-    hkey[k] = ti
+    hkey[2 * k + 6] = ti
+    hkey[2 * k + 7] = i
     hpos[i] = k
 
 
 @njit(cache=True, error_model="numpy")
 def _sift_down(heap, hkey, hpos, ev_t, k):
-    n = heap.shape[0]
-    i = heap[k]
+    n = hpos.shape[0]
+    i = int(hkey[2 * k + 7])
     ti = ev_t[i]
     while True:
         c = 4 * k + 1
         if c >= n:
             break
         m = c
-        km = hkey[c]
+        km = hkey[2 * c + 6]
         e = c + 4 if c + 4 <= n else n
         for q in range(c + 1, e):
-            if hkey[q] < km:
-                km = hkey[q]
+            kq = hkey[2 * q + 6]
+            if kq < km:
+                km = kq
                 m = q
         if km >= ti:
             break
-        j = heap[m]
-        heap[k] = j
-        hkey[k] = km
-        hpos[j] = k
+        j = hkey[2 * m + 7]
+        hkey[2 * k + 6] = km
+        hkey[2 * k + 7] = j
+        hpos[int(j)] = k
         k = m
-    heap[k] = i
-    hkey[k] = ti
+    hkey[2 * k + 6] = ti
+    hkey[2 * k + 7] = i
     hpos[i] = k
 
 
 @njit(cache=True, error_model="numpy")
 def _update(heap, hkey, hpos, ev_t, i):
     k = hpos[i]
-    if k > 0 and hkey[(k - 1) >> 2] > ev_t[i]:
+    if k > 0 and hkey[2 * ((k - 1) >> 2) + 6] > ev_t[i]:
         _sift_up(heap, hkey, hpos, ev_t, k)
     else:
         _sift_down(heap, hkey, hpos, ev_t, k)
@@ -123,10 +129,10 @@ def _update(heap, hkey, hpos, ev_t, i):
 
 @njit(cache=True, error_model="numpy")
 def _heapify(heap, hkey, hpos, ev_t):
-    n = heap.shape[0]
+    n = hpos.shape[0]
     for k in range(n):
-        heap[k] = k
-        hkey[k] = ev_t[k]
+        hkey[2 * k + 6] = ev_t[k]
+        hkey[2 * k + 7] = k
         hpos[k] = k
     for k in range((n - 2) // 4, -1, -1):
         _sift_down(heap, hkey, hpos, ev_t, k)
@@ -408,15 +414,15 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     """
     n = pos.shape[0]
     P = np.empty((n, N_P))
-    cellc = np.empty((n, 3), np.int64)
+    cellc = np.empty((n, 3), np.int32)
     cidx = np.empty(n, np.int64)
-    nxt = np.empty(n, np.int64)
-    prv = np.empty(n, np.int64)
+    nxt = np.empty(n, np.int32)
+    prv = np.empty(n, np.int32)
     ev_t = np.empty(n)
-    ev_p = np.empty(n, np.int64)
-    heap = np.empty(n, np.int64)
-    hpos = np.empty(n, np.int64)
-    hkey = np.empty(n)
+    ev_p = np.empty(n, np.int32)
+    heap = np.empty(0, np.int32)             # unused (see the heap section)
+    hpos = np.empty(n, np.int32)
+    hkey = np.empty(2 * n + 8)
     status = ST_CHUNK
     done = 0
     dt_total = 0.0
@@ -449,7 +455,7 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
             P[k, P_VZ] = vel[i, 2]
             P[k, P_TL] = 0.0
             P[k, P_R] = rad[i]
-        head = np.empty(nc * nc * nc, np.int64)
+        head = np.empty(nc * nc * nc, np.int32)
         _build_cells(P, nc, w, cellc, head, nxt, prv)
         counters[C_REBUILD] += 1
         t = 0.0
@@ -460,7 +466,7 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
         t_stop = tlim if tlim < t_phi else t_phi
         hit_limit = False
         while done < n_target:
-            i = heap[0]
+            i = int(hkey[7])
             te = ev_t[i]
             if te > t_stop:
                 hit_limit = True
