@@ -152,3 +152,34 @@ def test_parallel_slabs_equal_serial(reference, laguerre):
     # near-jammed packing, inside the 1e-9 that DESIGN.md asks of volumes.
     np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-9, atol=0)
     assert np.array_equal(slabs.reason, serial.reason)
+
+
+@pytest.mark.parametrize("laguerre", [False, True])
+@pytest.mark.parametrize("domain_kind", ["cylinder", "box"])
+def test_boundary_reach_equals_voro_vertex_lists(domain_kind, laguerre):
+    # The numba cell rebuild (with its early decisions and the empty-ball prefilter) must flag
+    # exactly the cells whose voro++ vertices reach the boundary (random points: large empty
+    # regions, the hard case), serial and in slabs.
+    from xct2kg._voro_adapter import tessellate
+
+    rng = np.random.default_rng(7)
+    L = 14.0
+    pts = rng.random((2600, 3)) * L
+    radii = 0.5 * rng.lognormal(0, 0.1, len(pts))
+    dom = (Cylinder((L / 2, L / 2), L / 2, 0.0, L) if domain_kind == "cylinder"
+           else Box((0.0, 0.0, 0.0), (L, L, L)))
+    keep = dom.distance_to_boundary(pts) > 0
+    pts, radii = pts[keep], radii[keep]
+    ref = tessellate(pts, radii if laguerre else None, dom.bounds(), (False,) * 3,
+                     with_vertices=True)
+    vd = dom.distance_to_boundary(ref.vertices)
+    mind = np.full(len(pts), np.inf)
+    has = ref.block_counts > 0
+    mind[ref.block_ids[has]] = np.minimum.reduceat(vd, ref.block_starts[has])
+    expect = mind <= 1e-9 * L
+    assert 0.2 < expect.mean() < 0.8
+    pk = Packing(pts, radii, dom, diameter=1.0)
+    for workers in (1, 2):
+        cells = cell_volumes(pk, laguerre=laguerre, margin=0.0, workers=workers)
+        np.testing.assert_array_equal(cells.reason == "cell_reaches_boundary", expect)
+        np.testing.assert_allclose(cells.volume, ref.volume, rtol=1e-12, atol=0)

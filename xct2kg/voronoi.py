@@ -7,7 +7,10 @@ speed; its version pin and its equality test against the public ``pyvoro2.comput
 with it) -- after our own input validation (:meth:`xct2kg.packing.Packing.check`).
 
 Bounded samples (box or cylinder) are tessellated inside the domain's bounding box with plain
-walls. A cell enters the statistics only if its bead is not a wall bead, its centre is at
+walls (voro++: volumes only); whether a cell reaches the boundary is decided from its
+vertices, rebuilt in numba (:mod:`xct2kg._cell_kernels`) for the cells close enough to the
+boundary to possibly reach it -- the same planes, the same tolerance, and no Python vertex
+lists. A cell enters the statistics only if its bead is not a wall bead, its centre is at
 least ``margin`` (in bead diameters) from the domain boundary, and no vertex of its cell lies
 on or beyond the boundary -- such interior cells are exactly the cells of the unbounded
 tessellation, whatever the walls. Every other cell keeps its (clipped) volume and a reason.
@@ -27,6 +30,10 @@ __all__ = ["CellVolumes", "cell_volumes", "REASONS"]
 
 #: Why a cell is left out of the statistics, in order of precedence ("" = used).
 REASONS = ("wall", "empty_cell", "cell_reaches_boundary", "near_boundary")
+
+#: A cell reaches the boundary when a vertex lies within this fraction of the sample's
+#: largest extent of it (or beyond).
+_REACH_TOL = 1e-9
 
 @dataclass(frozen=True, eq=False)
 class CellVolumes:
@@ -76,7 +83,7 @@ def _wrap(points, lengths):
     return np.where(w >= lengths, w - lengths, w)
 
 
-def _bounded_cells(points, radii, bounds, domain):
+def _bounded_cells(points, radii, bounds, domain, exact=True):
     """Cells of ``points`` in the walled box ``bounds``.
 
     Returns
@@ -88,33 +95,131 @@ def _bounded_cells(points, radii, bounds, domain):
     zlo, zhi : (n,) float64
         Lowest and highest z of the cell's vertices.
     """
-    cells = tessellate(points, radii, bounds, (False, False, False), with_vertices=True)
+    cells = tessellate(points, radii, bounds, (False, False, False))
     n = points.shape[0]
-    volume = cells.volume
     mind = np.full(n, np.inf)
     zlo = np.full(n, np.inf)
     zhi = np.full(n, -np.inf)
-    has = cells.block_counts > 0
-    if has.any():
-        vdist = domain.distance_to_boundary(cells.vertices)
-        st, sel = cells.block_starts[has], cells.block_ids[has]
-        mind[sel] = np.minimum.reduceat(vdist, st)
-        zlo[sel] = np.minimum.reduceat(cells.vertices[:, 2], st)
-        zhi[sel] = np.maximum.reduceat(cells.vertices[:, 2], st)
+    idx = np.flatnonzero(cells.present)
+    tol = _REACH_TOL * max(b[1] - b[0] for b in bounds)
+    if not exact and radii is None and idx.size:
+        # only cells whose centre lies within the largest empty-ball reach of the boundary
+        # can reach it; the others keep their centre distance (> tol) as a stand-in
+        far = _cannot_reach(points, domain, tol)
+        mind[idx[far[idx]]] = domain.distance_to_boundary(points[idx[far[idx]]])
+        idx = idx[~far[idx]]
+    if idx.size:
+        mind[idx], zlo[idx], zhi[idx] = _vertex_extents(points, radii, bounds, domain, idx,
+                                                        tol, exact)
+    volume = cells.volume
     return volume, mind, zlo, zhi
+
+
+def _surface_samples(domain, h):
+    """Points on ``domain``'s boundary with every boundary point within ``h / sqrt(2)``."""
+    def grid(a0, a1, b0, b1):
+        na = int(np.ceil((a1 - a0) / h)) + 1
+        nb = int(np.ceil((b1 - b0) / h)) + 1
+        return np.meshgrid(np.linspace(a0, a1, na), np.linspace(b0, b1, nb), indexing="ij")
+
+    out = []
+    if isinstance(domain, Cylinder):
+        cx, cy = domain.center
+        R, z0, z1 = domain.radius, domain.z_min, domain.z_max
+        nt = int(np.ceil(2 * np.pi * R / h)) + 1
+        th = np.linspace(0, 2 * np.pi, nt, endpoint=False)
+        z = np.linspace(z0, z1, int(np.ceil((z1 - z0) / h)) + 1)
+        T, Z = np.meshgrid(th, z, indexing="ij")
+        out.append(np.column_stack([cx + R * np.cos(T).ravel(), cy + R * np.sin(T).ravel(),
+                                    Z.ravel()]))
+        X, Y = grid(cx - R, cx + R, cy - R, cy + R)
+        keep = np.hypot(X - cx, Y - cy) <= R + h
+        for zc in (z0, z1):
+            out.append(np.column_stack([X[keep], Y[keep], np.full(keep.sum(), zc)]))
+    else:
+        lo, hi = np.asarray(domain.lower, float), np.asarray(domain.upper, float)
+        for ax in range(3):
+            b, c = (ax + 1) % 3, (ax + 2) % 3
+            B, C = grid(lo[b], hi[b], lo[c], hi[c])
+            for v in (lo[ax], hi[ax]):
+                pts = np.empty((B.size, 3))
+                pts[:, ax], pts[:, b], pts[:, c] = v, B.ravel(), C.ravel()
+                out.append(pts)
+    return np.concatenate(out)
+
+
+def _cannot_reach(points, domain, tol):
+    """True for points whose Voronoi cell certainly does not reach ``domain``'s boundary.
+
+    A cell that reaches it contains a boundary point ``u`` (its centre is inside), so the
+    centre lies within ``|u - x_i|`` = the distance from ``u`` to the nearest centre; that is
+    at most the largest such distance ``F`` over boundary samples plus the sample spacing
+    (the distance to the nearest centre is 1-Lipschitz).
+    """
+    from scipy.spatial import cKDTree
+
+    n = points.shape[0]
+    lengths = [b[1] - b[0] for b in domain.bounds()]
+    h = 0.5 * (float(np.prod(lengths)) / max(n, 1)) ** (1.0 / 3.0)
+    samples = _surface_samples(domain, h)
+    F = float(cKDTree(points).query(samples, k=1)[0].max()) + h / np.sqrt(2.0)
+    return domain.distance_to_boundary(points) > F + 4.0 * tol
+
+
+def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24):
+    """Smallest boundary distance and z range of the vertices of cells ``idx`` (numba).
+
+    The cells are rebuilt one by one from their ``k`` nearest neighbours (voro++'s planes,
+    see :mod:`xct2kg._cell_kernels`); cells that need more neighbours are redone with 2k.
+    With ``exact=False`` a cell is settled as soon as whether it reaches the boundary
+    (``mind <= tol``) is certain; only that comparison is then meaningful.
+    """
+    from scipy.spatial import cKDTree
+
+    from ._cell_kernels import cell_extents
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    n = pts.shape[0]
+    lo = np.array([b[0] for b in bounds], float)
+    hi = np.array([b[1] for b in bounds], float)
+    eps = 1e-12 * float(np.max(hi - lo))
+    if isinstance(domain, Cylinder):
+        kind, par = 1, np.array([*domain.center, domain.radius, domain.z_min, domain.z_max])
+    else:
+        kind, par = 0, np.array([*domain.lower, *domain.upper], float)
+    rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
+          else np.empty(0))
+    tree = cKDTree(pts)
+    mind = np.full(idx.size, np.inf)
+    zlo = np.full(idx.size, np.inf)
+    zhi = np.full(idx.size, -np.inf)
+    todo = np.arange(idx.size)
+    while todo.size:
+        kk = min(k + 1, n)
+        _, nb = tree.query(pts[idx[todo]], k=kk)
+        nb = np.asarray(nb, np.int64).reshape(todo.size, kk)[:, 1:].copy()
+        nb[nb >= n] = -1
+        md, z0, z1, status = cell_extents(pts, rr, idx[todo].astype(np.int64), nb, lo, hi,
+                                          eps, kind, par, float(tol), bool(exact))
+        ok = status > 0
+        mind[todo[ok]], zlo[todo[ok]], zhi[todo[ok]] = md[ok], z0[ok], z1[ok]
+        todo = todo[~ok]
+        if kk >= n and todo.size:  # pragma: no cover - every point was a neighbour
+            raise RuntimeError("cell construction failed for bounded Voronoi cells")
+        k *= 2
+    return mind, zlo, zhi
 
 
 def _bounded(points, radii, domain, d, workers):
     """Volumes and boundary distances of a bounded sample, serial or in z slabs."""
-    n = points.shape[0]
     bounds = domain.bounds()
     if workers is None:
-        workers = 2 if n >= 20_000 else 1
+        workers = 1
     if workers > 1:
         out = _bounded_slabs(points, radii, domain, d, int(workers))
         if out is not None:
             return out
-    volume, mind, _, _ = _bounded_cells(points, radii, bounds, domain)
+    volume, mind, _, _ = _bounded_cells(points, radii, bounds, domain, exact=False)
     return volume, mind
 
 
@@ -184,7 +289,8 @@ def cell_volumes(packing: Packing, *, laguerre: bool = False, margin: float = 2.
     workers : int, optional
         Bounded domains only: processes for the tessellation (slabs along z with a halo;
         the result equals the serial one, and the code falls back to serial if a halo is
-        ever too thin). Default: 2 for 20,000 beads or more, else 1.
+        ever too thin; each slab builds its cells completely, which costs more CPU than the
+        serial path). Default 1.
 
     Returns
     -------
@@ -217,7 +323,7 @@ def cell_volumes(packing: Packing, *, laguerre: bool = False, margin: float = 2.
         volume, mind = _bounded(packing.positions, radii, dom, d, workers)
         present = np.isfinite(mind)
         scale = max(b[1] - b[0] for b in bounds)
-        reach = present & (mind <= 1e-9 * scale)
+        reach = present & (mind <= _REACH_TOL * scale)
         near = dom.distance_to_boundary(packing.positions) < margin * d
         total = float(np.prod([b[1] - b[0] for b in bounds]))
     else:  # pragma: no cover - Packing validates the domain type
