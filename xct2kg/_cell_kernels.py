@@ -156,7 +156,7 @@ def _clip(nx, ny, nz, cc, fv, fc, nf, gv, gc, cut, eps):
 
 
 @njit(cache=True, error_model="numpy")
-def cell_extents(points, radii, cells, nbr, lo, hi, eps, dist_kind, dpar, tol, exact):
+def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar, tol, exact):
     """Smallest boundary distance and z range of the vertices of the listed cells.
 
     Parameters
@@ -166,6 +166,8 @@ def cell_extents(points, radii, cells, nbr, lo, hi, eps, dist_kind, dpar, tol, e
         Laguerre radii, or an empty array for Voronoi cells.
     cells : (m,) int64
         Which cells to compute.
+    cdist : (m,) float64
+        Distance of their centres to the domain boundary (for the early "no" below).
     nbr : (m, k) int64
         Their neighbours in order of distance (``-1`` padding, the point itself excluded).
     lo, hi : (3,) float64
@@ -179,8 +181,10 @@ def cell_extents(points, radii, cells, nbr, lo, hi, eps, dist_kind, dpar, tol, e
     exact : bool
         Build every cell completely. If False, stop as soon as the answer to "does the cell
         reach the boundary" is certain: no vertex of the partly cut cell (a superset of the
-        cell) is within ``tol`` (no), or one such vertex is certainly in the cell (yes: no
-        point beyond the last neighbour can be nearer to it in power distance).
+        cell) is within ``tol`` (no; checked after each cut with the ball of the farthest
+        vertex, ``cdist - R > tol``, and at the end vertex by vertex), or one such vertex is
+        certainly in the cell (yes: no point beyond the last neighbour can be nearer to it
+        in power distance).
 
     Returns
     -------
@@ -232,6 +236,7 @@ def cell_extents(points, radii, cells, nbr, lo, hi, eps, dist_kind, dpar, tol, e
                     R2 = d2
         done = False
         ok = True
+        settled = False
         for q in range(k):
             j = nbr[c, q]
             if j < 0:
@@ -269,8 +274,15 @@ def cell_extents(points, radii, cells, nbr, lo, hi, eps, dist_kind, dpar, tol, e
                         R2 = d2
             if nf == 0:
                 break
+            if not exact and cdist[c] - np.sqrt(R2) > tol:
+                settled = True       # every vertex of a superset of the cell is inside
+                break
         if not ok:
             status[c] = -1
+            continue
+        if settled:
+            status[c] = 2
+            mind[c] = cdist[c] - np.sqrt(R2)
             continue
         complete = done or nbr[c, k - 1] < 0
         if exact and not complete:

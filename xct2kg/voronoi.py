@@ -102,10 +102,10 @@ def _bounded_cells(points, radii, bounds, domain, exact=True):
     zhi = np.full(n, -np.inf)
     idx = np.flatnonzero(cells.present)
     tol = _REACH_TOL * max(b[1] - b[0] for b in bounds)
-    if not exact and radii is None and idx.size:
+    if not exact and idx.size:
         # only cells whose centre lies within the largest empty-ball reach of the boundary
         # can reach it; the others keep their centre distance (> tol) as a stand-in
-        far = _cannot_reach(points, domain, tol)
+        far = _cannot_reach(points, radii, domain, tol)
         mind[idx[far[idx]]] = domain.distance_to_boundary(points[idx[far[idx]]])
         idx = idx[~far[idx]]
     if idx.size:
@@ -148,13 +148,16 @@ def _surface_samples(domain, h):
     return np.concatenate(out)
 
 
-def _cannot_reach(points, domain, tol):
-    """True for points whose Voronoi cell certainly does not reach ``domain``'s boundary.
+def _cannot_reach(points, radii, domain, tol):
+    """True for points whose cell certainly does not reach ``domain``'s boundary.
 
-    A cell that reaches it contains a boundary point ``u`` (its centre is inside), so the
-    centre lies within ``|u - x_i|`` = the distance from ``u`` to the nearest centre; that is
-    at most the largest such distance ``F`` over boundary samples plus the sample spacing
-    (the distance to the nearest centre is 1-Lipschitz).
+    A cell that reaches it and holds its own centre contains a boundary point ``u``, so
+    ``dist(x_i) <= |u - x_i| <= H(u)`` with ``H(u) = min_j sqrt(|u - x_j|^2 - r_j^2 +
+    rmax^2)`` (``r = 0`` for Voronoi cells: the distance to the nearest centre). ``H`` is
+    1-Lipschitz, so its largest value over boundary samples plus the sample spacing bounds it
+    on the whole boundary; any ``j`` (here the nearest centre) bounds ``H`` from above. A
+    Laguerre cell may miss its own centre (``|x_i - x_j|^2 < r_j^2 - r_i^2`` for some j):
+    such cells are never ruled out here.
     """
     from scipy.spatial import cKDTree
 
@@ -162,8 +165,24 @@ def _cannot_reach(points, domain, tol):
     lengths = [b[1] - b[0] for b in domain.bounds()]
     h = 0.5 * (float(np.prod(lengths)) / max(n, 1)) ** (1.0 / 3.0)
     samples = _surface_samples(domain, h)
-    F = float(cKDTree(points).query(samples, k=1)[0].max()) + h / np.sqrt(2.0)
-    return domain.distance_to_boundary(points) > F + 4.0 * tol
+    tree = cKDTree(points)
+    dist, nn = tree.query(samples, k=1)
+    if radii is None:
+        H = dist
+    else:
+        r2max = float(np.max(radii)) ** 2
+        H = np.sqrt(dist ** 2 - radii[nn] ** 2 + r2max)
+    F = float(H.max()) + h / np.sqrt(2.0)
+    far = domain.distance_to_boundary(points) > F + 4.0 * tol
+    if radii is not None:
+        pairs = tree.query_pairs(float(np.max(radii)), output_type="ndarray")
+        if len(pairs):
+            a, b = pairs[:, 0], pairs[:, 1]
+            d2 = np.sum((points[a] - points[b]) ** 2, axis=1)
+            r2a, r2b = radii[a] ** 2, radii[b] ** 2
+            far[a[d2 < r2b - r2a]] = False     # centre a may lie outside its cell
+            far[b[d2 < r2a - r2b]] = False
+    return far
 
 
 def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24):
@@ -190,6 +209,7 @@ def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24):
     rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
           else np.empty(0))
     tree = cKDTree(pts)
+    cdist = np.ascontiguousarray(domain.distance_to_boundary(pts[idx]), dtype=np.float64)
     mind = np.full(idx.size, np.inf)
     zlo = np.full(idx.size, np.inf)
     zhi = np.full(idx.size, -np.inf)
@@ -199,8 +219,9 @@ def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24):
         _, nb = tree.query(pts[idx[todo]], k=kk)
         nb = np.asarray(nb, np.int64).reshape(todo.size, kk)[:, 1:].copy()
         nb[nb >= n] = -1
-        md, z0, z1, status = cell_extents(pts, rr, idx[todo].astype(np.int64), nb, lo, hi,
-                                          eps, kind, par, float(tol), bool(exact))
+        cells = idx[todo].astype(np.int64)
+        md, z0, z1, status = cell_extents(pts, rr, cells, cdist[todo], nb, lo, hi, eps, kind,
+                                          par, float(tol), bool(exact))
         ok = status > 0
         mind[todo[ok]], zlo[todo[ok]], zhi[todo[ok]] = md[ok], z0[ok], z1[ok]
         todo = todo[~ok]
