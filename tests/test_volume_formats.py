@@ -14,7 +14,7 @@ from xct2kg.errors import InputError
 from xct2kg.io import read_table
 from xct2kg.stack import LazyVolume, open_volume, parse_volume_path
 
-from .test_detect import REF
+from ._common import REFERENCE_XYZD as REF
 
 VOXEL_UM = 2.5  # the physical voxel size written into every container (micrometres)
 
