@@ -9,8 +9,8 @@ Scheme
 Each sphere holds exactly one scheduled event (a collision, a cell transfer or a *check*);
 a 4-ary min-heap over the N spheres orders them, its (key, sphere) pairs interleaved in one
 float64 array so that a sift reads one cache line per level (the heap's random access is
-what grows the cost per collision with N). Index arrays are int32 (half the memory traffic). Scheduling follows the
-Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is accepted only if their
+what grows the cost per collision with N). Index arrays are int32 (half the memory
+traffic). Scheduling follows the Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is accepted only if their
 collision comes before ``j``'s own event; the collision is then given to both (``j``'s
 former partner ``k`` keeps its time but becomes a check), so collisions are always
 symmetric. After a collision ``i`` re-predicts at once and ``j`` gets a check at the same
