@@ -6,18 +6,18 @@ r.m.s. speed is ``v_rms``.
 
 Scheme
 ------
-Each sphere holds exactly one scheduled event (a collision, a cell transfer or a *check*);
-a 4-ary min-heap over the N spheres orders them, its (key, sphere) pairs interleaved in one
+Each sphere holds exactly one scheduled event (a collision, a cell transfer or a *check*); a
+4-ary min-heap over the N spheres orders them, its (key, sphere) pairs interleaved in one
 float64 array so that a sift reads one cache line per level (the heap's random access is
-what grows the cost per collision with N). Index arrays are int32 (half the memory
-traffic). Scheduling follows the Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is accepted only if their
-collision comes before ``j``'s own event; the collision is then given to both (``j``'s
-former partner ``k`` keeps its time but becomes a check), so collisions are always
-symmetric. After a collision ``i`` re-predicts at once and ``j`` gets a check at the same
-time, which re-predicts it next. A sphere re-predicts after every change of its trajectory,
-and a pair's collision is missed only if one of the two has an earlier event, at which it
-re-predicts. Events per cycle are counted as in that code (the collision and the partner's
-check are two events), which matters for the jamming densities at fast growth.
+what grows the cost per collision with N). Index arrays are int32 (half the memory traffic).
+Scheduling follows the Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is
+accepted only if their collision comes before ``j``'s own event; the collision is then given
+to both (``j``'s former partner ``k`` keeps its time but becomes a check), so collisions are
+always symmetric. After a collision ``i`` re-predicts at once and ``j`` gets a check at the
+same time, which re-predicts it next. A sphere re-predicts after every change of its
+trajectory, and a pair's collision is missed only if one of the two has an earlier event, at
+which it re-predicts. Events per cycle are counted as in that code (the collision and the
+partner's check are two events), which matters for the jamming densities at fast growth.
 
 Radii grow in proportion to themselves, ``r_i(t) = r_i (1 + kg t)`` (``kg = gr_i / r_i``, the
 same for all spheres), with ``t`` measured from the last synchronisation (cycle start, or a
