@@ -71,7 +71,8 @@ def as_periodic(det, plan, packing: Packing) -> Packing:
                    extras={"score": score[keep], "flag": np.asarray(det.flag)[near][keep]},
                    metadata={"source": {"kind": "xct2kg.detect on a periodic render"},
                              "diameter_rel_uncertainty": det.diameter_std / det.diameter,
-                             "merged_copies": int((~keep).sum())})
+                             "merged_copies": int((~keep).sum()),
+                             "radii": det.info.get("radii")})
 
 
 def write_markdown(path: Path, columns: dict, floatfmt: str = "{:.4g}") -> None:

@@ -158,14 +158,18 @@ def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
             det = detect(np.asarray(read_stack(tif).data), vpd, blur=blur,
                          fit_radius=cv > 0)
             write_packing(as_periodic(det, plan, packing), centres)
-        lag = cv > 0
+        from xct2kg.detect.radii import laguerre_decision
+
+        radii = laguerre_decision(read_packing(centres).metadata.get("radii"), cv > 0)
+        lag = radii["used"]
         out = cache / "stats" / f"{stem}.detected"
         s = _stats(centres, out, cfg.n_boot, cfg.seed, laguerre=lag)
-        truth_out = cache / "stats" / (src.stem + (".laguerre" if lag else ""))
-        st = _stats(src, truth_out, cfg.n_boot, cfg.seed, laguerre=lag)
+        truth_out = cache / "stats" / (src.stem + (".laguerre" if cv > 0 else ""))
+        st = _stats(src, truth_out, cfg.n_boot, cfg.seed, laguerre=cv > 0)
         rows.append({"family": "XCT (synthetic)",
                      "params": f"LS G={g:g} CV={cv:g}, d={vpd:g} vox, blur {blur:g}, SNR {snr:g}"
-                               + (", Laguerre" if lag else ""),
+                               + (", Laguerre" if lag else ", Voronoi" if cv > 0 else ""),
+                     "radii": radii,
                      "packing": centres, "stats": out, "summary": s,
                      "truth_k": st.get("k"), "truth_phi": st.get("phi"),
                      "command": _command(centres, out, cfg.n_boot, cfg.seed, laguerre=lag)})

@@ -274,7 +274,10 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     margin : float
         Leave out cells within this many diameters of the volume faces.
     laguerre : bool
-        Radical tessellation from the fitted radii (with ``fit_radius``).
+        Radical tessellation from the per-grain radii (with ``fit_radius``), used only
+        where their errors resolve the spread (estimated true CV above
+        :data:`~xct2kg.detect.radii.RESOLVED_RATIO` times the median relative radius error);
+        ``summary["radii"]`` says whether they were used and why.
     n_boot, seed : int
         Bootstrap resamples of ``k_ci95`` and their seed.
     out : path-like, optional
@@ -307,8 +310,12 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
                            scheduler=scheduler, label=label, progress=progress)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
-    cells, summary = compute_stats(pk, diameter=det.diameter, laguerre=laguerre,
+    from .detect.radii import laguerre_decision
+
+    radii = laguerre_decision(det.info.get("radii"), laguerre)
+    cells, summary = compute_stats(pk, diameter=det.diameter, laguerre=radii["used"],
                                    margin=margin, n_boot=n_boot, seed=seed, progress=progress)
+    summary["radii"] = radii
     if out is not None:
         data = volume.data if isinstance(volume, Stack) else volume
         with atomic_dir(out) as tmp:

@@ -313,7 +313,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     cstd = np.full((npart, 3), np.nan)
     okk = alive & (np.einsum("nii->ni", H[:, :3, :3]).min(axis=1) > 1e-9)
     if okk.any():
-        cov = np.linalg.inv(H[okk, :3, :3])
+        cov = np.linalg.pinv(H[okk, :3, :3])  # pinv: a masked grain can be rank-deficient
         cstd[okk] = noise * np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
     Hg, _, names = _global_system(gsum, a, b, not fit_radius, True)
     try:

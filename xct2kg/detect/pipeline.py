@@ -19,6 +19,7 @@ from .fit import refine
 from .levels import normalise, unmodelled_mask, validate_volume
 from .locate import locate, suppress_close
 from .model import psf_sigma, render_model
+from .radii import per_grain_radii
 
 __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FLAG_OUTSIDE",
            "FLAG_POOR_FIT", "FLAG_ADDED", "FLAG_UNMODELLED"]
@@ -97,6 +98,7 @@ class Detection:
     noise: float
     shape: tuple
     info: dict = field(default_factory=dict)
+    radius_std: np.ndarray | None = None  # per-grain radius std (fit_radius; .radii)
 
     def __post_init__(self):
         for name in ("centres", "radii", "score", "residual", "flag", "centre_std"):
@@ -133,7 +135,9 @@ class Detection:
                        extras={"score": self.score[m], "flag": self.flag[m],
                                "residual": self.residual[m],
                                "centre_error": np.sqrt(np.mean(self.centre_std[m] ** 2,
-                                                               axis=1))},
+                                                               axis=1)),
+                               **({} if self.radius_std is None else
+                                  {"radius_error": self.radius_std[m]})},
                        voxel_size=voxel_size, metadata=meta)
 
 
@@ -198,6 +202,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             print(f"detect: {msg} ({time.perf_counter() - t_start:.1f} s)", file=sys.stderr)
 
     validate_volume(volume, diameter)
+    per_grain, fit_radius = fit_radius, False  # per-grain radii after the common fit (.radii)
     blur0 = 1.0 if blur is None else float(blur)
     t0 = time.perf_counter()
     norm, void, grain = normalise(volume, levels=levels)
@@ -270,6 +275,9 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                      max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
                      levels_first=False, exclude=bad)
         log(f"masked refit: {fit.n_iter} iterations, converged={fit.converged}")
+    if per_grain:
+        fit, radius_std, info["radii"] = per_grain_radii(
+            norm, fit, exclude=bad if bad is not None and bad.any() else None)
     del bad
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive
@@ -287,7 +295,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     flag[fit.masked[alive] > 0.02] |= FLAG_UNMODELLED
     scale = grain - void
     blur_fit = fit.blur
-    if fit_radius:
+    if per_grain:
         # per-grain radii: the diameter from the grains not cut by a face
         whole = r[(flag & FLAG_CUT) == 0]
         whole = whole if whole.size >= 2 else r
@@ -308,4 +316,5 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         centres=c, radii=r, score=sc, residual=resid, flag=flag,
         centre_std=fit.centre_std[alive], diameter=diameter, diameter_std=diameter_std,
         blur=blur_fit, void_level=void + fit.void * scale, grain_level=void + fit.grain * scale,
-        noise=fit.noise * scale, shape=tuple(int(v) for v in norm.shape), info=info)
+        noise=fit.noise * scale, shape=tuple(int(v) for v in norm.shape), info=info,
+        radius_std=radius_std[alive] if per_grain else None)

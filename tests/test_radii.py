@@ -1,0 +1,113 @@
+"""Per-grain radii (issue 16, item 3): bias, scatter and calibration against renderer truth,
+the empirical-Bayes shrinkage, and the Laguerre decision of ``analyse``.
+
+Volumes are renders of small LS packings with log-normal radii (CV 2 %), the quick table's
+XCT setting d = 14, blur 1.2, SNR 8 (the case where the radii fitted jointly with the blur
+and levels came out +1 % with extra scatter).
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from xct2kg.detect import FLAG_CUT, detect
+from xct2kg.detect.radii import RESOLVED_RATIO, laguerre_decision, shrink_radii
+
+#: |mean relative radius error| of whole grains. Measured -0.09 % (std. error of the mean
+#: 0.02 %); the residual is the Gaussian stand-in for the voxel box of the model (common to
+#: every grain). 0.3 % is a third of the +1 % this issue removes, and 1/7 of the 2 % CV.
+TOL_RADIUS_BIAS = 3e-3
+#: RMS relative radius error (bias removed) of whole grains: measured 0.23 %; the bound 0.5 %
+#: keeps it an order below the 2 % spread that a Laguerre analysis must resolve.
+TOL_RADIUS_SCATTER = 5e-3
+#: the estimated true CV against the true CV of the same grains: measured 1.70 vs 1.71 %;
+#: 0.2 % absolute is ~2x the sampling error of a CV from ~140 grains (1.7 %/sqrt(2n)) plus
+#: the shrinkage of the radius errors.
+TOL_CV_TRUE = 2e-3
+
+
+def _ls(n, cv, seed):
+    from synthetic.ls import lubachevsky_stillinger
+
+    return lubachevsky_stillinger(n, 0.5, seed, polydispersity=cv, pressure=1e12).packing
+
+
+@pytest.fixture(scope="module")
+def poly_case():
+    from synthetic.render import Imaging, plan_render, render
+
+    pk = _ls(500, 0.02, 1)
+    plan = plan_render(pk, 14.0, crop=((0.5, 0.5, 0.5), (6.5, 6.5, 6.5)))
+    vol = render(plan, imaging=Imaging(blur=1.2, snr=8.0, dtype="uint16"), seed=1)
+    det = detect(vol, 14.0, blur=1.2, fit_radius=True)
+    return plan, det
+
+
+def test_per_grain_radii_unbiased(poly_case):
+    """Whole grains: radius bias and scatter against truth, the estimated true CV."""
+    plan, det = poly_case
+    dd, ii = cKDTree(plan.centres_zyx).query(det.centres)
+    whole = (dd < 0.25 * 14.0) & ((det.flag & FLAG_CUT) == 0)
+    true = plan.radii[ii[whole]]
+    rel = det.radii[whole] / true - 1
+    info = det.info["radii"]
+    print(f"\nwhole grains n={whole.sum()}: bias {100 * rel.mean():+.3f} %, scatter "
+          f"{100 * rel.std():.3f} %; true CV {100 * true.std() / true.mean():.2f} %, "
+          f"estimated {100 * info['cv_true']:.2f} %, radius error {100 * info['cv_noise']:.3f} %")
+    assert whole.sum() > 100
+    assert abs(rel.mean()) < TOL_RADIUS_BIAS
+    assert rel.std() < TOL_RADIUS_SCATTER
+    assert info["cv_true"] == pytest.approx(true.std() / true.mean(), abs=TOL_CV_TRUE)
+    assert info["resolved"] and info["cv_true"] > RESOLVED_RATIO * info["cv_noise"]
+    assert det.radius_std is not None and np.all(det.radius_std[whole] > 0)
+    # the fitted diameter is twice the median radius of the whole grains
+    assert det.diameter / 2 == pytest.approx(np.median(plan.radii[ii[whole]]), rel=TOL_RADIUS_BIAS)
+
+
+def test_shrinkage_recovers_spread_and_lowers_error():
+    """Normal-normal empirical Bayes on draws with known spread and heteroscedastic errors:
+    tau within its sampling error, posterior error below the raw error, calibrated std."""
+    rng = np.random.default_rng(3)
+    n, mu, tau = 4000, 7.0, 0.07
+    r = rng.normal(mu, tau, n)
+    sd = rng.uniform(0.02, 0.12, n)
+    obs = r + rng.normal(0, 1, n) * sd
+    est = shrink_radii(obs, sd)
+    # sampling error of tau from n draws whose variance is tau^2 + sd^2: ~ (tau^2+<sd^2>)/
+    # (tau sqrt(2n)) = 0.0017; 4 of them
+    assert est.tau == pytest.approx(tau, abs=4 * 0.0017)
+    assert est.mean == pytest.approx(mu, abs=4 * np.sqrt((tau**2 + np.mean(sd**2)) / n))
+    raw_rms = np.sqrt(np.mean((obs - r) ** 2))
+    post_rms = np.sqrt(np.mean((est.radii - r) ** 2))
+    assert post_rms < 0.8 * raw_rms  # theory: sqrt(<tau^2 sd^2/(tau^2+sd^2)>)/raw = 0.69
+    z = (est.radii - r) / est.std
+    assert np.std(z) == pytest.approx(1.0, abs=0.05)  # 4x the sampling error 1/sqrt(2n)
+    # no spread at all: tau -> 0, every radius shrunk to the mean, not resolved
+    est0 = shrink_radii(mu + rng.normal(0, 1, n) * sd, sd)
+    assert est0.tau < 0.01 and not est0.info["resolved"]
+
+
+def test_laguerre_decision():
+    no = laguerre_decision({"cv_measured": 0.004, "cv_noise": 0.002, "cv_true": 0.001,
+                            "resolved": False, "reason": "x"})
+    assert not no["used"] and "Voronoi" in no["reason"]
+    yes = laguerre_decision({"cv_measured": 0.02, "cv_noise": 0.002, "cv_true": 0.02,
+                             "resolved": True, "reason": "y"})
+    assert yes["used"]
+    assert not laguerre_decision(None)["used"]
+    assert not laguerre_decision(yes | {}, requested=False)["used"]
+
+
+def test_analyse_monodisperse_falls_back_to_voronoi():
+    """Equal spheres: the fitted radii do not resolve a spread, so ``analyse(laguerre=True)``
+    keeps Voronoi cells and says why in ``summary["radii"]``."""
+    from xct2kg.analyse import analyse
+
+    from ._common import make_case
+
+    vol, _ = make_case(64, 16.0, 1.0, 10.0, seed=4)
+    res = analyse(vol, 16.0, fit_radius=True, laguerre=True, n_boot=50, backend="scipy")
+    rb = res.summary["radii"]
+    print(f"\nmonodisperse: {rb}")
+    assert rb["used"] is False and res.summary["tessellation"] == "voronoi"
+    assert rb["cv_true"] < RESOLVED_RATIO * rb["cv_noise"]
