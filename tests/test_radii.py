@@ -111,3 +111,47 @@ def test_analyse_monodisperse_falls_back_to_voronoi():
     print(f"\nmonodisperse: {rb}")
     assert rb["used"] is False and res.summary["tessellation"] == "voronoi"
     assert rb["cv_true"] < RESOLVED_RATIO * rb["cv_noise"]
+
+
+#: Laguerre k of the detected grains against the truth chain of the same packing: the issue's
+#: 3 %. Measured +1.6 / +1.7 % (N = 250, seeds 1, 2) and +1.5 % (N = 1000, the quick table):
+#: the -0.1 % common radius bias times dln k / dln d ~ -20 (free volume = V - 0.694 d^3).
+TOL_K_LAGUERRE = 0.03
+
+
+def _laguerre_k_pair(n, vpd, seed, blur=1.2, snr=8.0):
+    """Laguerre k of (detected, truth) for a periodic render with a halo (quick-table path)."""
+    from pipelines._common import as_periodic, periodic_plan
+    from synthetic.render import Imaging, render
+    from xct2kg.report import compute_stats
+
+    pk = _ls(n, 0.02, seed)
+    plan = periodic_plan(pk, vpd)
+    vol = render(plan, imaging=Imaging(blur=blur, snr=snr, dtype="uint16"), seed=seed)
+    det = detect(vol, vpd, blur=blur, fit_radius=True, backend="scipy")
+    found = as_periodic(det, plan, pk)
+    decision = laguerre_decision(found.metadata["radii"])
+    _, s = compute_stats(found, laguerre=decision["used"], n_boot=10)
+    _, st = compute_stats(pk, laguerre=True, n_boot=10)
+    return s["k"], st["k"], decision, found.n
+
+
+def test_laguerre_k_matches_truth_chain():
+    """d = 14, blur 1.2, SNR 8, CV 2 % (the quick table's first XCT row, N = 250): the
+    detected radii are used and the Laguerre k is within 3 % of the truth chain's (it was
+    10.18 against 14.75 with the radii fitted jointly with the globals)."""
+    k, kt, decision, n = _laguerre_k_pair(250, 14.0, 1)
+    print(f"\nLaguerre k detected {k:.3f}, truth chain {kt:.3f} ({100 * (k / kt - 1):+.2f} %); "
+          f"{decision['reason']}")
+    assert n == 250 and decision["used"]
+    assert k == pytest.approx(kt, rel=TOL_K_LAGUERRE)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2])
+def test_laguerre_k_matches_truth_chain_n1000(seed):
+    """The quick table's size (N = 1000): k within 3 % of the truth chain for two seeds."""
+    k, kt, decision, n = _laguerre_k_pair(1000, 14.0, seed)
+    print(f"\nN = 1000 seed {seed}: k {k:.3f} vs truth {kt:.3f} ({100 * (k / kt - 1):+.2f} %)")
+    assert n == 1000 and decision["used"]
+    assert k == pytest.approx(kt, rel=TOL_K_LAGUERRE)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RadiusEstimate", "fit_radii", "radius_errors", "per_grain_radii", "laguerre_decision", "shrink_radii", "assess_radii",
-           "RESOLVED_RATIO"]
+__all__ = ["RadiusEstimate", "fit_radii", "radius_errors", "per_grain_radii",
+           "laguerre_decision", "shrink_radii", "assess_radii", "RESOLVED_RATIO"]
 
 #: Per-grain radii are used (Laguerre) only where the estimated true CV of the radii is more
 #: than this many times the median relative standard error of one radius.
@@ -247,11 +247,12 @@ def shrink_radii(radii, std, *, use=None, ratio: float = RESOLVED_RATIO) -> Radi
                               mean, float("nan"), info)
     r, v = raw[sel], sd[sel] ** 2
     mu, tau2 = _hyper(r, v)
-    var = np.where(fin, sd**2, np.inf)
-    shrink = np.where(fin, tau2 / (tau2 + var), 0.0) if tau2 > 0 else np.zeros(raw.size)
+    var = np.where(fin, sd, 0.0) ** 2
+    shrink = np.where(fin, tau2 / np.maximum(tau2 + var, 1e-300), 0.0) if tau2 > 0 \
+        else np.zeros(raw.size)
     post = mu + shrink * np.where(fin, raw - mu, 0.0)
-    post_std = np.sqrt(np.where(fin, tau2 * var / np.maximum(tau2 + var, 1e-300),
-                                tau2))
+    # posterior std: tau sd / sqrt(tau^2 + sd^2); a grain without an error keeps the prior
+    post_std = np.where(fin, np.sqrt(shrink * var), math.sqrt(tau2))
     cv_true = math.sqrt(tau2) / mu
     cv_noise = float(np.median(sd[sel] / raw[sel]))
     resolved, reason = assess_radii(cv_true, cv_noise, ratio)
