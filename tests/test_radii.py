@@ -20,9 +20,9 @@ TOL_RADIUS_BIAS = 3e-3
 #: RMS relative radius error (bias removed) of whole grains: measured 0.23 %; the bound 0.5 %
 #: keeps it an order below the 2 % spread that a Laguerre analysis must resolve.
 TOL_RADIUS_SCATTER = 5e-3
-#: the estimated true CV against the true CV of the same grains: measured 1.70 vs 1.71 %;
-#: 0.2 % absolute is ~2x the sampling error of a CV from ~140 grains (1.7 %/sqrt(2n)) plus
-#: the shrinkage of the radius errors.
+#: the estimated true CV against the true CV of the same (~70) grains: 0.2 % absolute is
+#: ~1.4x the sampling error of a CV from 70 grains (1.7 %/sqrt(2n) = 0.14 %) plus the
+#: radius errors' share (0.16 %, removed in quadrature).
 TOL_CV_TRUE = 2e-3
 
 
@@ -37,18 +37,23 @@ def poly_case():
     from synthetic.render import Imaging, plan_render, render
 
     pk = _ls(500, 0.02, 1)
-    plan = plan_render(pk, 14.0, crop=((0.5, 0.5, 0.5), (6.5, 6.5, 6.5)))
+    # a crop of a larger render: the faces cut the grains as a real crop does (the renderer's
+    # reflect-mode blur at its own faces would make cut grains look ~1 % larger)
+    m = 8
+    mg = m * pk.diameter / 14.0
+    plan = plan_render(pk, 14.0, crop=((0.5 - mg,) * 3, (6.5 + mg,) * 3))
     vol = render(plan, imaging=Imaging(blur=1.2, snr=8.0, dtype="uint16"), seed=1)
-    det = detect(vol, 14.0, blur=1.2, fit_radius=True)
-    return plan, det
+    vol = np.ascontiguousarray(vol[m:-m, m:-m, m:-m])
+    det = detect(vol, 14.0, blur=1.2, fit_radius=True, backend="scipy")
+    return plan.centres_zyx - m, plan.radii, det
 
 
 def test_per_grain_radii_unbiased(poly_case):
     """Whole grains: radius bias and scatter against truth, the estimated true CV."""
-    plan, det = poly_case
-    dd, ii = cKDTree(plan.centres_zyx).query(det.centres)
+    centres, radii, det = poly_case
+    dd, ii = cKDTree(centres).query(det.centres)
     whole = (dd < 0.25 * 14.0) & ((det.flag & FLAG_CUT) == 0)
-    true = plan.radii[ii[whole]]
+    true = radii[ii[whole]]
     rel = det.radii[whole] / true - 1
     info = det.info["radii"]
     print(f"\nwhole grains n={whole.sum()}: bias {100 * rel.mean():+.3f} %, scatter "
@@ -57,11 +62,40 @@ def test_per_grain_radii_unbiased(poly_case):
     assert whole.sum() > 100
     assert abs(rel.mean()) < TOL_RADIUS_BIAS
     assert rel.std() < TOL_RADIUS_SCATTER
-    assert info["cv_true"] == pytest.approx(true.std() / true.mean(), abs=TOL_CV_TRUE)
+    # the spread is estimated from the grains a diameter or more inside
+    from xct2kg.detect import face_distance
+
+    deep = (dd < 0.25 * 14.0) & (face_distance(det.centres, det.shape) >= 14.0)
+    t_deep = radii[ii[deep]]
+    print(f"true CV of the grains >= d inside {100 * t_deep.std() / t_deep.mean():.2f} %")
+    assert info["cv_true"] == pytest.approx(t_deep.std() / t_deep.mean(), abs=TOL_CV_TRUE)
     assert info["resolved"] and info["cv_true"] > RESOLVED_RATIO * info["cv_noise"]
     assert det.radius_std is not None and np.all(det.radius_std[whole] > 0)
     # the fitted diameter is twice the median radius of the whole grains
-    assert det.diameter / 2 == pytest.approx(np.median(plan.radii[ii[whole]]), rel=TOL_RADIUS_BIAS)
+    assert det.diameter / 2 == pytest.approx(np.median(true), rel=TOL_RADIUS_BIAS)
+
+
+#: actual RMS radius error (bias removed) over the stated posterior std: measured 1.15 in the
+#: bulk of a crop and 1.01 in a periodic render (N = 1000); 0.7-1.6 allows the sampling error
+#: of ~40-70 grains (~10 %) and the model error left at d = 14.
+CALIBRATION_RANGE = (0.7, 1.6)
+
+
+def test_radius_errors_calibrated(poly_case):
+    """The stated radius std against the actual error, in the bulk and within a diameter of
+    a face (where the noise-only error is multiplied by NEAR_FACE_ERROR_FACTOR)."""
+    from xct2kg.detect import face_distance
+
+    centres, radii, det = poly_case
+    dd, ii = cKDTree(centres).query(det.centres)
+    err = det.radii - radii[ii]
+    fd = face_distance(det.centres, det.shape) / 14.0
+    for lo, hi in ((1.0, 9.0), (0.5, 1.0)):
+        m = (dd < 3.5) & (fd >= lo) & (fd < hi)
+        ratio = np.std(err[m]) / np.median(det.radius_std[m])
+        print(f"\nface distance {lo}-{hi} d: n={m.sum()}, actual/stated error {ratio:.2f}")
+        assert m.sum() >= 40
+        assert CALIBRATION_RANGE[0] < ratio < CALIBRATION_RANGE[1]
 
 
 def test_shrinkage_recovers_spread_and_lowers_error():

@@ -17,11 +17,18 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["RadiusEstimate", "fit_radii", "radius_errors", "per_grain_radii",
-           "laguerre_decision", "shrink_radii", "assess_radii", "RESOLVED_RATIO"]
+           "laguerre_decision", "shrink_radii", "assess_radii", "RESOLVED_RATIO",
+           "NEAR_FACE_ERROR_FACTOR"]
 
 #: Per-grain radii are used (Laguerre) only where the estimated true CV of the radii is more
 #: than this many times the median relative standard error of one radius.
 RESOLVED_RATIO = 3.0
+
+#: The radius error of a grain centred within a diameter of a volume face, over its
+#: noise-only standard error: its neighbours across the face are cut grains, fitted less well,
+#: and their errors reach it through the contacts. Measured 2.4 (d = 10, blur 1, SNR 10) and
+#: 2.7 (d = 14, blur 1.5, SNR 10) for centres 0.5-1 d inside, against 1.1-1.4 deeper in.
+NEAR_FACE_ERROR_FACTOR = 2.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -267,8 +274,9 @@ def per_grain_radii(norm, fit, *, exclude=None):
 
     From a converged common-radius :class:`~xct2kg.detect.fit.Fit`: :func:`fit_radii` with
     its globals held, then :func:`shrink_radii` with ``mean`` and ``tau`` set by the grains
-    whole inside the volume (a grain cut by a face is fitted ~+0.9 % large, measured at
-    d = 14, blur 1.2, SNR 8, with twice the scatter).
+    centred a diameter or more inside the volume (at least 20 of them, else those not cut by
+    a face); the errors of grains closer to a face are multiplied by
+    :data:`NEAR_FACE_ERROR_FACTOR`.
 
     Returns
     -------
@@ -286,8 +294,12 @@ def per_grain_radii(norm, fit, *, exclude=None):
     cen, rad, sd, it, conv = fit_radii(norm, fit.centres[al], fit.radii[al], fit.s,
                                        (fit.void, fit.grain), fit.noise, exclude=exclude)
     n = np.asarray(norm.shape, dtype=np.float64)
-    whole = np.minimum(cen + 0.5, n - 0.5 - cen).min(axis=1) >= rad
-    est = shrink_radii(rad, sd, use=whole)
+    face = np.minimum(cen + 0.5, n - 0.5 - cen).min(axis=1)
+    near = face < 2.0 * rad
+    sd = np.where(near, NEAR_FACE_ERROR_FACTOR * sd, sd)
+    # the common radius and the spread from grains a diameter clear of the faces
+    use = ~near if (~near).sum() >= 20 else face >= rad
+    est = shrink_radii(rad, sd, use=use)
     centres = np.array(fit.centres)
     radii = np.array(fit.radii)
     std = np.full(len(radii), np.nan)
