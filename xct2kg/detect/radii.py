@@ -328,7 +328,8 @@ def laguerre_decision(radii_info, requested: bool = True) -> dict:
     out = {"used": False, "ratio_required": RESOLVED_RATIO, "cv_measured": None,
            "cv_noise": None, "cv_true": None}
     if radii_info is None:
-        out["reason"] = ("no per-grain radii (fit_radius off): one common radius, Voronoi "
+        out["reason"] = ("no per-grain radius assessment (fit_radius off, or a chunked "
+                         "detection): Voronoi "
                          "cells" if requested else "not requested")
         return out
     for k in ("cv_measured", "cv_noise", "cv_true"):
