@@ -134,7 +134,7 @@ def test_uncertainty_budget_terms(tmp_path):
                 metadata={"diameter_rel_uncertainty": 0.001})
     from xct2kg.report import write_stats
 
-    s = write_stats(p, tmp_path / "o", n_boot=200, progress=False)
+    s = write_stats(p, tmp_path / "o", n_boot=200, progress=False, margin=2.0)
     u = s["uncertainty"]
     assert u["centre_error"]["eps_d"] == pytest.approx(0.01)
     # +5.5 % correction at eps = 0.01 d (c = 0.5, var_0 ~ 9e-4 d^6 at phi 0.646)

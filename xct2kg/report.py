@@ -19,7 +19,7 @@ from .packing import Packing
 from .voronoi import CellVolumes
 
 __all__ = ["free_volume_reference", "summarize", "uncertainty_budget", "plot_volume_pdf",
-           "plot_collapse",
+           "plot_collapse", "plot_boundary_profiles", "plot_margin_scan",
            "write_stats", "write_vtu"]
 
 
@@ -43,7 +43,8 @@ def free_volume_reference(packing: Packing, cells: CellVolumes):
 
 def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
               n_boot: int = 1000, seed: int = 0,
-              diameter_rel_uncertainty: float | None = None) -> dict:
+              diameter_rel_uncertainty: float | None = None,
+              distance_d: np.ndarray | None = None) -> dict:
     """The ``summary.json`` record of the used cells.
 
     Parameters
@@ -59,6 +60,10 @@ def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
     diameter_rel_uncertainty : float, optional
         Relative standard uncertainty of the diameter (e.g. from ``--diameter auto``), for
         the uncertainty budget; default ``packing.metadata["diameter_rel_uncertainty"]``.
+    distance_d : (N,) array, optional
+        Distance of each bead to the sample boundary in bead diameters, as the selection
+        measured it (:func:`xct2kg.sample.select_sample`: wall, floor, free surface); default
+        the domain's own boundary distance.
 
     Returns
     -------
@@ -96,6 +101,8 @@ def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
     dk = kg.dk_dlnd(k, v.mean(), vmin.mean())
     out.update({
         "phi": float(vs.sum() / v.sum()),
+        "phi_bead_volumes": (float(np.sum(4.0 / 3.0 * np.pi * packing.radii[used] ** 3)
+                                   / v.sum()) if np.all(packing.radii[used] > 0) else None),
         "mean_V_over_Vs": float(v.mean() / vs_ref),
         "sigma_V_over_Vs": float(v.std() / vs_ref),
         "k": k,
@@ -113,14 +120,15 @@ def summarize(packing: Packing, cells: CellVolumes, *, diameter_source: str,
     if diameter_rel_uncertainty is None:
         diameter_rel_uncertainty = packing.metadata.get("diameter_rel_uncertainty")
     out["uncertainty"] = uncertainty_budget(packing, cells, k, ci, dk,
-                                            diameter_rel_uncertainty)
+                                            diameter_rel_uncertainty, distance_d=distance_d)
     if out["uncertainty"]["centre_error"] is not None:
         out["k_corrected_for_centre_error"] = out["uncertainty"]["centre_error"]["k_corrected"]
     return out
 
 
 def uncertainty_budget(packing: Packing, cells: CellVolumes, k: float, ci, dk: float,
-                       diameter_rel_uncertainty: float | None) -> dict:
+                       diameter_rel_uncertainty: float | None,
+                       distance_d: np.ndarray | None = None) -> dict:
     """Uncertainty budget of the moment estimate ``k``.
 
     Terms (each an absolute uncertainty of ``k``; ``None`` where it does not apply):
@@ -133,7 +141,8 @@ def uncertainty_budget(packing: Packing, cells: CellVolumes, k: float, ci, dk: f
       the contribution is ``|k_corrected - k|``;
     - ``diameter``: ``|dk/dlnd| * diameter_rel_uncertainty``;
     - ``margin`` (bounded samples): the largest change of ``k`` when the boundary margin
-      moves by +-1 d (volumes unchanged, only the selection);
+      moves by +-1 d (volumes unchanged, only the selection; distances ``distance_d`` in d,
+      default the domain's boundary distance);
     - ``combined``: the quadrature sum of the terms present (a budget of independent terms;
       the centre-error term is a bias, included as its own size).
     """
@@ -160,13 +169,14 @@ def uncertainty_budget(packing: Packing, cells: CellVolumes, k: float, ci, dk: f
             "contribution": (abs(dk) * float(diameter_rel_uncertainty)
                              if diameter_rel_uncertainty is not None else None)}
     if not packing.periodic and np.isfinite(k):
-        dist = packing.domain.distance_to_boundary(packing.positions) / d
+        dist = (packing.domain.distance_to_boundary(packing.positions) / d
+                if distance_d is None else np.asarray(distance_d))
         other = (cells.reason != "") & (cells.reason != "near_boundary")
         ms, ks = [], []
         for m in (cells.margin - 1.0, cells.margin, cells.margin + 1.0):
             if m < 0:
                 continue
-            sel = ~other & (dist >= m)
+            sel = ~other & (dist >= m - 1e-9)
             if sel.sum() >= 2:
                 ms.append(m)
                 ks.append(kg.k_moment(cells.volume[sel], vmin_all[sel]))
@@ -278,8 +288,8 @@ def plot_collapse(x, k, path, *, title: str = "") -> None:
 
 
 def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
-                laguerre: bool = False, margin: float = 2.0, vtu=None, n_boot: int = 1000,
-                seed: int = 0, progress: bool = True) -> dict:
+                laguerre: bool = False, margin: float | None = None, vtu=None,
+                n_boot: int = 1000, seed: int = 0, progress: bool = True) -> dict:
     """Tessellate, summarise and write ``cells.csv``, ``summary.json`` and the figures.
 
     Parameters
@@ -288,10 +298,17 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
     out_dir : path-like
         Output directory; written atomically (nothing appears there on an error).
     diameter : float, optional
-        Bead diameter in packing units; overrides the sidecar. Without either the minimum
-        pair distance is used and the summary says so.
-    laguerre, margin :
+        Bead diameter in packing units; overrides the data. Default chosen by
+        :func:`xct2kg.diameter.choose_diameter` (sidecar, radius column, or the minimum pair
+        distance of a monodisperse table when it agrees with the contact peak of g(r)); the
+        summary names the source and lists the warnings.
+    laguerre : bool
         See :func:`xct2kg.voronoi.cell_volumes`.
+    margin : float, optional
+        Bounded samples: boundary margin in bead diameters. Default chosen from the data by
+        :func:`xct2kg.sample.select_sample` (the smallest margin beyond which k(margin) and
+        the local-phi profiles are flat within noise); the summary says which and why, and
+        ``sample_profiles.png`` / ``margin_scan.png`` show the evidence.
     vtu : path-like, optional
         Also write the beads as a VTU point cloud (meshio): point data ``radius``,
         ``volume``, ``local_phi``, ``used``.
@@ -303,28 +320,48 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
     Returns
     -------
     dict
-        The summary written to ``summary.json``.
+        The summary written to ``summary.json`` (``warnings``: list of str).
     """
     from tqdm.auto import tqdm
 
+    from .diameter import choose_diameter
+    from .errors import InputError
     from .io import atomic_dir, write_json, write_table
+    from .sample import select_sample
     from .voronoi import cell_volumes
 
-    if diameter is not None:
-        source = "argument"
-    elif packing.diameter is not None:
-        diameter, source = packing.diameter, "sidecar"
-    else:
-        source = "min_pair_distance"
+    if margin is not None and not (np.isfinite(margin) and margin >= 0):
+        raise InputError(f"--margin must be >= 0 bead diameters, got {margin}")
     bar = tqdm(total=4, desc="stats", disable=not progress, leave=False)
+    bar.set_postfix_str("diameter")
+    dchoice = choose_diameter(packing, diameter)
+    d = dchoice["diameter"]
     bar.set_postfix_str("tessellating")
-    cells = cell_volumes(packing, laguerre=laguerre, margin=margin, diameter=diameter)
+    cells = cell_volumes(packing, laguerre=laguerre, margin=0.0, diameter=d)
     bar.update()
-    bar.set_postfix_str("statistics")
-    summary = summarize(packing, cells, diameter_source=source, n_boot=n_boot, seed=seed)
-    summary["input"] = packing.metadata.get("source")
-    bar.update()
+    bar.set_postfix_str("sample selection")
     vmin, vs = free_volume_reference(packing, cells)
+    sel = select_sample(packing, cells, vmin, vs, margin=margin,
+                        n_boot=min(n_boot, 200), seed=seed)
+    cells = sel["cells"]
+    bar.set_postfix_str("statistics")
+    summary = summarize(packing, cells, diameter_source=dchoice["source"], n_boot=n_boot,
+                        seed=seed, distance_d=sel["dist_min"])
+    summary["input"] = packing.metadata.get("source")
+    summary["radius_cv"] = dchoice["radius_cv"]
+    summary["diameter_candidates"] = dchoice["candidates"]
+    warnings = list(dchoice["warnings"])
+    summary["sample_selection"] = _selection_record(packing, sel, d)
+    if not sel["choice"].get("converged", True) and margin is None:
+        warnings.append("the margin scan did not converge: " + sel["choice"]["reason"])
+    for key in ("domain_inferred", "units_inferred"):
+        if packing.metadata.get(key):
+            summary[key] = True
+    if packing.metadata.get("domain_inferred"):
+        warnings.append(f"no domain given: a {packing.domain.kind} inferred from the bead "
+                        "centres is used (pass --domain box|cylinder|periodic:L)")
+    summary["warnings"] = warnings
+    bar.update()
     with np.errstate(divide="ignore"):
         local_phi = np.where(cells.volume > 0, vs / cells.volume, 0.0)
     out_dir = Path(out_dir)
@@ -343,12 +380,39 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
             plot_volume_pdf(v_over_vs, summary["k"], summary["phi"], tmp / "volume_pdf.png")
             free = cells.volume[used] - vmin[used]
             plot_collapse(free / free.mean(), summary["k"], tmp / "collapse.png")
+        if sel["scan"] is not None and sel["scan"]["margins"].size:
+            plot_boundary_profiles(sel["profiles"], sel["choice"]["margin_d"],
+                                   tmp / "sample_profiles.png", surface=sel["surface"],
+                                   diameter=d)
+            plot_margin_scan(sel["scan"], sel["choice"], tmp / "margin_scan.png")
         bar.update()
         if vtu is not None:
             write_vtu(packing, cells, local_phi, vtu)
         bar.update()
     bar.close()
     return summary
+
+
+def _selection_record(packing: Packing, sel: dict, d: float) -> dict:
+    """The ``sample_selection`` entry of ``summary.json`` (JSON-ready)."""
+    ch = sel["choice"]
+    rec = {"margin_d": ch["margin_d"], "reason": ch["reason"],
+           "converged": ch.get("converged"), "k_flat_from_d": ch.get("k_flat_from_d"),
+           "phi_flat_from_d": ch.get("phi_flat_from_d"),
+           "clipped_cells_to_d": ch.get("clipped_cells_to_d"),
+           "auto_margin_d": ch.get("auto_margin_d", ch["margin_d"])}
+    surf = sel["surface"]
+    if surf is not None:
+        rec["free_surface"] = {"z": surf["z"], "bulk_phi": surf["bulk_phi"],
+                               "highest_bead_top": surf["highest_bead_top"],
+                               "below_highest_bead_top_d":
+                                   (surf["highest_bead_top"] - surf["z"]) / d}
+    scan = sel["scan"]
+    if scan is not None:
+        rec["scan"] = {"margins_d": scan["margins"].tolist(), "k": scan["k"].tolist(),
+                       "k_lo": scan["k_lo"].tolist(), "k_hi": scan["k_hi"].tolist(),
+                       "n": scan["n"].tolist()}
+    return rec
 
 
 def write_vtu(packing: Packing, cells: CellVolumes, local_phi, path) -> None:
@@ -368,3 +432,92 @@ def write_vtu(packing: Packing, cells: CellVolumes, local_phi, path) -> None:
     )
     with atomic_path(path) as tmp:
         meshio.write(tmp, mesh, file_format="vtu")
+
+
+# ------------------------------------------------------------------ sample-selection figures
+
+_BOUNDARY_LABELS = {"side": "side wall", "floor": "floor", "top": "top / free surface"}
+
+
+def plot_boundary_profiles(profiles: dict, margin: float, path, *, surface: dict | None = None,
+                           diameter: float | None = None, title: str = "") -> None:
+    """Local packing fraction against distance to each boundary, with the chosen margin.
+
+    Parameters
+    ----------
+    profiles : dict
+        From :func:`xct2kg.sample.phi_profiles` (per boundary group: ``edges`` in d,
+        ``phi``, ``se``).
+    margin : float
+        The margin used (d), drawn as a vertical line.
+    path : path-like
+        Output PNG (written atomically).
+    surface : dict, optional
+        From :func:`xct2kg.sample.free_surface_height`: adds a panel with the slab solid
+        fraction against height and the free surface found.
+    diameter : float, optional
+        Bead diameter in packing units (for the height axis of the surface panel, in d).
+    """
+    plt = _plt()
+    groups = list(profiles)
+    ncol = len(groups) + (1 if surface is not None else 0)
+    fig, axes = plt.subplots(1, max(ncol, 1), figsize=(4.2 * max(ncol, 1), 3.6), squeeze=False)
+    axes = axes[0]
+    for ax, b in zip(axes, groups):
+        pr = profiles[b]
+        c = 0.5 * (pr["edges"][1:] + pr["edges"][:-1])
+        ok = np.isfinite(pr["phi"])
+        ax.errorbar(c[ok], pr["phi"][ok], yerr=pr["se"][ok], fmt="o-", ms=3, lw=1)
+        ax.axvline(margin, color="C3", ls="--", label=f"margin {margin:g} d")
+        ax.set_xlabel(f"distance to {_BOUNDARY_LABELS.get(b, b)} / d")
+        ax.set_ylabel("local phi = sum Vs / sum V")
+        ax.legend(fontsize=8)
+    if surface is not None:
+        ax = axes[len(groups)]
+        scale = diameter or 1.0
+        ax.plot(surface["phi"], surface["z_grid"] / scale, "-", lw=1)
+        ax.axhline(surface["z"] / scale, color="C3", ls="--",
+                   label=f"free surface z = {surface['z'] / scale:.2f} d")
+        ax.axhline(surface["highest_bead_top"] / scale, color="0.5", ls=":",
+                   label="highest bead top")
+        ax.axvline(0.5 * surface["bulk_phi"], color="0.7", lw=0.8)
+        ax.set_xlabel("solid fraction of horizontal slabs")
+        ax.set_ylabel("z / d")
+        ax.legend(fontsize=8)
+    fig.suptitle(title or "Local packing fraction near the boundaries")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_margin_scan(scan: dict, choice: dict, path, *, title: str = "") -> None:
+    """``k`` against the boundary margin with its 95 % bootstrap interval and the choice.
+
+    Parameters
+    ----------
+    scan : dict
+        From :func:`xct2kg.sample.margin_scan` (``margins`` in d, ``k``, ``k_lo``,
+        ``k_hi``, ``n``).
+    choice : dict
+        From :func:`xct2kg.sample.choose_margin` (``margin_d``, ``reason``).
+    path : path-like
+        Output PNG (written atomically).
+    """
+    plt = _plt()
+    m = np.asarray(scan["margins"])
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    ax.fill_between(m, scan["k_lo"], scan["k_hi"], color="C0", alpha=0.25,
+                    label="95 % bootstrap interval")
+    ax.plot(m, scan["k"], "o-", ms=3, label="k(margin)")
+    ax.axvline(choice["margin_d"], color="C3", ls="--",
+               label=f"chosen margin {choice['margin_d']:g} d")
+    ax2 = ax.twinx()
+    ax2.plot(m, scan["n"], ":", color="0.5")
+    ax2.set_ylabel("cells used", color="0.5")
+    ax.set_xlabel("margin / d (distance to wall, floor and free surface)")
+    ax.set_ylabel("k")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle(title or "k against the boundary margin", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)

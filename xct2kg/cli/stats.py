@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
+
+from ..tables import PRESETS
 
 EXAMPLE = "baranau_ls_N10000.xyzd"
 
@@ -13,17 +16,37 @@ def add_parser(subparsers):
         description="Tessellate a packing and write DIR/cells.csv, DIR/summary.json, "
                     "DIR/volume_pdf.png and DIR/collapse.png.")
     p.add_argument("packing", nargs="?", help="packing file: .csv (+ .json sidecar), .xyzd, "
-                   "or a LAMMPS text dump")
+                   "a LAMMPS text dump, or a bead table from another tool (.csv/.tsv/.txt: "
+                   "trackpy, Avizo/Amira, Dragonfly, Fiji 3D Objects Counter, spam; "
+                   "delimiter sniffed)")
     p.add_argument("--example", action="store_true",
                    help="use the embedded reference packing (Baranau LS, N = 10000)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--diameter", type=float, help="bead diameter in packing units "
-                   "(default: the sidecar's, else the minimum pair distance)")
+                   "(default: the sidecar's, else 2 x the mean of the radius column; the "
+                   "minimum pair distance only for equal radii and when it agrees with the "
+                   "contact peak of g(r))")
     p.add_argument("--laguerre", action="store_true",
                    help="radical (Laguerre) tessellation from per-bead radii")
-    p.add_argument("--margin", type=float, default=2.0,
+    p.add_argument("--margin", type=float, default=None,
                    help="bounded samples: leave out cells within this many diameters of "
-                        "the boundary (default 2)")
+                        "the wall, floor or free surface (default: chosen from the data, "
+                        "the smallest margin beyond which k and the local packing fraction "
+                        "are flat within noise; see summary.json sample_selection)")
+    p.add_argument("--domain", metavar="box|cylinder|periodic:L",
+                   help="sample domain: a box or upright cylinder fitted to the centres, or a "
+                        "periodic box of side L (or LX,LY,LZ); default the sidecar's, else a "
+                        "box inferred from the centres (flagged in the summary)")
+    p.add_argument("--units", help="tables without a sidecar: length unit of the "
+                   "coordinates (voxel/px, mm, um, m, d; default the header's, else voxel)")
+    p.add_argument("--voxel-size", metavar="SIZE",
+                   help="tables in voxels: voxel size, e.g. 12um or 0.012mm, or DX,DY,DZ; "
+                        "coordinates are converted to physical units")
+    p.add_argument("--columns", metavar="x=COL,y=COL,z=COL[,radius=COL]",
+                   help="map the table's columns (radius=, diameter= or volume= for the "
+                        "size); overrides --table-format")
+    p.add_argument("--table-format", choices=sorted(PRESETS),
+                   help="column layout of the table (default: detected from the header)")
     p.add_argument("--box", type=float, nargs=3, metavar=("LX", "LY", "LZ"),
                    help=".xyzd only: periodic box lengths (default: read the .nfo)")
     p.add_argument("--vtu", help="also write the beads as a VTU point cloud to this file")
@@ -39,8 +62,8 @@ def run(args) -> int:
 
     from ..errors import InputError
     from ..io import jsonable
-    from ..packing import load_packing
     from ..report import write_stats
+    from ..tables import open_packing
 
     if args.example == bool(args.packing):
         raise InputError("give exactly one of a packing file or --example")
@@ -52,12 +75,22 @@ def run(args) -> int:
         path = Path(__file__).resolve().parents[1] / "data" / EXAMPLE
     else:
         path = Path(args.packing)
-    packing = load_packing(path, box=tuple(args.box) if args.box else None)
+    packing = open_packing(path, box=tuple(args.box) if args.box else None,
+                           columns=args.columns, table_format=args.table_format,
+                           units=args.units, voxel_size=args.voxel_size, domain=args.domain)
     summary = write_stats(packing, args.out, diameter=args.diameter, laguerre=args.laguerre,
                           margin=args.margin, vtu=args.vtu, n_boot=args.bootstrap,
                           seed=args.seed, progress=not args.quiet)
-    keys = ("n_cells", "n_used", "diameter", "diameter_source", "phi", "k", "k_ci95",
-            "k_mle", "ks_statistic", "dk_dlnd")
+    for w in summary.get("warnings", []):
+        print(f"xct2kg stats: warning: {w}", file=sys.stderr)
+    keys = ("n_cells", "n_used", "diameter", "diameter_source", "radius_cv", "phi",
+            "phi_bead_volumes", "k", "k_ci95", "k_mle", "ks_statistic", "dk_dlnd", "margin_d")
     print(json.dumps(jsonable({k: summary.get(k) for k in keys})))
-    print(f"wrote {args.out}/cells.csv, summary.json, volume_pdf.png, collapse.png")
+    sel = summary.get("sample_selection") or {}
+    if sel.get("reason"):
+        print(f"sample: {sel['reason']}")
+    figs = "volume_pdf.png, collapse.png"
+    if "scan" in sel:
+        figs += ", sample_profiles.png, margin_scan.png"
+    print(f"wrote {args.out}/cells.csv, summary.json, {figs}")
     return 0
