@@ -47,6 +47,8 @@ PROFILE_BIN_D = 0.5
 #: Deepest margin considered: the largest grid margin keeping this many cells (and a fifth).
 MIN_CELLS = 300
 MAX_MARGIN_D = 6.0
+#: Margin used when a sample is too small for a scan (fewer than MIN_CELLS cells).
+FALLBACK_MARGIN_D = 2.0
 
 
 def _lateral(packing: Packing, pos: np.ndarray) -> np.ndarray:
@@ -274,8 +276,10 @@ def choose_margin(scan: dict, profiles: dict, *, clipped_to: float | None = None
     """
     m = scan["margins"]
     if m.size == 0:
-        return {"margin_d": 0.0, "converged": False, "reason": "too few cells for a margin "
-                "scan", "k_flat_from_d": None, "phi_flat_from_d": {}, "reference_d": None}
+        return {"margin_d": FALLBACK_MARGIN_D, "converged": False,
+                "reason": f"margin {FALLBACK_MARGIN_D:g} d: too few cells (< {MIN_CELLS}) to "
+                          "choose a margin from the data", "k_flat_from_d": None,
+                "phi_flat_from_d": {}, "reference_d": None, "clipped_cells_to_d": None}
     ref = m[-1]
     boot = scan["boot"]
     k = scan["k"]

@@ -69,14 +69,16 @@ class Preset:
 
 
 PRESETS = {
-    "xct2kg": Preset("xct2kg", "xct2kg packing table (x, y, z, radius)",
-                     ("x",), ("y",), ("z",), (("radius", ("radius",)),),
-                     frozenset({"x", "y", "z", "radius"})),
+    "xct2kg": Preset("xct2kg", "plain x, y, z table, optional radius (or r, diameter, d); "
+                     "the xct2kg packing table without its sidecar",
+                     ("x",), ("y",), ("z",), (("radius", ("radius", "r")),
+                                              ("diameter", ("diameter", "d"))),
+                     frozenset({"x", "y", "z"})),
     # trackpy DataFrame.to_csv: an unnamed index column, then z, y, x, mass, size, ... .
     # ``size`` is the radius of gyration of the brightness, not a bead radius: not used.
     "trackpy": Preset("trackpy", "trackpy locate/batch DataFrame.to_csv (z, y, x, mass, size)",
                       ("x",), ("y",), ("z",), (),
-                      frozenset({"x", "y", "z", "mass", "signal", "raw_mass"})),
+                      frozenset({"x", "y", "z", "mass", "signal", "rawmass"})),
     # Avizo / Amira Label Analysis spreadsheet export.
     "avizo": Preset("avizo", "Avizo/Amira Label Analysis CSV (BaryCenterX/Y/Z, EqDiameter)",
                     ("barycenterx",), ("barycentery",), ("barycenterz",),
@@ -123,10 +125,11 @@ def _header_unit(name: str) -> tuple[str, int] | None:
 def sniff_delimiter(lines: list[str]) -> str:
     """Delimiter of a table from its first lines: ``","``, ``";"``, ``"\\t"`` or ``" "``.
 
-    The choice is the candidate that splits the header into more than one field and gives
-    the same field count on every sampled data line (blanks: runs of spaces); ties go to
-    tab, then semicolon, then comma (a ``;`` table with decimal commas splits consistently
-    on ``;`` only).
+    The choice is the candidate that splits the header into the most fields (more than
+    one) while at least half the sampled data lines have that many (blanks: runs of
+    spaces; a ragged line is reported later, by the reader); ties go to tab, then
+    semicolon, then comma (a ``;`` table with decimal commas splits consistently on ``;``
+    only).
     """
     sample = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith("#")][:20]
     if not sample:
@@ -134,7 +137,9 @@ def sniff_delimiter(lines: list[str]) -> str:
     best, best_n = None, 1
     for delim in ("\t", ";", ",", " "):
         counts = [len(_split(ln, delim)) for ln in sample]
-        if counts[0] > 1 and len(set(counts)) == 1 and counts[0] > best_n:
+        rest = counts[1:] or counts
+        agree = sum(c == counts[0] for c in rest) / len(rest)
+        if counts[0] > 1 and agree >= 0.5 and counts[0] > best_n:
             best, best_n = delim, counts[0]
     if best is None:
         raise InputError("cannot tell the column delimiter (tried comma, semicolon, tab and "
@@ -148,17 +153,19 @@ def _split(line: str, delim: str) -> list[str]:
     return next(csv.reader([line.rstrip("\r\n")], delimiter=delim, quotechar='"'))
 
 
-def _to_float(cells: list[str], decimal_comma: bool) -> np.ndarray:
+def _to_float(cells: list[str], decimal_comma: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Numbers of one row and a mask of the cells that parsed (``nan`` parses)."""
     out = np.empty(len(cells))
+    ok = np.ones(len(cells), bool)
     for i, c in enumerate(cells):
         c = c.strip()
         if decimal_comma:
             c = c.replace(",", ".")
         try:
-            out[i] = float(c) if c else np.nan
+            out[i] = float(c)
         except ValueError:
-            out[i] = np.nan
-    return out
+            out[i], ok[i] = np.nan, False
+    return out, ok
 
 
 def read_delimited(path: str | Path) -> tuple[list[str], dict[str, np.ndarray], dict]:
@@ -206,16 +213,17 @@ def read_delimited(path: str | Path) -> tuple[list[str], dict[str, np.ndarray], 
     decimal_comma = delim in (";", "\t", " ") and any(
         re.fullmatch(r"\s*-?\d+,\d+([eE][-+]?\d+)?\s*", c) for r in rows[:20] for c in r)
     units_row = None
-    first = _to_float(rows[0], decimal_comma)
-    if np.all(np.isnan(first)) and len(rows) > 1:
+    _, first_ok = _to_float(rows[0], decimal_comma)
+    if not first_ok.any() and len(rows) > 1:
         units_row = {n: (u.strip() or None) for n, u in zip(names, rows[0])}
         rows = rows[1:]
-    data = np.array([_to_float(r, decimal_comma) for r in rows]).reshape(len(rows), len(names))
+    parsed = [_to_float(r, decimal_comma) for r in rows]
+    data = np.array([v for v, _ in parsed]).reshape(len(rows), len(names))
+    ok = np.array([m for _, m in parsed]).reshape(len(rows), len(names))
     columns = {}
     for j, n in enumerate(names):
-        col = data[:, j]
-        if not np.isnan(col).any():
-            columns[n] = col
+        if ok[:, j].all():
+            columns[n] = data[:, j]
     return names, columns, {"delimiter": delim, "decimal_comma": bool(decimal_comma),
                             "units_row": units_row}
 
@@ -390,8 +398,18 @@ def read_bead_table(path: str | Path, *, columns: str | dict | None = None,
                 mapping[kind] = col
                 break
     _resolve(names, cols, mapping, path)
+    if preset == "spam":
+        # spam tables carry the background label 0 (no grain) in their first row
+        lab = _find(names, ("label",))
+        if lab is not None and lab in cols:
+            keep = cols[lab] != 0
+            cols = {k: v[keep] for k, v in cols.items()}
     pos = np.stack([cols[mapping[a]] for a in ("x", "y", "z")], axis=1)
     n = pos.shape[0]
+    bad = np.flatnonzero(~np.isfinite(pos).all(axis=1))
+    if bad.size:
+        raise InputError(f"{path}: data row {int(bad[0]) + 1} has no finite "
+                         f"{'/'.join(mapping[a] for a in ('x', 'y', 'z'))}")
 
     # ---- units: user > header (of the coordinate or size columns) > voxel (inferred)
     header_units = []
