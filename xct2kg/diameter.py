@@ -153,8 +153,8 @@ def choose_diameter(packing: Packing, diameter: float | None = None) -> dict:
             continue
         rel = v / d - 1.0
         if abs(rel) > AGREEMENT:
-            why = (" (overlapping pairs: centre or radius errors in the table)"
-                   if key == "min_pair_distance" and rel < 0 else "")
+            why = (" (overlapping pairs: centre or radius errors of a measurement, or soft "
+                   "contacts of a simulation)" if key == "min_pair_distance" and rel < 0 else "")
             warnings.append(f"{label} is {v:.6g} {packing.units}, {rel:+.1%} from the chosen "
                             f"diameter {d:.6g} ({source}){why}")
     return {"diameter": float(d), "source": source, "radius_cv": cv, "candidates": cand,

@@ -47,6 +47,9 @@ PROFILE_BIN_D = 0.5
 #: Deepest margin considered: the largest grid margin keeping this many cells (and a fifth).
 MIN_CELLS = 300
 MAX_MARGIN_D = 6.0
+#: Depth beyond the deepest boundary-reaching cell where cells may still be cut by a
+#: neighbour outside the sample (d).
+SHADOW_D = 0.5
 #: Margin used when a sample is too small for a scan (fewer than MIN_CELLS cells).
 FALLBACK_MARGIN_D = 2.0
 
@@ -307,7 +310,7 @@ def choose_margin(scan: dict, profiles: dict, *, clipped_to: float | None = None
         phi_from[b] = float(e[i]) if i < ok.size else float(ref)
     cands = [m_k] + [v for v in phi_from.values() if v is not None]
     if clipped_to is not None and np.isfinite(clipped_to):
-        cands.append(float(clipped_to))
+        cands.append(float(clipped_to) + SHADOW_D)
     target = max(cands)
     margin = float(m[np.searchsorted(m, target - 1e-9)]) if target <= ref else float(ref)
     converged = margin < ref
@@ -317,7 +320,8 @@ def choose_margin(scan: dict, profiles: dict, *, clipped_to: float | None = None
         if v is not None:
             parts.append(f"local phi vs distance to the {_NAMES[b]} is flat from {v:g} d")
     if clipped_to is not None and np.isfinite(clipped_to):
-        parts.append(f"no cell beyond {clipped_to:.2f} d reaches the boundary")
+        parts.append(f"no cell beyond {clipped_to:.2f} d reaches the boundary (+{SHADOW_D:g} d "
+                     "for cells that may miss a neighbour outside)")
     reason = (f"margin {margin:g} d: " + "; ".join(parts) +
               ("" if converged else " (not converged: only the deepest margin passes; "
                "the sample may be too small)"))
