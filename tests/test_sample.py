@@ -14,7 +14,7 @@ from tests.conftest import REFERENCE_XYZD
 from xct2kg import kgamma as kg
 from xct2kg.cli import main
 from xct2kg.diameter import choose_diameter
-from xct2kg.packing import Box, Cylinder, Packing, read_xyzd, write_packing
+from xct2kg.packing import Box, Cylinder, Packing, read_xyzd
 from xct2kg.report import write_stats
 from xct2kg.sample import choose_margin, free_surface_height, margin_scan
 from xct2kg.voronoi import cell_volumes
@@ -79,7 +79,7 @@ def test_choose_margin_finds_a_planted_boundary_bias():
 
 
 def test_free_surface_is_found_from_the_pile_not_the_highest_bead(reference):
-    ref, pos, L, _ = reference
+    _, pos, L, _ = reference
     pile = pos[pos[:, 2] < 12.0]
     loose = np.array([[5.0, 5.0, 15.0], [12.0, 9.0, 14.2]])  # two beads resting on top
     allp = np.vstack([pile, loose])
@@ -92,7 +92,7 @@ def test_free_surface_is_found_from_the_pile_not_the_highest_bead(reference):
 
 
 def test_min_pair_distance_only_when_it_agrees_with_the_contact_peak(reference):
-    ref, pos, L, _ = reference
+    L = reference[2]
     mono = read_xyzd(REFERENCE_XYZD)  # stored radii 0.49960: the .xyzd trap
     ch = choose_diameter(mono)
     assert ch["source"] == "min_pair_distance" and ch["diameter"] == pytest.approx(1.0, 1e-12)

@@ -9,8 +9,14 @@ import pytest
 from xct2kg.cli import main
 from xct2kg.errors import InputError
 from xct2kg.packing import Box, Cylinder, PeriodicBox
-from xct2kg.tables import (detect_preset, open_packing, parse_domain, parse_length,
-                           read_bead_table, sniff_delimiter)
+from xct2kg.tables import (
+    detect_preset,
+    open_packing,
+    parse_domain,
+    parse_length,
+    read_bead_table,
+    sniff_delimiter,
+)
 
 # Three beads, written by hand in each tool's column layout. Centres (x, y, z) and the
 # equivalent-sphere radius each table encodes (its own units).
@@ -40,8 +46,8 @@ def _fiji():
 
 
 def _avizo():
-    rows = ['"Label","Volume3d (mm³)","Area3d (mm²)","BaryCenterX (mm)","BaryCenterY (mm)",'
-            '"BaryCenterZ (mm)","EqDiameter (mm)"']
+    rows = [('"Label","Volume3d (mm³)","Area3d (mm²)","BaryCenterX (mm)","BaryCenterY (mm)",'
+             '"BaryCenterZ (mm)","EqDiameter (mm)"')]
     for i, ((x, y, z), r) in enumerate(zip(XYZ, R)):
         rows.append(f"{i + 1},{4 / 3 * np.pi * r ** 3:.5f},{4 * np.pi * r ** 2:.4f},"
                     f"{x},{y},{z},{2 * r}")
@@ -50,8 +56,8 @@ def _avizo():
 
 def _dragonfly():
     # ';' separated with decimal commas, as Dragonfly writes in a European locale
-    rows = ["Label;Center of Mass X (mm);Center of Mass Y (mm);Center of Mass Z (mm);"
-            "Volume (mm³);Surface Area (mm²)"]
+    rows = [("Label;Center of Mass X (mm);Center of Mass Y (mm);Center of Mass Z (mm);"
+             "Volume (mm³);Surface Area (mm²)")]
     for i, ((x, y, z), v) in enumerate(zip(XYZ, VOL)):
         cells = [f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{v:.4f}", f"{4.836 * v ** (2 / 3):.3f}"]
         rows.append(f"{i + 1};" + ";".join(c.replace(".", ",") for c in cells))

@@ -25,7 +25,7 @@ import numpy as np
 
 from .packing import Packing
 
-__all__ = ["AGREEMENT", "contact_peak", "choose_diameter"]
+__all__ = ["AGREEMENT", "choose_diameter", "contact_peak"]
 
 #: Relative disagreement between diameter estimates above which a warning is issued.
 AGREEMENT = 0.01

@@ -32,8 +32,18 @@ from . import kgamma as kg
 from .packing import Cylinder, Packing
 from .voronoi import CellVolumes
 
-__all__ = ["GUARD_D", "Z_FLAT", "STEP_D", "free_surface_height", "boundary_distances",
-           "phi_profiles", "margin_scan", "choose_margin", "apply_margin", "select_sample"]
+__all__ = [
+    "GUARD_D",
+    "STEP_D",
+    "Z_FLAT",
+    "apply_margin",
+    "boundary_distances",
+    "choose_margin",
+    "free_surface_height",
+    "margin_scan",
+    "phi_profiles",
+    "select_sample",
+]
 
 #: Distance from the other boundary groups of the cells in a boundary's phi profile (d).
 GUARD_D = 3.0
@@ -111,7 +121,7 @@ def free_surface_height(packing: Packing, diameter: float, *, bin_d: float = 0.0
     cum = np.pi * (rr[:, None] ** 2 * t - t**3 / 3.0)
     solid = np.diff(cum, axis=1).sum(axis=0)
     phi = solid / (area * width)
-    nk = max(1, int(round(0.5 / bin_d)))
+    nk = max(1, round(0.5 / bin_d))
     phi_s = np.convolve(phi, np.ones(nk) / nk, mode="same")
     z = 0.5 * (edges[1:] + edges[:-1])
     lo_q, hi_q = np.quantile(zc, [0.25, 0.60])
@@ -314,8 +324,8 @@ def choose_margin(scan: dict, profiles: dict, *, clipped_to: float | None = None
     target = max(cands)
     margin = float(m[np.searchsorted(m, target - 1e-9)]) if target <= ref else float(ref)
     converged = margin < ref
-    parts = [f"k(m) is flat within {z:g} sigma (paired bootstrap, up to {ref:g} d) from "
-             f"{m_k:g} d"]
+    parts = [(f"k(m) is flat within {z:g} sigma (paired bootstrap, up to {ref:g} d) from "
+              f"{m_k:g} d")]
     for b, v in phi_from.items():
         if v is not None:
             parts.append(f"local phi vs distance to the {_NAMES[b]} is flat from {v:g} d")

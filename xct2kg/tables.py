@@ -36,9 +36,18 @@ import numpy as np
 from .errors import InputError
 from .packing import Box, Cylinder, Packing, PeriodicBox
 
-__all__ = ["PRESETS", "sniff_delimiter", "read_delimited", "parse_column_map",
-           "parse_domain", "parse_length", "detect_preset", "read_bead_table",
-           "infer_domain", "open_packing"]
+__all__ = [
+    "PRESETS",
+    "detect_preset",
+    "infer_domain",
+    "open_packing",
+    "parse_column_map",
+    "parse_domain",
+    "parse_length",
+    "read_bead_table",
+    "read_delimited",
+    "sniff_delimiter",
+]
 
 #: Length units accepted from users and headers -> (packing unit, factor to it).
 _UNIT_ALIASES = {
@@ -190,10 +199,7 @@ def read_delimited(path: str | Path) -> tuple[list[str], dict[str, np.ndarray], 
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except UnicodeDecodeError:
-        try:
-            text = path.read_text(encoding="latin-1")
-        except Exception:  # pragma: no cover - latin-1 decodes any byte
-            raise InputError(f"{path}: not a text table") from None
+        text = path.read_text(encoding="latin-1")  # decodes any byte: old Windows exports
     lines = [ln for ln in text.splitlines() if ln.strip()]
     while lines and lines[0].lstrip().startswith("#"):
         lines.pop(0)
