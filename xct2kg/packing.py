@@ -358,7 +358,9 @@ def read_packing(path: str | Path, sidecar: str | Path | None = None) -> Packing
     if not path.exists():
         raise InputError(f"{path}: no such file")
     if not side.exists():
-        raise InputError(f"{path}: the JSON sidecar {side.name} is missing (DESIGN.md section 5)")
+        raise InputError(f"{path}: the JSON sidecar {side.name} is missing; read the table "
+                         "with xct2kg.tables.read_bead_table (on the command line: xct2kg "
+                         "stats TABLE --domain ... --units ...)")
     meta = read_json(side)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
