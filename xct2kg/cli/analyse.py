@@ -15,9 +15,9 @@ def add_parser(subparsers):
                     "atomically: on an error nothing appears in DIR.")
     add_common(p)
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--margin", type=float, default=2.0,
+    p.add_argument("--margin", type=float, default=None,
                    help="leave out cells within this many diameters of the volume faces "
-                        "(default 2)")
+                        "(default: chosen from the data, as in xct2kg stats)")
     p.add_argument("--laguerre", action="store_true",
                    help="radical tessellation from the fitted radii (with --fit-radius)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples (1000)")
