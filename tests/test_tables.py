@@ -101,6 +101,17 @@ def test_each_format_read_from_its_real_layout(tmp_path, fmt):
     assert isinstance(pk.domain, Box) and pk.metadata["domain_inferred"]
 
 
+def test_help_names_every_preset():
+    import argparse
+
+    from xct2kg.cli import stats as cli_stats
+    from xct2kg.tables import PRESETS
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    text = cli_stats.add_parser(sub).format_help()
+    assert all(name in text for name in PRESETS)
+
+
 def test_sniffer_and_preset_detection():
     assert sniff_delimiter(["a;b;c", "1,5;2,5;3"]) == ";"
     assert sniff_delimiter(["a\tb", "1\t2"]) == "\t"
@@ -162,6 +173,7 @@ def test_stats_on_a_table_without_sidecar_infers_a_box_and_says_so(tmp_path, cap
     ("a,b,c\n1,2,3\n4,5\n", ["--columns", "x=a,y=b,z=c"], "fields"),
     ("abc\n", [], "header row"),
     ("x;y;z\n1;2;x\n3;4;5\n", [], "not numeric"),
+    ("x,y,z\n1,2,3\n3,4,5\n", ["--table-format", "excel"], "--table-format"),
 ])
 def test_bad_tables_one_line_exit_2(tmp_path, capsys, text, argv, message):
     path = tmp_path / "t.csv"

@@ -5,8 +5,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..tables import PRESETS
-
 EXAMPLE = "baranau_ls_N10000.xyzd"
 
 
@@ -45,8 +43,9 @@ def add_parser(subparsers):
     p.add_argument("--columns", metavar="x=COL,y=COL,z=COL[,radius=COL]",
                    help="map the table's columns (radius=, diameter= or volume= for the "
                         "size); overrides --table-format")
-    p.add_argument("--table-format", choices=sorted(PRESETS),
-                   help="column layout of the table (default: detected from the header)")
+    p.add_argument("--table-format", metavar="NAME",
+                   help="column layout of the table: trackpy, avizo, dragonfly, fiji, spam or "
+                        "xct2kg (plain x, y, z[, radius]); default detected from the header")
     p.add_argument("--box", type=float, nargs=3, metavar=("LX", "LY", "LZ"),
                    help=".xyzd only: periodic box lengths (default: read the .nfo)")
     p.add_argument("--vtu", help="also write the beads as a VTU point cloud to this file")
