@@ -160,6 +160,13 @@ def test_stats_on_a_table_without_sidecar_infers_a_box_and_says_so(tmp_path, cap
     assert "warning" in err and "DESIGN" not in err and "sidecar" not in err
     pk = open_packing(path, domain="periodic:6.3")
     assert isinstance(pk.domain, PeriodicBox)
+    # voxel size and units carried into the summary
+    assert main(["stats", str(path), "--out", str(tmp_path / "o2"), "--quiet", "--bootstrap",
+                 "20", "--voxel-size", "2um", "--domain", "box"]) == 0
+    s = json.loads((tmp_path / "o2" / "summary.json").read_text())
+    assert s["units"] == "mm" and s["voxel_size"] == pytest.approx([0.002] * 3)
+    assert s["diameter"] == pytest.approx(0.002, rel=1e-9)  # radius 0.5 voxel, x 2 um
+    assert s["input"]["columns"]["radius"] == "radius" and not s.get("domain_inferred")
 
 
 @pytest.mark.parametrize("text, argv, message", [

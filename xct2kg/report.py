@@ -348,6 +348,8 @@ def write_stats(packing: Packing, out_dir, *, diameter: float | None = None,
     summary = summarize(packing, cells, diameter_source=dchoice["source"], n_boot=n_boot,
                         seed=seed, distance_d=sel["dist_min"])
     summary["input"] = packing.metadata.get("source")
+    if packing.voxel_size is not None:
+        summary["voxel_size"] = list(packing.voxel_size)
     summary["radius_cv"] = dchoice["radius_cv"]
     summary["diameter_candidates"] = dchoice["candidates"]
     warnings = list(dchoice["warnings"])
