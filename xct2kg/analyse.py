@@ -259,7 +259,7 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
 
 def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             fit_radius: bool = False, threshold: float | None = None, backend=None,
-            chunk_slices: int | None = None, scheduler="threads", margin: float = 2.0,
+            chunk_slices: int | None = None, scheduler="threads", margin: float | None = None,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
             label=None, progress: bool = False) -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
@@ -271,8 +271,9 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
         Bead diameter, voxels.
     crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label :
         See :func:`detect_stack`.
-    margin : float
-        Leave out cells within this many diameters of the volume faces.
+    margin : float, optional
+        Leave out cells within this many diameters of the volume faces; default chosen from
+        the data (:func:`xct2kg.sample.select_sample`).
     laguerre : bool
         Radical tessellation from the fitted radii (with ``fit_radius``).
     n_boot, seed : int
@@ -307,13 +308,14 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
                            scheduler=scheduler, label=label, progress=progress)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
-    cells, summary = compute_stats(pk, diameter=det.diameter, laguerre=laguerre,
-                                   margin=margin, n_boot=n_boot, seed=seed, progress=progress)
+    stats = compute_stats(pk, diameter=det.diameter, laguerre=laguerre, margin=margin,
+                          n_boot=n_boot, seed=seed, progress=progress)
+    cells, summary = stats.cells, stats.summary
     if out is not None:
         data = volume.data if isinstance(volume, Stack) else volume
         with atomic_dir(out) as tmp:
             tmp = Path(tmp)
             write_packing(pk, tmp / "centres.csv")
             plot_slices(data, det, tmp / "slices.png")
-            write_stats_files(pk, cells, summary, tmp)
+            write_stats_files(pk, stats, tmp)
     return Analysis(detection=det, packing=pk, cells=cells, summary=summary)
