@@ -69,6 +69,18 @@ SCANS = {
 }
 
 
+USE = {
+    "small_d12": "(2) the fast test scan: a small pour, every artefact",
+    "small_d12_ideal": "the small_d12 phantom without hardening, rings or noise (ramp FBP)",
+    "small_d12_aniso": "(4) small_d12 with a point spread 2x longer in z (fitted 2.05 / 1.05)",
+    "pour_d12": "(1) the DEM pour in a plastic tube at d = 12, every artefact",
+    "paper_d12": "the paper's 9614-bead pour at d = 12, every artefact",
+    "pour_d12_aniso": "(4) pour_d12 with a point spread 2x longer in z",
+    "parallel_d20": "the fan_d20 phantom in parallel beam (for comparison)",
+    "fan_d20": "(3) d = 20, fan beam over 360 deg, every artefact",
+}
+
+
 def _cpu_children() -> float:
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
     return r.ru_utime + r.ru_stime
@@ -191,6 +203,8 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, help="where the DEM pours go (default OUT/pours)")
     ap.add_argument("--only", nargs="+", choices=sorted(SCANS), help="scans to make")
     ap.add_argument("--measure-only", action="store_true", help="re-measure existing scans")
+    ap.add_argument("--readme-only", action="store_true",
+                    help="rewrite README.txt from scans.json")
     args = ap.parse_args(argv)
     out = args.out
     work = args.work or out / "pours"
@@ -198,7 +212,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     record_path = out / "scans.json"
     records = json.loads(record_path.read_text()) if record_path.exists() else {}
-    for name in args.only or SCANS:
+    for name in [] if args.readme_only else (args.only or SCANS):
         pour_name, vpd, extra = SCANS[name]
         packing = pour(work, pour_name)
         stack = out / f"{name}.tif"
@@ -247,8 +261,16 @@ def write_readme(out: Path, records: dict) -> None:
              "  synthetic.scanner.scan_block(plan, dataclasses.replace(sc, flux=None), seed,",
              "                               z0, z1)",
              ""]
+    lines.append("The pours (DEM, LAMMPS; beads 3 mm, friction 0.5, the wall beads glued):")
+    lines += [f"  python3 -m xct2kg synth dem --n {n} --friction 0.5 --container-diameter {t} "
+              f"--seed 1 --out pours/dem_{name}.csv" for name, (n, t) in POURS.items()
+              if any(r.get("packing", "").endswith(f"dem_{name}.csv") for r in records.values())]
+    lines.append("")
+    lines.append("Which scan for what:")
+    lines += [f"  {name:<16} {USE.get(name, '')}" for name in records]
+    lines.append("")
     for name, rec in records.items():
-        lines.append(f"== {name}")
+        lines.append(f"== {name}: {USE.get(name, '')}")
         lines.append(f"  files:   {', '.join(rec['files'])}")
         lines.append(f"  command: {rec['command']}")
         lines.append(f"  packing: {rec['packing']}")
