@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.conftest import REFERENCE_XYZD
+from tests._common import REFERENCE_XYZD
 from xct2kg import kgamma as kg
 from xct2kg.cli import main
 from xct2kg.diameter import choose_diameter
