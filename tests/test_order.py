@@ -4,8 +4,14 @@ import numpy as np
 import pytest
 
 from xct2kg.errors import InputError
-from xct2kg.order import (Q6_FCC, Q6_HCP, bond_order, crystallinity, fcc_lattice,
-                          hcp_lattice)
+from xct2kg.order import (
+    Q6_FCC,
+    Q6_HCP,
+    bond_order,
+    crystallinity,
+    fcc_lattice,
+    hcp_lattice,
+)
 from xct2kg.packing import Packing, PeriodicBox
 
 TOL_Q6 = 1e-4      # exact lattices: q6 is an exact number (rounding of the constants only)
@@ -31,7 +37,7 @@ def test_hcp_q6_0485_and_crystal():
 
 
 def test_rotation_and_translation_invariance():
-    pos, box = fcc_lattice(3)
+    pos, _ = fcc_lattice(3)
     rng = np.random.default_rng(3)
     q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
     # an open cluster, rotated: the inner beads keep q6 = fcc

@@ -31,9 +31,19 @@ from scipy.special import sph_harm_y
 from .errors import InputError
 from .packing import Packing, PeriodicBox
 
-__all__ = ["OrderResult", "bond_order", "crystallinity", "neighbour_bonds",
-           "fcc_lattice", "hcp_lattice", "Q6_FCC", "Q6_HCP",
-           "BOND_THRESHOLD", "MIN_BONDS", "CUTOFF_D"]
+__all__ = [
+    "BOND_THRESHOLD",
+    "CUTOFF_D",
+    "MIN_BONDS",
+    "Q6_FCC",
+    "Q6_HCP",
+    "OrderResult",
+    "bond_order",
+    "crystallinity",
+    "fcc_lattice",
+    "hcp_lattice",
+    "neighbour_bonds",
+]
 
 #: Steinhardt q6 of a perfect fcc / hcp crystal with its 12 nearest neighbours.
 Q6_FCC = 0.57452
