@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import sys
 
 from .. import __version__
@@ -53,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``xct2kg`` console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.command_line = shlex.join(["xct2kg", *(sys.argv[1:] if argv is None else argv)])
     if getattr(args, "run", None) is None:
         parser.print_help(sys.stderr)
         return 2

@@ -11,7 +11,8 @@ def add_parser(subparsers):
         description="detect + stats in one go: DIR/centres.csv (+ .json) as written by "
                     "'xct2kg detect', DIR/cells.csv (rows in the order of centres.csv), "
                     "DIR/summary.json, DIR/volume_pdf.png, DIR/collapse.png and "
-                    "DIR/slices.png (a few slices with the detected grains drawn). Written "
+                    "DIR/slices.png (a few slices with the detected grains drawn) and "
+                    "DIR/report.html (all of it on one page). Written "
                     "atomically: on an error nothing appears in DIR.")
     add_common(p)
     p.add_argument("--out", required=True, help="output directory")
@@ -90,6 +91,8 @@ def analyse(args, det, pk, volume, out_dir, progress=True):
         summary = write_stats(pk, tmp, diameter=det.diameter, laguerre=args.laguerre,
                               margin=args.margin, n_boot=args.bootstrap, seed=args.seed,
                               progress=progress)
+        from ..html_report import write_report
+        write_report(tmp, command=getattr(args, "command_line", None))
     return summary
 
 
@@ -112,5 +115,5 @@ def run(args) -> int:
         line["k_std_from_diameter"] = abs(summary["dk_dlnd"]) * det.diameter_std / det.diameter
     print(json.dumps(line))
     print(f"wrote {args.out}/centres.csv, cells.csv, summary.json, volume_pdf.png, "
-          "collapse.png, slices.png")
+          "collapse.png, slices.png, report.html")
     return 0

@@ -96,6 +96,9 @@ def run(args) -> int:
             "n_cells_used": summary.get("n_used"),
         }
         write_json(tmp / "demo.json", res)
+        from ..html_report import write_report
+        write_report(tmp / "analysis", command=getattr(args, "command_line", None),
+                     extra_blocks=[("Detection against the known truth", res)])
     res["seconds"] = time.perf_counter() - t_all
     ci = res["k_ci95"] or [float("nan")] * 2
     print(f"xct2kg demo: {res['n_beads']} LS beads (phi {res['phi_truth']:.3f}) rendered "

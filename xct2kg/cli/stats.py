@@ -11,7 +11,7 @@ def add_parser(subparsers):
     p = subparsers.add_parser(
         "stats", help="Voronoi volumes and kGamma statistics of a packing",
         description="Tessellate a packing and write DIR/cells.csv, DIR/summary.json, "
-                    "DIR/volume_pdf.png and DIR/collapse.png.")
+                    "DIR/volume_pdf.png, DIR/collapse.png and DIR/report.html (one page).")
     p.add_argument("packing", nargs="?", help="packing file: .csv (+ .json sidecar), .xyzd, "
                    "or a LAMMPS text dump")
     p.add_argument("--example", action="store_true",
@@ -56,8 +56,11 @@ def run(args) -> int:
     summary = write_stats(packing, args.out, diameter=args.diameter, laguerre=args.laguerre,
                           margin=args.margin, vtu=args.vtu, n_boot=args.bootstrap,
                           seed=args.seed, progress=not args.quiet)
+    from ..html_report import write_report
+    write_report(args.out, command=getattr(args, "command_line", None))
     keys = ("n_cells", "n_used", "diameter", "diameter_source", "phi", "k", "k_ci95",
             "k_mle", "ks_statistic", "dk_dlnd")
     print(json.dumps(jsonable({k: summary.get(k) for k in keys})))
-    print(f"wrote {args.out}/cells.csv, summary.json, volume_pdf.png, collapse.png")
+    print(f"wrote {args.out}/cells.csv, summary.json, volume_pdf.png, collapse.png, "
+          "report.html")
     return 0
