@@ -82,15 +82,49 @@ def _cells(path: Path):
             np.array([r["used"] == "1" for r in rows]))
 
 
+#: Fewest cells for the k of a subset (amorphous or crystal-like beads of one sample).
+MIN_SUBSET = 20
+
+
 def _k(v_over_vs) -> float:
-    return float(kg.k_moment(v_over_vs, VMIN_VS)) if len(v_over_vs) >= 2 else float("nan")
+    return (float(kg.k_moment(v_over_vs, VMIN_VS)) if len(v_over_vs) >= MIN_SUBSET
+            else float("nan"))
 
 
-def measure(cache: Path, samples, *, n_boot=500, generate=False) -> list[dict]:
-    """Stats + crystallinity of every sample present in the cache (or generated)."""
+def from_checkpoint(path: Path, min_pressure: float):
+    """The packing of an unfinished LS run's checkpoint (``PATH.ckpt.npz``), written to
+    ``PATH.ckpt.csv``, when its reduced pressure has reached ``min_pressure``; else None.
+
+    Above p ~ 1e3 the beads rattle in cages of ~3 d / p, so positions, Voronoi volumes and
+    bond order are those of the jammed packing to ~0.3 % of d; the table says which
+    pressure each sample reached.
+    """
+    from synthetic.ls import LSSimulation
+    from xct2kg.packing import write_packing
+
+    ckpt = path.with_suffix(".ckpt.npz")
+    if not ckpt.exists():
+        return None
+    sim = LSSimulation.load(ckpt)
+    if not sim.pressure >= min_pressure:
+        return None
+    out = path.with_suffix(".ckpt.csv")
+    write_packing(sim.to_packing(), out)
+    return out
+
+
+def measure(cache: Path, samples, *, n_boot=500, generate=False,
+            checkpoint_pressure=None) -> list[dict]:
+    """Stats + crystallinity of every sample present in the cache (or generated).
+
+    With ``checkpoint_pressure``, a sample whose packing is missing but whose LS checkpoint
+    has reached that reduced pressure is measured from the checkpoint.
+    """
     rows = []
     for n, g, seed in samples:
         path = packing_path(cache, n, g, seed)
+        if not path.exists() and checkpoint_pressure is not None:
+            path = from_checkpoint(path, checkpoint_pressure) or path
         if not path.exists():
             if not generate:
                 print(f"crystallisation: skipping N={n} G={g:g} seed={seed}: {path} is "
@@ -114,7 +148,7 @@ def measure(cache: Path, samples, *, n_boot=500, generate=False) -> list[dict]:
 def table_columns(rows) -> dict:
     cols = {k: [] for k in ("N", "G", "seed", "phi", "k", "k_ci95_lo", "k_ci95_hi",
                             "crystal_fraction", "mean_q6", "k_amorphous_beads",
-                            "k_crystal_beads", "sigma_V_over_Vs", "stop", "events",
+                            "k_crystal_beads", "sigma_V_over_Vs", "stop", "pressure", "events",
                             "ls_wall_s", "packing")}
     for r in rows:
         s, m = r["summary"], r["meta"]
@@ -132,6 +166,7 @@ def table_columns(rows) -> dict:
         cols["k_crystal_beads"].append(r["k_crystal"])
         cols["sigma_V_over_Vs"].append(float(s["sigma_V_over_Vs"]))
         cols["stop"].append(str(m.get("stop_reason")))
+        cols["pressure"].append(float(m.get("pressure", np.nan)))
         cols["events"].append(int(m.get("events", -1)))
         cols["ls_wall_s"].append(float(m.get("wall_seconds", np.nan)))
         cols["packing"].append(Path(r["path"]).name)
@@ -264,10 +299,14 @@ def main(argv=None):
     ap.add_argument("--generate", action="store_true",
                     help="generate missing packings (slow growth rates take CPU-hours)")
     ap.add_argument("--bootstrap", type=int, default=500, help="bootstrap resamples (500)")
+    ap.add_argument("--checkpoint-pressure", type=float, default=None, metavar="P",
+                    help="measure a sample whose LS run has not finished from its checkpoint "
+                         "once its reduced pressure has reached P (e.g. 1e3)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     cache = args.cache or args.out / "cache"
-    rows = measure(cache, args.samples, n_boot=args.bootstrap, generate=args.generate)
+    rows = measure(cache, args.samples, n_boot=args.bootstrap, generate=args.generate,
+                   checkpoint_pressure=args.checkpoint_pressure)
     if not rows:
         sys.exit("crystallisation: no packing found; run with --generate")
     rows.sort(key=lambda r: (r["n"], -r["growth_rate"], r["seed"]))
