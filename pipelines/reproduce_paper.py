@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +46,8 @@ from xct2kg.report import write_stats
 
 #: LS packings denser than this have begun to crystallise (random close packing ~0.64).
 CRYSTAL_PHI = 0.645
+#: Crystal-like bead fraction (xct2kg.order) from which a sample counts as crystallising.
+CRYSTALLISING = 0.10
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,13 @@ def _stats(packing_path: Path, out_dir: Path, n_boot: int, seed: int, *, margin=
                        margin=margin, laguerre=laguerre, progress=False)
 
 
+def _crystal_fraction(packing_path: Path) -> float:
+    """Fraction of crystal-like beads (q6, ten Wolde/Frenkel criterion; xct2kg.order)."""
+    from xct2kg.order import crystallinity
+
+    return crystallinity(read_packing(packing_path)).crystal_fraction
+
+
 def _command(packing_path: Path, out_dir: Path, n_boot: int, seed: int, laguerre=False):
     args = ["xct2kg", "stats", str(packing_path), "--out", str(out_dir), "--bootstrap",
             str(n_boot), "--seed", str(seed)]
@@ -110,7 +120,8 @@ def ls_samples(cfg: Config, cache: Path, bar) -> list[dict]:
         out = cache / "stats" / path.stem
         s = _stats(path, out, cfg.n_boot, cfg.seed)
         rows.append({"family": "LS", "params": f"G={g:g}", "packing": path, "stats": out,
-                     "summary": s, "command": _command(path, out, cfg.n_boot, cfg.seed)})
+                     "summary": s, "command": _command(path, out, cfg.n_boot, cfg.seed),
+                     "crystal_fraction": _crystal_fraction(path)})
         bar.update()
     return rows
 
@@ -132,7 +143,8 @@ def dem_samples(cfg: Config, cache: Path, bar) -> list[dict]:
             s = _stats(path, out, cfg.n_boot, cfg.seed)
             rows.append({"family": "DEM", "params": f"mu={mu:g} g={grav:g}", "packing": path,
                          "stats": out, "summary": s,
-                         "command": _command(path, out, cfg.n_boot, cfg.seed)})
+                         "command": _command(path, out, cfg.n_boot, cfg.seed),
+                         "crystal_fraction": _crystal_fraction(path)})
             bar.update()
     return rows
 
@@ -172,6 +184,7 @@ def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
                                + (", Laguerre" if lag else ""),
                      "packing": centres, "stats": out, "summary": s,
                      "truth_k": st.get("k"), "truth_phi": st.get("phi"),
+                     "crystal_fraction": _crystal_fraction(centres),
                      "command": _command(centres, out, cfg.n_boot, cfg.seed, laguerre=lag)})
         bar.update()
     return rows
@@ -272,10 +285,11 @@ def figures(rows: list[dict], out: Path) -> None:
                        for r in np.array(rows, dtype=object)[sel]])
         yerr = np.abs(ci.T - ks[sel])
         ax.errorbar(phis[sel], ks[sel], yerr=yerr, fmt="o", color=col, label=fam, ms=5)
-    cryst = np.array([r["family"] == "LS" for r in rows]) & (phis > CRYSTAL_PHI)
+    xs = np.array([_num(r.get("crystal_fraction")) for r in rows])
+    cryst = np.array([r["family"] == "LS" for r in rows]) & (xs >= CRYSTALLISING)
     if cryst.any():
         ax.plot(phis[cryst], ks[cryst], "s", mfc="none", mec="r", ms=11,
-                label=f"LS, phi > {CRYSTAL_PHI} (crystallising)")
+                label=f"LS, crystal-like fraction >= {CRYSTALLISING:g}")
     ax.axhspan(11, 15, color="0.92", label="paper: k in 11..15")
     ax.axhline(13, color="k", lw=0.6)
     ax.set_xlabel("phi")
@@ -318,13 +332,16 @@ def verdicts(rows: list[dict]) -> list[str]:
     out.append(f"k ~ 13: median k = {med:.2f} ({'YES' if abs(med - 13) <= 1.5 else 'NO'}, "
                f"|median - 13| {'<=' if abs(med - 13) <= 1.5 else '>'} 1.5)")
     ls = np.array([r["family"] == "LS" for r in rows]) & fin
+    xs = np.array([_num(r.get("crystal_fraction")) for r in rows])
     dense = ls & (phis > CRYSTAL_PHI)
     rest = ls & (phis <= 0.64)
     if dense.any() and rest.any():
         drop = ks[dense].min() < ks[rest].min() - 1
         out.append(f"k drops above phi 0.64 (LS): {'YES' if drop else 'NO'} -- min k above "
                    f"{CRYSTAL_PHI}: {ks[dense].min():.2f} vs at or below 0.64: "
-                   f"{ks[rest].min():.2f}")
+                   f"{ks[rest].min():.2f}; crystal-like fraction above {CRYSTAL_PHI}: "
+                   f"{np.nanmin(xs[dense]):.3f}..{np.nanmax(xs[dense]):.3f}, at or below "
+                   f"0.64: {np.nanmin(xs[rest]):.3f}..{np.nanmax(xs[rest]):.3f}")
     else:
         out.append(f"k drops above phi 0.64 (LS): NOT TESTED -- no LS sample above "
                    f"{CRYSTAL_PHI}, where LS packings crystallise (LS phi "
@@ -339,10 +356,10 @@ def verdicts(rows: list[dict]) -> list[str]:
     return out
 
 
-def table(rows: list[dict], out: Path) -> None:
+def table(rows: list[dict], out: Path) -> dict:
     cols = {k: [] for k in ("family", "params", "n_used", "phi", "k", "k_ci95_lo",
                             "k_ci95_hi", "sigma_V_over_Vs", "ks_statistic", "k_truth_chain",
-                            "packing", "regenerate")}
+                            "crystal_fraction", "packing", "regenerate")}
     for r in rows:
         s = r["summary"]
         ci = s.get("k_ci95") or (None, None)
@@ -356,15 +373,23 @@ def table(rows: list[dict], out: Path) -> None:
         cols["sigma_V_over_Vs"].append(_num(s["sigma_V_over_Vs"]))
         cols["ks_statistic"].append(_num(s["ks_statistic"]))
         cols["k_truth_chain"].append(_num(r.get("truth_k")))
+        cols["crystal_fraction"].append(_num(r.get("crystal_fraction")))
         cols["packing"].append(str(r["packing"]))
         cols["regenerate"].append(r["command"].replace(",", ";"))
     write_tables(out, "table", cols)
     lines = (out / "table.md").read_text().splitlines()
     lines += ["", "## Verdicts", ""] + [f"- {v}" for v in verdicts(rows)]
     (out / "table.md").write_text("\n".join(lines) + "\n")
+    return cols
 
 
-def run(cfg: Config, out: Path, cache: Path, families=("ls", "dem", "xct")) -> list[dict]:
+#: The figures of a run, in report order.
+FIGURES = ("fig1_pV.png", "fig2_collapse.png", "fig3_single.png", "fig4_k_phi.png",
+           "fig5_sigma_phi.png")
+
+
+def run(cfg: Config, out: Path, cache: Path, families=("ls", "dem", "xct"),
+        command: str | None = None) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     total = (len(cfg.growth_rates) * ("ls" in families)
              + len(cfg.frictions) * len(cfg.gravities) * ("dem" in families and cfg.n_dem > 0)
@@ -380,11 +405,19 @@ def run(cfg: Config, out: Path, cache: Path, families=("ls", "dem", "xct")) -> l
         rows += xct_samples(cfg, cache, bar)
     bar.set_postfix_str("figures and table")
     figures(rows, out)
-    table(rows, out)
+    cols = table(rows, out)
     bar.update()
     bar.close()
-    write_json(out / "run.json", {"config": cfg.__dict__, "seconds": time.perf_counter() - t0,
-                                  "families": list(families)})
+    seconds = time.perf_counter() - t0
+    write_json(out / "run.json", {"config": cfg.__dict__, "seconds": seconds,
+                                  "families": list(families), "command": command})
+    from xct2kg.html_report import write_run_report
+
+    write_run_report(out / "report.html", title=f"Reproducing the paper ({cfg.name})",
+                     columns=cols, verdicts=verdicts(rows), command=command,
+                     notes={"preset": cfg.name, "seconds": round(seconds, 1),
+                            "families": ", ".join(families), "samples": len(rows)},
+                     figures=[out / f for f in FIGURES])
     return rows
 
 
@@ -400,9 +433,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     cfg = PRESETS["full" if args.full else "tiny" if args.tiny else "quick"]
     fams = tuple(f.strip() for f in args.families.split(",") if f.strip())
-    rows = run(cfg, args.out, args.cache or args.out / "cache", fams)
+    command = shlex.join(["python", "pipelines/reproduce_paper.py",
+                          *(sys.argv[1:] if argv is None else argv)])
+    rows = run(cfg, args.out, args.cache or args.out / "cache", fams, command=command)
     print((args.out / "table.md").read_text())
-    print(f"{len(rows)} samples; figures fig1..fig5 in {args.out}")
+    print(f"{len(rows)} samples; figures fig1..fig5 and report.html in {args.out}")
 
 
 if __name__ == "__main__":

@@ -61,3 +61,21 @@ def test_every_row_regenerates_with_xct2kg_stats(tiny_run, tmp_path):
         for key in ("phi", "k", "sigma_V_over_Vs", "ks_statistic"):
             assert again[key] == pytest.approx(r["summary"][key], rel=1e-12), key
         assert np.allclose(again["k_ci95"], r["summary"]["k_ci95"], rtol=1e-12)
+
+
+def test_run_report_html(tiny_run):
+    from .test_html_report import check_page, embedded_pngs
+
+    out, rows = tiny_run
+    text = (out / "report.html").read_text()
+    p = check_page(text)
+    assert len(embedded_pngs(p)) == 5                      # fig1..fig5
+    md = (out / "table.md").read_text()
+    import html
+
+    for line in md.split("## Verdicts", 1)[1].strip().splitlines():
+        assert html.escape(line[2:]) in text               # every claim and its verdict
+    for r in rows:
+        assert f"{r['summary']['k']:.5g}" in text
+    # crystal-like fractions: fast LS glasses and DEM pours are amorphous
+    assert all(0 <= r["crystal_fraction"] < 0.05 for r in rows if r["family"] == "LS")
