@@ -254,38 +254,38 @@ def figure_k_phi(rows, path: Path) -> None:
 
 
 def figure_volumes(rows, path: Path) -> None:
-    """p(V/Vs) of the most crystalline sample split by bead type, beside the loosest glass."""
+    """p(V/Vs) split into crystal-like and amorphous beads: the most amorphous sample, a
+    partly crystalline one (fraction nearest 0.3) and the most crystalline one."""
     plt = pyplot()
     xs = np.array([r["crystal_fraction"] for r in rows])
-    cr = rows[int(np.argmax(xs))]
-    gl = rows[int(np.argmin(xs))]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.3))
-    v = cr["volumes"]
-    bins = np.linspace(VMIN_VS, np.quantile(np.concatenate([v, gl["volumes"]]), 0.999), 45)
-    for ax, log in zip(axes, (False, True)):
+    order = [int(np.argmin(xs))]
+    part = np.flatnonzero((xs >= CRYSTALLISING) & (xs < 0.9))
+    if part.size:
+        order.append(int(part[np.argmin(np.abs(xs[part] - 0.3))]))
+    order.append(int(np.argmax(xs)))
+    order = list(dict.fromkeys(order))
+    allv = np.concatenate([rows[i]["volumes"] for i in order])
+    bins = np.linspace(VMIN_VS, np.quantile(allv, 0.998), 36)
+    fig, axes = plt.subplots(1, len(order), figsize=(4.6 * len(order), 4.2), squeeze=False,
+                             sharey=True)
+    for ax, i in zip(axes[0], order):
+        r = rows[i]
+        v, c, s = r["volumes"], r["crystal"], r["summary"]
         w = np.full(len(v), 1.0 / (len(v) * np.diff(bins)[0]))
-        ax.hist([v[cr["crystal"]], v[~cr["crystal"]]], bins=bins, weights=[
-            w[cr["crystal"]], w[~cr["crystal"]]], stacked=True, color=["C3", "C0"],
-            alpha=0.7, label=[f"crystal-like beads ({100 * cr['crystal'].mean():.0f} %)",
-                              "amorphous beads"])
-        h, e = np.histogram(gl["volumes"], bins=bins, density=True)
-        ax.plot(0.5 * (e[1:] + e[:-1]), h, "k.-", lw=0.7, ms=3,
-                label=f"glass G={gl['growth_rate']:g} (phi {float(gl['summary']['phi']):.3f}, "
-                      f"X = {gl['crystal_fraction']:.2f})")
-        s = cr["summary"]
+        ax.hist([v[c], v[~c]], bins=bins, weights=[w[c], w[~c]], stacked=True,
+                color=["C3", "C0"], alpha=0.75,
+                label=[f"crystal-like ({100 * c.mean():.0f} %)", "amorphous"])
         grid = np.linspace(VMIN_VS + 1e-4, bins[-1], 300)
-        ax.plot(grid, kg.pdf_v(grid, float(s["k"]), 1 / float(s["phi"]), VMIN_VS), "C3-",
-                lw=1, label=f"kGamma k = {float(s['k']):.1f}, phi = {float(s['phi']):.3f}")
-        ax.axvline(V_FCC_VS, color="C3", ls=":", lw=1, label="fcc cell 1/0.7405 Vs")
+        ax.plot(grid, kg.pdf_v(grid, float(s["k"]), 1 / float(s["phi"]), VMIN_VS), "k-",
+                lw=1, label=f"kGamma k = {float(s['k']):.1f} (no fit)")
+        ax.axvline(V_FCC_VS, color="C3", ls=":", lw=1, label="fcc cell, 1/0.7405 Vs")
+        ax.set_title(f"LS N = {r['n']}, G = {r['growth_rate']:g}, seed {r['seed']}: "
+                     f"phi {float(s['phi']):.3f}", fontsize=9)
         ax.set_xlabel("V / Vs")
-        ax.set_ylabel("p(V/Vs)")
-        if log:
-            ax.set_yscale("log")
-            ax.set_ylim(1e-3, None)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"Voronoi volumes of the most crystalline sample: LS N = {cr['n']}, "
-                 f"G = {cr['growth_rate']:g}, phi = {float(cr['summary']['phi']):.3f}, "
-                 f"crystal-like fraction {cr['crystal_fraction']:.2f}", fontsize=9)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("p(V/Vs)")
+    fig.suptitle("Voronoi volume distributions from glass to crystal (stacked by bead type)",
+                 fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
 
