@@ -39,8 +39,11 @@ from xct2kg.packing import read_packing
 from xct2kg.report import write_stats
 
 #: (N, G, seed) of the default run: G from the quick table's slowest (5e-3) to 2e-5.
-DEFAULT_SAMPLES = ((1000, 0.005, 1), (1000, 0.001, 1), (1000, 0.001, 2), (1000, 2e-4, 1),
-                   (500, 0.005, 1), (500, 5e-4, 1), (500, 1e-4, 1), (500, 2e-5, 1))
+DEFAULT_SAMPLES = ((2000, 0.001, 1),
+                   (1000, 0.005, 1), (1000, 0.001, 1), (1000, 0.001, 2), (1000, 5e-4, 1),
+                   (1000, 2e-4, 1),
+                   (500, 0.005, 1), (500, 5e-4, 1), (500, 1e-4, 1), (500, 1e-4, 2),
+                   (500, 2e-5, 1))
 #: Crystal-like fractions below which a sample is amorphous / from which it is crystallising
 #: (a fast-grown LS glass has ~0.2 %; the criterion's chance rate in a glass is a few %).
 AMORPHOUS = 0.05
