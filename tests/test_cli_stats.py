@@ -12,7 +12,7 @@ from xct2kg.io import write_json
 from xct2kg.packing import Cylinder, Packing, PeriodicBox, read_xyzd, write_packing
 from xct2kg.voronoi import cell_volumes
 from xct2kg import kgamma as kg
-from tests.conftest import REFERENCE_XYZD
+from tests._common import REFERENCE_XYZD
 
 
 def test_stats_example_writes_everything(tmp_path):
@@ -134,7 +134,7 @@ def test_uncertainty_budget_terms(tmp_path):
                 metadata={"diameter_rel_uncertainty": 0.001})
     from xct2kg.report import write_stats
 
-    s = write_stats(p, tmp_path / "o", n_boot=200, progress=False)
+    s = write_stats(p, tmp_path / "o", n_boot=200, progress=False, margin=2.0)
     u = s["uncertainty"]
     assert u["centre_error"]["eps_d"] == pytest.approx(0.01)
     # +5.5 % correction at eps = 0.01 d (c = 0.5, var_0 ~ 9e-4 d^6 at phi 0.646)

@@ -14,7 +14,7 @@ from xct2kg.html_report import write_report, write_run_report
 from xct2kg.io import write_json
 from xct2kg.packing import Box, Packing, read_xyzd, write_packing
 
-from .conftest import REFERENCE_XYZD
+from ._common import REFERENCE_XYZD
 
 VOID = {"area", "base", "br", "col", "embed", "hr", "img", "input", "link", "meta",
         "source", "track", "wbr"}

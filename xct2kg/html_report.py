@@ -32,12 +32,16 @@ from .io import atomic_path
 __all__ = ["command_line", "render_page", "write_report", "write_run_report"]
 
 #: Figures of a stats/analyse directory, in page order (others follow alphabetically).
-FIGURE_ORDER = ("slices.png", "volume_pdf.png", "collapse.png")
+FIGURE_ORDER = ("slices.png", "volume_pdf.png", "collapse.png", "sample_profiles.png",
+                "margin_scan.png")
 FIGURE_CAPTIONS = {
     "slices.png": "Slices of the scan with the detected grains drawn (green: whole, orange: "
                   "cut by a face, red: poor fit).",
     "volume_pdf.png": "Voronoi volume distribution p(V/Vs) with the kGamma curve (no fit).",
     "collapse.png": "Collapse: p(x), x = (V - Vmin)/(<V> - Vmin), against kGamma curves.",
+    "sample_profiles.png": "Bounded sample: local phi against the distance to each boundary.",
+    "margin_scan.png": "Bounded sample: k against the boundary margin (the chosen margin "
+                       "marked).",
 }
 
 _STYLE = """
@@ -190,16 +194,18 @@ def _line_plot(cols: dict, title: str) -> bytes:
     return buf.getvalue()
 
 
-def profile_sections(summary: dict) -> list:
+def profile_sections(summary: dict, draw: bool = True) -> list:
     """Boundary profiles and k(margin) in ``summary`` as (heading, html) sections.
 
-    Any top-level key naming a boundary profile or a margin scan (``*boundary*``,
-    ``*profile*``, ``*margin*`` holding columns), and the uncertainty budget's ``margin``
-    term (k at the margins tried), are drawn as a line plot with their table.
+    Any top-level key naming a boundary profile, a margin scan or the sample selection
+    (``*boundary*``, ``*profile*``, ``*margin*``, ``*selection*`` holding columns, directly
+    or one level down, e.g. ``sample_selection.scan``), and the uncertainty budget's
+    ``margin`` term (k at the margins tried), become a table, with a line plot when
+    ``draw`` (the caller passes False when the directory holds its own figures of them).
     """
     found = []
     for key, val in summary.items():
-        if any(w in key for w in ("boundary", "profile", "margin")):
+        if any(w in key for w in ("boundary", "profile", "margin", "selection")):
             cols = _as_columns(val)
             if cols is None and isinstance(val, dict):
                 for sub, sv in val.items():
@@ -213,9 +219,15 @@ def profile_sections(summary: dict) -> list:
         found.append(("k(margin) from the uncertainty budget",
                       {"margin_d": marg["margins_d"], "k": marg["k"]}))
     out = []
+    sel = summary.get("sample_selection")
+    if isinstance(sel, dict):
+        scalars = {k: v for k, v in sel.items() if not isinstance(v, (dict, list))}
+        if isinstance(sel.get("free_surface"), dict):
+            scalars["free_surface"] = sel["free_surface"]
+        out.append(("Boundary: sample selection", kv_table(scalars.items())))
     for name, cols in found:
-        body = figure_html(_line_plot(cols, name), name, alt=name) + columns_table(cols)
-        out.append((f"Boundary: {name}", body))
+        body = (figure_html(_line_plot(cols, name), name, alt=name) if draw else "")
+        out.append((f"Boundary: {name}", body + columns_table(cols)))
     return out
 
 
@@ -298,7 +310,9 @@ def write_report(out_dir, *, command: str | None = None, title: str | None = Non
             sections.append(("Detection input", kv_table(meta["source"].items())))
     for heading, block in extra_blocks or ():
         sections.append((heading, kv_table(block.items())))
-    sections += profile_sections(summary)
+    own_figures = any((out_dir / f).exists() for f in ("sample_profiles.png",
+                                                         "margin_scan.png"))
+    sections += profile_sections(summary, draw=not own_figures)
     pngs = sorted(out_dir.glob("*.png"),
                   key=lambda p: (FIGURE_ORDER.index(p.name) if p.name in FIGURE_ORDER
                                  else len(FIGURE_ORDER), p.name))
