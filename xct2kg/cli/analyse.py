@@ -38,6 +38,8 @@ def run(args) -> int:
                   chunk_slices=args.chunk_slices, scheduler=args.scheduler,
                   margin=args.margin, laguerre=args.laguerre, n_boot=args.bootstrap,
                   seed=args.seed, out=args.out, progress=not args.quiet)
+    from ..html_report import write_report
+    write_report(args.out, command=getattr(args, "command_line", None))
     det, summary = res.detection, res.summary
     print(summary_line(det))
     keys = ("n_cells", "n_used", "diameter", "phi", "k", "k_ci95", "k_mle", "dk_dlnd")
@@ -48,5 +50,5 @@ def run(args) -> int:
         line["k_std_from_diameter"] = abs(summary["dk_dlnd"]) * det.diameter_std / det.diameter
     print(json.dumps(line))
     print(f"wrote {args.out}/centres.csv, cells.csv, summary.json, volume_pdf.png, "
-          "collapse.png, slices.png")
+          "collapse.png, slices.png, report.html")
     return 0

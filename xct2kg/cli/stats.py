@@ -80,6 +80,8 @@ def run(args) -> int:
     summary = write_stats(packing, args.out, diameter=args.diameter, laguerre=args.laguerre,
                           margin=args.margin, vtu=args.vtu, n_boot=args.bootstrap,
                           seed=args.seed, progress=not args.quiet)
+    from ..html_report import write_report
+    write_report(args.out, command=getattr(args, "command_line", None))
     for w in summary.get("warnings", []):
         print(f"xct2kg stats: warning: {w}", file=sys.stderr)
     keys = ("n_cells", "n_used", "diameter", "diameter_source", "radius_cv", "phi",
@@ -91,5 +93,5 @@ def run(args) -> int:
     figs = "volume_pdf.png, collapse.png"
     if "scan" in sel:
         figs += ", sample_profiles.png, margin_scan.png"
-    print(f"wrote {args.out}/cells.csv, summary.json, {figs}")
+    print(f"wrote {args.out}/cells.csv, summary.json, {figs}, report.html")
     return 0
