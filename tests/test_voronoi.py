@@ -183,3 +183,17 @@ def test_boundary_reach_equals_voro_vertex_lists(domain_kind, laguerre):
         cells = cell_volumes(pk, laguerre=laguerre, margin=0.0, workers=workers)
         np.testing.assert_array_equal(cells.reason == "cell_reaches_boundary", expect)
         np.testing.assert_allclose(cells.volume, ref.volume, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("laguerre", [False, True])
+@pytest.mark.parametrize("n", [2, 5, 12, 30])
+def test_few_beads_in_a_box_tile_the_box(n, laguerre):
+    """Fewer beads than the reach kernel's neighbour count: every other bead is a neighbour,
+    the cells are complete and tile the box (found by the CLI fuzzer: it used to raise)."""
+    rng = np.random.default_rng(n)
+    pos = rng.uniform(0.0, 6.0, (n, 3))
+    radii = rng.uniform(0.25, 0.35, n) if laguerre else np.full(n, 0.3)
+    cells = cell_volumes(Packing(pos, radii, Box((0, 0, 0), (6, 6, 6)), diameter=0.6),
+                         laguerre=laguerre, margin=0.0, diameter=0.6)
+    assert cells.volume.sum() == pytest.approx(216.0, rel=1e-9)  # DESIGN.md: 1e-9
+    assert (cells.reason == "cell_reaches_boundary").sum() >= 1

@@ -219,6 +219,8 @@ def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24):
         _, nb = tree.query(pts[idx[todo]], k=kk)
         nb = np.asarray(nb, np.int64).reshape(todo.size, kk)[:, 1:].copy()
         nb[nb >= n] = -1
+        if kk >= n:  # every other point is a neighbour: mark the list exhaustive
+            nb = np.hstack([nb, np.full((todo.size, 1), -1, np.int64)])
         cells = idx[todo].astype(np.int64)
         md, z0, z1, status = cell_extents(pts, rr, cells, cdist[todo], nb, lo, hi, eps, kind,
                                           par, float(tol), bool(exact))
