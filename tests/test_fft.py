@@ -78,3 +78,38 @@ def test_measure_backends_small():
 def test_unknown_backend():
     with pytest.raises(ValueError, match="unknown FFT backend"):
         fft.rfftn(np.zeros((4, 4, 4)), backend="fftpack")
+
+
+def test_bad_backend_env_is_an_input_error(monkeypatch):
+    from xct2kg.errors import InputError
+
+    monkeypatch.setenv("XCT2KG_FFT_BACKEND", "fftpack")
+    with pytest.raises(InputError, match="XCT2KG_FFT_BACKEND"):
+        fft.default_backend()
+    monkeypatch.setenv("XCT2KG_FFT_BACKEND", "scipy")
+    monkeypatch.setenv("XCT2KG_THREADS", "two")
+    with pytest.raises(InputError, match="XCT2KG_THREADS"):
+        fft.default_threads()
+
+
+@pytest.mark.parametrize("backend", fft.BACKENDS)
+def test_concurrent_transforms_of_one_shape(backend):
+    """Threads transforming different arrays of the same shape each get their own result
+    (issue 14: shared pyFFTW plan buffers swapped the slabs' spectra on the threaded dask
+    scheduler). Bit-identical to the same transforms done one after another."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(7)
+    arrays = [rng.random((60, 60, 60), dtype=np.float32) for _ in range(6)]
+    shape = (64, 64, 64)  # padded: the zero fill is part of the shared-buffer use
+
+    def roundtrip(a):
+        return fft.irfftn(fft.rfftn(a, shape, backend=backend, threads=1), shape,
+                          backend=backend, threads=1)
+
+    serial = [roundtrip(a) for a in arrays]
+    with ThreadPoolExecutor(4) as pool:
+        for _ in range(5):
+            got = list(pool.map(roundtrip, arrays))
+            for g, s in zip(got, serial):
+                np.testing.assert_array_equal(g, s)

@@ -19,6 +19,15 @@ Backends
 
 The cache directory is ``$XCT2KG_CACHE_DIR`` or ``~/.cache/xct2kg``.
 
+Thread safety
+-------------
+A pyFFTW plan owns its input and output buffers, and the forward and inverse plans of one
+shape share the real buffer. Every use of a plan (copy in, execute, copy out) therefore holds
+that shape's lock: without it two threads transforming arrays of the same shape (the slabs of
+:func:`xct2kg.chunked.detect_chunked` on the threaded scheduler) overwrite each other's
+buffers and silently get each other's spectra (issue 14: grains lost at random). The
+backend choice is measured under a lock too, once per process.
+
 All lengths are voxels; arrays are ``(z, y, x)``. Convolutions here are *linear* (the inputs
 are zero padded to a fast length), not circular.
 """
@@ -36,12 +45,15 @@ from pathlib import Path
 import numpy as np
 import scipy.fft as sfft
 
+from .errors import InputError
+
 __all__ = ["BACKENDS", "rfftn", "irfftn", "fftconvolve", "correlate", "fast_shape",
            "default_backend", "measure_backends", "cache_dir", "default_threads"]
 
 BACKENDS = ("scipy", "pyfftw")
-_LOCK = threading.Lock()
-_PLANS: dict = {}
+_LOCK = threading.Lock()          # guards _PLANS and planning (FFTW's planner is not reentrant)
+_CHOICE_LOCK = threading.Lock()   # guards the one-off measurement behind default_backend()
+_PLANS: dict = {}  # (shape, threads) -> (forward, inverse, lock held while using their buffers)
 _WISDOM_LOADED = False
 _DEFAULT: str | None = None
 
@@ -55,7 +67,10 @@ def default_threads() -> int:
     """Threads for FFTs: ``$XCT2KG_THREADS`` or the CPUs this process may use."""
     env = os.environ.get("XCT2KG_THREADS")
     if env:
-        return max(1, int(env))
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise InputError(f"XCT2KG_THREADS={env!r}: expected a whole number") from None
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux
@@ -104,7 +119,10 @@ def _save_wisdom():
 
 
 def _plans(shape, threads):
-    """(forward, inverse) pyFFTW plans for a real float32 array of ``shape``."""
+    """(forward, inverse, lock) pyFFTW plans for a real float32 array of ``shape``.
+
+    The plans share buffers: hold ``lock`` from filling the input to copying the output.
+    """
     key = (tuple(shape), threads)
     with _LOCK:
         if key in _PLANS:
@@ -127,8 +145,8 @@ def _plans(shape, threads):
             _save_wisdom()
         if len(_PLANS) > 8:
             _PLANS.pop(next(iter(_PLANS)))
-        _PLANS[key] = (fwd, inv)
-        return fwd, inv
+        _PLANS[key] = (fwd, inv, threading.Lock())
+        return _PLANS[key]
 
 
 # --------------------------------------------------------------------------- transforms
@@ -137,7 +155,7 @@ def _resolve(backend):
     if backend in (None, "auto"):
         return default_backend()
     if backend not in BACKENDS:
-        raise ValueError(f"unknown FFT backend {backend!r} (expected one of {BACKENDS} or 'auto')")
+        raise InputError(f"unknown FFT backend {backend!r} (expected one of {BACKENDS} or 'auto')")
     return backend
 
 
@@ -165,15 +183,16 @@ def rfftn(a: np.ndarray, shape=None, *, backend: str | None = None,
     if backend == "scipy":
         a32 = np.asarray(a, dtype=np.float32)
         return sfft.rfftn(a32, s=shape, workers=threads)
-    fwd, _ = _plans(shape, threads)
-    buf = fwd.input_array
-    if tuple(a.shape) == shape:
-        np.copyto(buf, a, casting="unsafe")
-    else:
-        buf[...] = 0
-        buf[tuple(slice(0, s) for s in a.shape)] = a
-    fwd.execute()
-    return fwd.output_array.copy()
+    fwd, _, lock = _plans(shape, threads)
+    with lock:
+        buf = fwd.input_array
+        if tuple(a.shape) == shape:
+            np.copyto(buf, a, casting="unsafe")
+        else:
+            buf[...] = 0
+            buf[tuple(slice(0, s) for s in a.shape)] = a
+        fwd.execute()
+        return fwd.output_array.copy()
 
 
 def irfftn(c: np.ndarray, shape, *, backend: str | None = None,
@@ -184,10 +203,11 @@ def irfftn(c: np.ndarray, shape, *, backend: str | None = None,
     shape = tuple(int(s) for s in shape)
     if backend == "scipy":
         return sfft.irfftn(np.asarray(c, dtype=np.complex64), s=shape, workers=threads)
-    _, inv = _plans(shape, threads)
-    np.copyto(inv.input_array, c, casting="unsafe")
-    inv.execute()  # execute() does not normalise: scale by 1/N here
-    out = inv.output_array.copy()
+    _, inv, lock = _plans(shape, threads)
+    with lock:
+        np.copyto(inv.input_array, c, casting="unsafe")
+        inv.execute()  # execute() does not normalise: scale by 1/N here
+        out = inv.output_array.copy()
     out *= np.float32(1.0 / np.prod(shape))
     return out
 
@@ -278,12 +298,19 @@ def _machine_key(threads):
 
 def default_backend() -> str:
     """The backend used for ``backend="auto"`` (see the module docstring)."""
-    global _DEFAULT
     env = os.environ.get("XCT2KG_FFT_BACKEND")
     if env:
         if env not in BACKENDS:
-            raise ValueError(f"XCT2KG_FFT_BACKEND={env!r}: expected one of {BACKENDS}")
+            raise InputError(f"XCT2KG_FFT_BACKEND={env!r}: expected one of {BACKENDS}")
         return env
+    if _DEFAULT is not None:
+        return _DEFAULT
+    with _CHOICE_LOCK:  # threads arriving together measure once, not concurrently
+        return _choose_backend()
+
+
+def _choose_backend() -> str:
+    global _DEFAULT
     if _DEFAULT is not None:
         return _DEFAULT
     threads = default_threads()
