@@ -47,8 +47,12 @@ interior of :func:`interior_region` (``r < R_in - 2 d``, ``z > 3 d``, 2 d from t
 surfaces) is ``--margin 2.5`` radially.
 
 Restart and resume: with a ``workdir``, LAMMPS appends its log to ``workdir/log.lammps`` and a
-checkpoint (``restart.bin`` + ``state.json``, each replaced atomically) is written every
-``checkpoint_every`` chunks, on Ctrl-C and at the end. Calling :func:`pour` again with the same
+checkpoint (``restart-STEP.bin`` + ``state.json``) is written every ``checkpoint_every``
+chunks, on Ctrl-C and at the end: the LAMMPS restart goes to a new file named by its step,
+then ``state.json`` (replaced atomically) names it -- that replace is the commit -- and only
+then are older restart files removed, so a kill at any instant leaves a ``state.json`` and
+the restart file of the same step (issue 14: with one ``restart.bin`` replaced before the
+state, a kill between the two resumed with a state one checkpoint older than the atoms). Calling :func:`pour` again with the same
 parameters and ``workdir`` resumes from the checkpoint; every chunk is its own LAMMPS ``run``
 (neighbour lists rebuilt at each chunk boundary), so a resumed run reproduces the uninterrupted
 one.
@@ -427,7 +431,8 @@ def _lammps_setup_commands(p: PourParams, fresh: bool, data: Path | None) -> lis
 class _Driver:
     """One LAMMPS instance for one pour (fresh, or read from a checkpoint)."""
 
-    def __init__(self, params: PourParams, work: Path, resume: bool):
+    def __init__(self, params: PourParams, work: Path, resume: str | None):
+        """``resume``: the restart file (name in ``work``) to continue from, or None."""
         lammps = load_lammps()
         self.p = params
         self.work = work
@@ -440,7 +445,7 @@ class _Driver:
         self._scalar = (LMP_STYLE_GLOBAL, LMP_TYPE_SCALAR)
         self.lmp.command(f'log "{work / "log.lammps"}" append')
         if resume:
-            self.lmp.command(f'read_restart "{work / "restart.bin"}"')
+            self.lmp.command(f'read_restart "{work / resume}"')
             cmds = _lammps_setup_commands(params, fresh=False, data=None)
         else:
             data = work / "pour.data"
@@ -466,10 +471,13 @@ class _Driver:
         return (float(self.lmp.extract_compute("ket", st, ty)),
                 float(self.lmp.extract_compute("ker", st, ty)))
 
-    def write_restart(self) -> None:
-        tmp = self.work / "restart.bin.part"
+    def write_restart(self) -> str:
+        """Write ``restart-STEP.bin`` (via a temporary file); return its name."""
+        name = f"restart-{self.step}.bin"
+        tmp = self.work / f"{name}.part"
         self.lmp.command(f'write_restart "{tmp}"')
-        os.replace(tmp, self.work / "restart.bin")
+        os.replace(tmp, self.work / name)
+        return name
 
     def atoms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(ids, types, positions, radii) sorted by id (copies)."""
@@ -500,9 +508,17 @@ def _save_state(work: Path, state: dict) -> None:
 
 
 def _checkpoint(drv: _Driver, state: dict) -> None:
-    drv.write_restart()
+    state["restart"] = drv.write_restart()
     state["steps"] = drv.step
-    _save_state(drv.work, state)
+    _save_state(drv.work, state)  # the commit: state.json now names the new restart file
+    _remove_restarts(drv.work, keep=state["restart"])
+
+
+def _remove_restarts(work: Path, keep: str | None = None) -> None:
+    for f in work.glob("restart*.bin*"):
+        if f.name != keep:
+            with contextlib.suppress(FileNotFoundError):
+                f.unlink()
 
 
 def pour(n: int, friction: float, gravity: float = 9.81, stokes: float = 10.0, seed: int = 0,
@@ -525,7 +541,7 @@ def pour(n: int, friction: float, gravity: float = 9.81, stokes: float = 10.0, s
         random numbers, so the same seed gives the same packing, bit for bit, with the same
         LAMMPS build.
     workdir : path-like, optional
-        Directory for ``log.lammps``, the checkpoint (``restart.bin``, ``state.json``) and the
+        Directory for ``log.lammps``, the checkpoint (``restart-STEP.bin``, ``state.json``) and the
         LAMMPS data file. None: a temporary directory, removed afterwards (no resume).
     resume : bool
         Resume from a checkpoint found in ``workdir`` (its physical parameters must match);
@@ -576,10 +592,12 @@ def pour(n: int, friction: float, gravity: float = 9.81, stokes: float = 10.0, s
 
 
 def _load_state(work: Path, params: PourParams) -> dict | None:
-    sp, rp = work / "state.json", work / "restart.bin"
-    if not (sp.exists() and rp.exists()):
+    sp = work / "state.json"
+    if not sp.exists():
         return None
     state = read_json(sp)
+    if not (work / state.get("restart", "restart.bin")).exists():
+        return None
     if state.get("state_version") != _STATE_VERSION:
         raise InputError(f"{sp}: checkpoint of an unknown version; remove {work} or pass "
                          f"resume=False")
@@ -601,7 +619,8 @@ def _pour(params: PourParams, work: Path, *, resume: bool, progress, t_start: fl
           cpu_start: float, keep: bool) -> Packing:
     state = _load_state(work, params) if resume else None
     if state is None:
-        for name in ("restart.bin", "state.json", "log.lammps"):
+        _remove_restarts(work)
+        for name in ("state.json", "log.lammps"):
             with contextlib.suppress(FileNotFoundError):
                 (work / name).unlink()
         state = {"state_version": _STATE_VERSION, "physics": _jsonable(params.physics()),
@@ -613,7 +632,7 @@ def _pour(params: PourParams, work: Path, *, resume: bool, progress, t_start: fl
         fresh = False
     cpu_before = float(state.get("cpu_s", 0.0))
     time_lammps_before = float(state.get("time_lammps_s", 0.0))
-    drv = _Driver(params, work, resume=not fresh)
+    drv = _Driver(params, work, resume=None if fresh else state.get("restart", "restart.bin"))
     decades = -math.log10(params.ke_tol)
     bar = _ke_bar(progress, decades, drv.step)
     chunks = 0

@@ -137,7 +137,8 @@ def test_ctrl_c_leaves_no_output_and_resume_reproduces_the_uninterrupted_pour(
     work = dem.workdir_for(out)
     state = dem.read_json(work / "state.json")
     assert state["steps"] == 3 * dem.PourParams(n=1, friction=0).chunk
-    assert (work / "restart.bin").exists() and (work / "log.lammps").exists()
+    assert (work / state["restart"]).exists() and (work / "log.lammps").exists()
+    assert [f.name for f in work.glob("restart*")] == [state["restart"]]
 
     resumed = dem.pour_to_file(out, **SMALL)
     assert resumed.metadata["dem"]["resumes"] == 1

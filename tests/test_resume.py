@@ -1,0 +1,129 @@
+"""Kill and resume (issue 14): SIGKILL a long command at a random point, run it again with
+resume, and demand the result of an uninterrupted run, bit for bit; no output file appears
+before a run completes.
+
+The kill point is drawn from a seeded generator (printed, so a failure can be replayed) once
+the run has written its first checkpoint, plus a random extra delay, so the kill can land
+anywhere: during a step, while a checkpoint is written, or between checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli(*args):
+    return [sys.executable, "-m", "xct2kg", *map(str, args)]
+
+
+def env():
+    e = dict(os.environ)
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    return e
+
+
+def kill_during(argv, started: Path, rng, max_delay: float, timeout: float = 300.0):
+    """Run ``argv``; once ``started`` exists sleep U(0, max_delay) s and SIGKILL it.
+
+    Returns True if the process was killed, False if it finished first.
+    """
+    proc = subprocess.Popen(argv, env=env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    t_end = time.monotonic() + timeout
+    try:
+        while not started.exists():
+            if proc.poll() is not None:
+                return False
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"{started} never appeared")
+            time.sleep(0.01)
+        delay = float(rng.uniform(0.0, max_delay))
+        print(f"kill after {delay:.3f} s past {started.name}")
+        time.sleep(delay)
+        if proc.poll() is not None:
+            return False
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        return True
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def run(argv):
+    r = subprocess.run(argv, env=env(), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
+# ----------------------------------------------------------------------------- LS
+
+LS_ARGS = ["--n", 300, "--growth-rate", 0.05, "--seed", 3, "--pressure", 1e10,
+           "--no-progress", "--checkpoint-interval", 0.02]
+
+
+def test_ls_kill_and_resume_equals_uninterrupted(tmp_path):
+    ref = tmp_path / "ref" / "p.csv"
+    run(cli("synth", "ls", *LS_ARGS, "--out", ref))
+    out = tmp_path / "run" / "p.csv"
+    out.parent.mkdir()
+    ckpt = out.with_suffix(".ckpt.npz")
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    killed = 0
+    for _ in range(2):  # two kills, each at a random point after the first checkpoint
+        if not kill_during(cli("synth", "ls", *LS_ARGS, "--resume", "--out", out), ckpt, rng,
+                           max_delay=0.5):
+            break
+        killed += 1
+        assert not out.exists() and not out.with_suffix(".json").exists()
+    if not out.exists():
+        run(cli("synth", "ls", *LS_ARGS, "--resume", "--out", out))
+    assert killed >= 1, "the run always finished before the kill: lengthen it"
+    assert out.read_bytes() == ref.read_bytes()           # the table, bit for bit
+    a, b = (json.loads(p.with_suffix(".json").read_text()) for p in (ref, out))
+    for key in ("events", "collisions", "cycles", "time", "pressure", "phi", "stop_reason"):
+        assert a[key] == b[key], key
+    assert not ckpt.exists()
+
+
+# ----------------------------------------------------------------------------- DEM
+
+DEM_ARGS = ["--n", 300, "--friction", 0.5, "--seed", 1, "--container-diameter", 8,
+            "--no-progress"]
+
+
+def test_dem_kill_and_resume_equals_uninterrupted(tmp_path):
+    pytest.importorskip("lammps")
+    from xct2kg.packing import read_packing
+
+    ref = tmp_path / "ref" / "p.csv"
+    run(cli("synth", "dem", *DEM_ARGS, "--out", ref))
+    out = tmp_path / "run" / "p.csv"
+    out.parent.mkdir()
+    state = out.parent / "p.dem" / "state.json"
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    killed = kill_during(cli("synth", "dem", *DEM_ARGS, "--out", out), state, rng,
+                         max_delay=4.0)
+    if killed:
+        assert not out.exists() and not out.with_suffix(".json").exists()
+        st = json.loads(state.read_text())
+        assert (state.parent / st["restart"]).exists()   # the checkpoint is consistent
+    run(cli("synth", "dem", *DEM_ARGS, "--out", out))
+    a, b = read_packing(ref), read_packing(out)
+    assert np.array_equal(a.positions, b.positions) and np.array_equal(a.wall, b.wall)
+    ma, mb = a.metadata["dem"], b.metadata["dem"]
+    for key in ("steps", "stop_reason", "ke_ratio", "ke_history"):
+        assert ma[key] == mb[key], key
+    assert mb["resumes"] == (1 if killed else 0)
