@@ -127,3 +127,46 @@ def test_dem_kill_and_resume_equals_uninterrupted(tmp_path):
     for key in ("steps", "stop_reason", "ke_ratio", "ke_history"):
         assert ma[key] == mb[key], key
     assert mb["resumes"] == (1 if killed else 0)
+
+
+# ----------------------------------------------------------------------------- chunked detect
+
+def test_chunked_detect_kill_and_resume_equals_uninterrupted(tmp_path):
+    import tifffile
+
+    from synthetic.ls import lubachevsky_stillinger
+    from synthetic.render import Imaging, plan_render, render
+
+    plan = plan_render(lubachevsky_stillinger(150, 0.05, seed=3).packing, 12.0)
+    stack = tmp_path / "s.tif"
+    tifffile.imwrite(stack, render(plan, imaging=Imaging(blur=1.0, snr=10.0, dtype="uint16"),
+                                   seed=3), imagej=True)
+    args = ["detect", stack, "--diameter", 12, "--chunk-slices", 12, "--scheduler",
+            "synchronous", "--quiet"]
+    ref = tmp_path / "ref" / "c.csv"
+    from xct2kg.cli import main  # the uninterrupted run in-process (saves a start-up)
+
+    assert main([str(a) for a in args] + ["--out", str(ref)]) == 0
+    out = tmp_path / "run" / "c.csv"
+    slabs = out.with_name("c.csv.slabs")
+    first = slabs / "slab-000000-000012.npz"
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    killed = kill_during(cli(*args, "--out", out), first, rng, max_delay=1.5)
+    done = sorted(p.name for p in slabs.glob("slab-*.npz"))
+    if killed:
+        assert not out.exists() and not out.with_suffix(".json").exists()
+        assert done, "the first slab was written before the kill"
+    run(cli(*args, "--resume", "--out", out))
+    assert out.read_bytes() == ref.read_bytes()      # the table, bit for bit
+    meta = json.loads(out.with_suffix(".json").read_text())["detection"]
+    if killed:  # every slab finished before the kill was reused, none redone
+        assert meta["slabs_from_cache"] == len(done) >= 1
+    assert not slabs.exists()                        # the cache is gone with the table
+    # a cache of another job is refused, not silently mixed in
+    other = tmp_path / "other" / "c.csv"
+    (other.parent / "c.csv.slabs").mkdir(parents=True)
+    (other.parent / "c.csv.slabs" / "manifest.json").write_text('{"job": "something else"}')
+    r = subprocess.run(cli(*args, "--resume", "--out", other), env=env(), capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "another detection" in r.stderr and not other.exists()

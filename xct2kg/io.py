@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Iterator, Mapping, Sequence
 
@@ -208,7 +209,9 @@ def read_table(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if len(set(names)) != len(names):
         raise InputError(f"{path}: duplicate column names in header {names}")
     try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
+        with warnings.catch_warnings():  # "input contained no data": an empty table is
+            warnings.simplefilter("ignore", UserWarning)  # judged by the caller, silently
+            data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
     except ValueError as exc:
         raise InputError(f"{path}: cannot parse table ({str(exc).splitlines()[0]})") from None
     if data.size == 0:

@@ -36,6 +36,9 @@ def add_parser(subparsers):
                     "voxels of the stack, extras score, flag, residual) and its JSON sidecar.")
     add_common(p)
     p.add_argument("--out", required=True, help="output table C.csv (+ C.json)")
+    p.add_argument("--resume", action="store_true",
+                   help="with --chunk-slices: reuse the slabs a killed run finished (kept in "
+                        "OUT.slabs/ until the table is written)")
     p.add_argument("--labels", metavar="LABELS.tif",
                    help="also write a watershed label stack (uint32; label = table row + 1, "
                         "0 = void or a grain centred outside the volume)")
@@ -137,6 +140,15 @@ def read_array(data, crop):
     return arr
 
 
+def slab_cache(args):
+    """``OUT.slabs/``: the per-slab cache of ``detect --chunk-slices`` (None for analyse)."""
+    out = getattr(args, "out", None)
+    if out is None or getattr(args, "command", None) != "detect":
+        return None
+    out = Path(out)
+    return out.with_name(out.name + ".slabs")
+
+
 def run_detection(args):
     """Shared by ``detect`` and ``analyse``: returns (Detection, Packing, volume array)."""
     import sys
@@ -168,7 +180,8 @@ def run_detection(args):
         det = detect_chunked(source, diameter, chunk_slices=chunk, scheduler=args.scheduler,
                              blur=1.0 if args.blur is None else args.blur,
                              fit_radius=args.fit_radius, threshold=args.threshold,
-                             backend=backend, progress=not args.quiet)
+                             backend=backend, progress=not args.quiet,
+                             cache=slab_cache(args), resume=getattr(args, "resume", False))
     else:
         arr = read_array(data, crop)
         if not args.quiet:
@@ -208,9 +221,18 @@ def summary_line(det) -> str:
 
 
 def run(args) -> int:
+    from ..errors import InputError
     from ..packing import write_packing
 
-    det, pk, arr = run_detection(args)
+    try:
+        det, pk, arr = run_detection(args)
+    except InputError:
+        cache = slab_cache(args)  # bad input fails the same way again: no slabs to keep
+        if cache is not None and cache.exists() and not args.resume:
+            import shutil
+
+            shutil.rmtree(cache, ignore_errors=True)
+        raise
     if args.labels:
         import numpy as np
         import tifffile
@@ -226,6 +248,11 @@ def run(args) -> int:
         with atomic_path(args.labels) as tmp:
             tifffile.imwrite(tmp, remap[lab], imagej=False, photometric="minisblack")
     write_packing(pk, args.out)
+    cache = slab_cache(args)
+    if cache is not None and cache.exists():  # the table is written: the slabs have served
+        import shutil
+
+        shutil.rmtree(cache, ignore_errors=True)
     print(summary_line(det))
     print(f"wrote {args.out} and its .json sidecar ({pk.n} grains, voxel units)")
     return 0

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from numba import njit, prange
 
@@ -384,8 +383,14 @@ def _table_for(radii, s):
     return np.empty((0, 4))
 
 
+_NSLAB = 64
+
+
 def _nslab(n0):
-    return max(1, min(n0, 4 * numba.get_num_threads()))
+    """Number of z slabs of the slab-parallel kernels: fixed (not the thread count), so the
+    per-slab partial sums, and the fit's last bits, are the same with any number of threads
+    (dask workers, ``NUMBA_NUM_THREADS``): issue 14."""
+    return max(1, min(n0, _NSLAB))
 
 
 

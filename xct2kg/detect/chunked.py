@@ -11,9 +11,19 @@ levels, and where the fit stops (5e-3 voxel step tolerance): measured, centres d
 the whole-volume fit by 0.006 voxel RMS (0.017 max) where their 3-D error against the
 truth is 0.08 voxel RMS (d = 12, blur 1, SNR 10), and the diameter by 2e-4 (``tests/test_chunked.py``).
 
-Scheduling goes through dask: the local threaded scheduler by default (numba kernels release
-no GIL here, so ``"processes"`` or a ``dask.distributed.Client`` is what scales across
-cores and machines); a file path is sent to the workers, never the array itself.
+Scheduling goes through dask; every scheduler gives bit-identical tables (issue 14). The
+threaded scheduler is the default: it was a race until :mod:`xct2kg.fft` locked each pyFFTW
+plan's shared buffers (two slabs of one shape swapped spectra and lost grains), and, measured
+on 2 cores (96^3, 4 slabs, scipy FFT), it is the fastest: threads 0.70x the synchronous
+wall time, a 2-worker ``dask.distributed.LocalCluster`` 1.28x, ``"processes"`` 2.1x (each
+process imports numba and loads its kernels; the numba kernels are themselves parallel, so
+process-level parallelism only oversubscribes the cores). A ``dask.distributed.Client`` is
+what scales past one machine. A file path is sent to the workers, or else each task's own
+rows, never the whole array.
+
+Resume: with ``cache`` each finished slab is written to its own file (atomically) beside a
+manifest of the job; ``resume=True`` reuses them, so a killed run redoes only the slabs that
+had not finished, and the result is the uninterrupted run's, bit for bit.
 """
 
 from __future__ import annotations
@@ -23,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, NoGrainsError
 from .levels import normalise, validate_volume
 from .pipeline import FLAG_CUT, FLAG_OUTSIDE, Detection, detect, face_flags
 
@@ -65,35 +75,145 @@ def _open(source):
     return source
 
 
-def _detect_slab(source, core0, core1, read0, read1, nz, diameter, kwargs):
-    vol = _open(source)
-    block = np.asarray(vol[read0:read1])
-    det = detect(block, diameter, **kwargs)
-    z = det.centres[:, 0] + read0
-    lo = -np.inf if core0 == 0 else core0 - 0.5
-    hi = np.inf if core1 == nz else core1 - 0.5
-    own = (z >= lo) & (z < hi)
-    cen = det.centres[own].copy()
-    cen[:, 0] += read0
-    return {"centres": cen, "radii": det.radii[own], "score": det.score[own],
-            "residual": det.residual[own], "flag": det.flag[own],
-            "centre_std": det.centre_std[own], "diameter": det.diameter,
-            "diameter_std": det.diameter_std, "blur": det.blur, "void": det.void_level,
-            "grain": det.grain_level, "noise": det.noise,
-            "info": {"slab": [core0, core1], "read": [read0, read1], "n": int(own.sum()),
-                     "seconds": det.info.get("seconds")}}
+_PART_ARRAYS = ("centres", "radii", "score", "residual", "flag", "centre_std")
+_PART_SCALARS = ("diameter", "diameter_std", "blur", "void", "grain", "noise")
+
+
+def _empty_part(core0, core1, read0, read1):
+    return {"centres": np.empty((0, 3)), "radii": np.empty(0), "score": np.empty(0),
+            "residual": np.empty(0), "flag": np.empty(0, np.int64),
+            "centre_std": np.empty((0, 3)), **{k: float("nan") for k in _PART_SCALARS},
+            "info": {"slab": [core0, core1], "read": [read0, read1], "n": 0, "seconds": 0.0}}
+
+
+def _slab_file(cache, core0, core1) -> Path:
+    return Path(cache) / f"slab-{core0:06d}-{core1:06d}.npz"
+
+
+def _save_part(path: Path, part: dict) -> None:
+    import json
+
+    from ..io import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **{k: part[k] for k in _PART_ARRAYS},
+                 scalars=np.array([part[k] for k in _PART_SCALARS], float),
+                 info=json.dumps(part["info"]))
+
+
+def _load_part(path: Path):
+    """A finished slab from the cache, or None if the file is missing or unreadable."""
+    import json
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            part = {k: z[k].copy() for k in _PART_ARRAYS}
+            part.update(zip(_PART_SCALARS, (float(v) for v in z["scalars"])))
+            part["info"] = json.loads(str(z["info"]))
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+    return part
+
+
+def _detect_slab(source, core0, core1, read0, read1, nz, diameter, kwargs, cache=None):
+    """Detect in one slab; keep the grains whose centres its core slices own.
+
+    ``source`` is the stack path (the task reads its rows) or the slab's rows themselves.
+    With ``cache`` (a folder) a finished slab is read from / written to its own file, so
+    a killed run redoes only the slabs that had not finished.
+    """
+    if cache is not None:
+        done = _load_part(_slab_file(cache, core0, core1))
+        if done is not None:
+            done["info"]["cached"] = True
+            return done
+    if isinstance(source, (str, Path)):
+        block = np.asarray(_open(source)[read0:read1])
+    else:
+        block = np.asarray(source)
+    try:
+        det = detect(block, diameter, **kwargs)
+    except NoGrainsError:  # an empty slab (e.g. above a poured bed): nothing to own
+        part = _empty_part(core0, core1, read0, read1)
+    else:
+        z = det.centres[:, 0] + read0
+        lo = -np.inf if core0 == 0 else core0 - 0.5
+        hi = np.inf if core1 == nz else core1 - 0.5
+        own = (z >= lo) & (z < hi)
+        cen = det.centres[own].copy()
+        cen[:, 0] += read0
+        part = {"centres": cen, "radii": det.radii[own], "score": det.score[own],
+                "residual": det.residual[own], "flag": det.flag[own],
+                "centre_std": det.centre_std[own], "diameter": det.diameter,
+                "diameter_std": det.diameter_std, "blur": det.blur, "void": det.void_level,
+                "grain": det.grain_level, "noise": det.noise,
+                "info": {"slab": [core0, core1], "read": [read0, read1], "n": int(own.sum()),
+                         "seconds": det.info.get("seconds")}}
+    if cache is not None:
+        _save_part(_slab_file(cache, core0, core1), part)
+    return part
+
+
+def _check_cache(cache: Path, key: dict, resume: bool) -> None:
+    """Prepare the slab cache: keep it when resuming the same job, else start it empty."""
+    import shutil
+
+    from ..io import read_json, write_json
+
+    manifest = cache / "manifest.json"
+    if resume and manifest.exists():
+        try:
+            old = read_json(manifest)
+        except InputError:
+            old = None
+        if old != key:
+            raise InputError(f"{cache} holds slabs of another detection (other stack or "
+                             f"parameters); remove it or run without --resume")
+        return
+    if cache.exists():
+        shutil.rmtree(cache)
+    cache.mkdir(parents=True)
+    write_json(manifest, key)
+
+
+def _source_identity(source, vol) -> dict:
+    """What the slab cache must match: the file (path, size, mtime) or the array's bytes."""
+    import hashlib
+
+    if isinstance(source, (str, Path)):
+        st = Path(source).stat()
+        return {"path": str(Path(source).resolve()), "bytes": st.st_size,
+                "mtime_ns": st.st_mtime_ns}
+    h = hashlib.sha1()
+    for z0 in range(0, vol.shape[0], 16):
+        h.update(np.ascontiguousarray(vol[z0:z0 + 16]).tobytes())
+    return {"sha1": h.hexdigest()}
+
+
+def _threads_are_safe() -> bool:
+    """Whether numba's threading layer accepts parallel kernels launched from several
+    threads at once (``omp`` and ``tbb`` do; ``workqueue`` aborts the process)."""
+    import numba
+
+    from ._kernels import _divide_visible
+
+    one = np.ones(1, np.float32)
+    _divide_visible(np.ones((1, 1, 1), np.float32), one, one, one, np.float32(0.0))
+    return numba.threading_layer() != "workqueue"
 
 
 def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: int | None = None,
                    scheduler="threads", blur: float = 1.0, fit_radius: bool = False,
-                   levels=None, progress: bool = False, **detect_kwargs) -> Detection:
+                   levels=None, progress: bool = False, cache=None, resume: bool = False,
+                   **detect_kwargs) -> Detection:
     """Detect grains slab by slab (dask), for volumes larger than memory.
 
     Parameters
     ----------
     source : path-like or (nz, ny, nx) array
-        A TIFF stack path (each task memory-maps it; required for process or distributed
-        schedulers) or an array (a numpy memmap is fine).
+        A TIFF stack path (each task memory-maps it) or an array (a numpy memmap is fine;
+        each task is given its own rows, so a process or distributed scheduler receives one
+        slab per task, never the whole array).
     diameter : float or "auto"
         Bead diameter in voxels; ``"auto"`` is estimated once on the middle slab.
     chunk_slices : int, optional
@@ -101,12 +221,21 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     halo : int, optional
         Extra slices read on each side; default ``ceil(d + 4 blur + 3)``.
     scheduler : str or dask.distributed.Client
-        ``"threads"``, ``"processes"``, ``"synchronous"``, or a Client.
+        ``"threads"`` (default: measured fastest on one machine, see the module notes),
+        ``"processes"``, ``"synchronous"``, or a Client. Every scheduler gives bit-identical
+        results. ``"threads"`` falls back to ``"synchronous"`` under numba's ``workqueue``
+        threading layer, which is not thread-safe.
     blur, fit_radius, levels, **detect_kwargs
         Passed to :func:`xct2kg.detect.detect`. ``levels`` default: measured once on a
         strided sample of the whole volume, so every slab uses the same grey scale.
     progress : bool
         dask progress bar (local schedulers).
+    cache : path-like, optional
+        Folder for one file per finished slab (and a manifest of the job); the caller
+        removes it once the result is safely written.
+    resume : bool
+        Reuse the finished slabs in ``cache`` (the manifest must match this job: same
+        stack and parameters); otherwise the cache is emptied first.
 
     Returns
     -------
@@ -115,6 +244,7 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         the full stack; ``diameter``, ``blur``, levels and noise are grain-weighted means over
         the slabs, ``info["slabs"]`` has the per-slab figures.
     """
+    import json
     import time
 
     import dask
@@ -122,6 +252,8 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     t_start = time.perf_counter()
     vol = _open(source)
     nz, ny, nx = vol.shape
+    # every voxel checked before anything is fitted (the slabs only see given levels)
+    validate_volume(vol, None if diameter == "auto" else diameter)
     if levels is None:
         step = max(1, nz // 64)
         _, void, grain = normalise(np.asarray(vol[::step]))
@@ -131,15 +263,30 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         probe = np.asarray(vol[max(0, mid - 64):min(nz, mid + 64)])
         diameter = detect(probe, "auto", blur=blur, levels=levels).diameter
     d = float(diameter)
-    validate_volume(vol, d)
     if halo is None:
         halo = int(math.ceil(d + 4.0 * blur + 3.0))
     if chunk_slices is None:
         chunk_slices = max(int(round(4 * d)), 1)
     slabs = plan_slabs(nz, chunk_slices, halo, min_read=int(math.ceil(3 * d)) + 1)
     kwargs = dict(detect_kwargs, blur=blur, fit_radius=fit_radius, levels=levels)
-    tasks = [dask.delayed(_detect_slab)(source, *s, nz, d, kwargs) for s in slabs]
+    if cache is not None:
+        from ..io import jsonable
+
+        cache = Path(cache)
+        # the manifest as it reads back from JSON (tuples become lists), to compare with it
+        key = json.loads(json.dumps(jsonable({
+            "job": "xct2kg.detect_chunked/1", "source": _source_identity(source, vol),
+            "shape": [nz, ny, nx], "dtype": str(vol.dtype), "diameter": d,
+            "chunk_slices": chunk_slices, "halo": halo, "kwargs": dict(sorted(kwargs.items()))})))
+        _check_cache(cache, key, resume)
+    path_source = isinstance(source, (str, Path))
+    tasks = [dask.delayed(_detect_slab)(source if path_source else vol[s[2]:s[3]], *s, nz, d,
+                                        kwargs, None if cache is None else str(cache))
+             for s in slabs]
     client = None if isinstance(scheduler, str) else scheduler
+    used = scheduler if client is None else "distributed"
+    if used == "threads" and not _threads_are_safe():
+        used = scheduler = "synchronous"
     if client is not None:
         parts = client.gather(client.compute(tasks))
     elif progress:
@@ -149,17 +296,18 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
             parts = dask.compute(*tasks, scheduler=scheduler)
     else:
         parts = dask.compute(*tasks, scheduler=scheduler)
+    from_cache = sum(bool(p["info"].get("cached")) for p in parts)
     parts = [p for p in parts if len(p["radii"])]
     if not parts:
-        raise InputError("no grains found in any slab; check the diameter")
-    cat = {k: np.concatenate([p[k] for p in parts]) for k in
-           ("centres", "radii", "score", "residual", "flag", "centre_std")}
+        raise NoGrainsError("no grains found in any slab; check the diameter")
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in _PART_ARRAYS}
     w = np.array([p["info"]["n"] for p in parts], float)
     mean = {k: float(np.average([p[k] for p in parts], weights=w))
             for k in ("diameter", "blur", "void", "grain", "noise")}
     # face flags refer to the whole volume, not to the slabs
     c, r = cat["centres"], cat["radii"]
-    flag = (cat["flag"] & ~(FLAG_CUT | FLAG_OUTSIDE)) | face_flags(c, r, (nz, ny, nx))
+    flag = ((cat["flag"].astype(np.int64) & ~(FLAG_CUT | FLAG_OUTSIDE))
+            | face_flags(c, r, (nz, ny, nx)))
     dstd = float(np.sqrt(np.sum((w * np.array([p["diameter_std"] for p in parts])) ** 2))
                  / w.sum())
     return Detection(centres=c, radii=r, score=cat["score"], residual=cat["residual"],
@@ -167,6 +315,7 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
                      diameter_std=dstd, blur=mean["blur"], void_level=mean["void"],
                      grain_level=mean["grain"], noise=mean["noise"], shape=(nz, ny, nx),
                      info={"chunked": True, "chunk_slices": chunk_slices, "halo": halo,
-                           "seconds": time.perf_counter() - t_start,
+                           "scheduler": used, "seconds": time.perf_counter() - t_start,
                            "slabs": [p["info"] for p in parts],
+                           "slabs_from_cache": from_cache,
                            "n_inside": int(np.sum((flag & FLAG_OUTSIDE) == 0))})

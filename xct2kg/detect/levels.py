@@ -22,8 +22,12 @@ __all__ = ["validate_volume", "normalise", "unmodelled_mask"]
 def validate_volume(volume, diameter=None) -> None:
     """Raise :class:`InputError` for volumes and diameters detection cannot use.
 
-    Checks: 3-D, at least 8 voxels along every axis, finite values, not constant;
-    ``3 <= diameter <= min(shape) / 3`` voxels.
+    Checks: 3-D, at least 8 voxels along every axis, a real numeric dtype, every voxel
+    finite, not constant; ``3 <= diameter <= min(shape) / 3`` voxels. The value checks read
+    the whole volume once, ``_SCAN_BYTES`` at a time (a memmap is not loaded whole);
+    integer volumes skip the finiteness scan, and a strided sample with contrast ends the
+    constancy check early. Near-constant volumes (contrast in fewer than 0.2 % of the
+    voxels) are refused by :func:`normalise`.
     """
     vol = volume
     if vol.ndim != 3:
@@ -33,13 +37,46 @@ def validate_volume(volume, diameter=None) -> None:
     if vol.dtype.kind not in "iufb":
         raise InputError(f"volume dtype {vol.dtype} is not numeric")
     if diameter is not None and diameter != "auto":
-        d = float(diameter)
+        try:
+            d = float(diameter)
+        except (TypeError, ValueError):
+            raise InputError(f"diameter {diameter!r} is not a number of voxels") from None
         if not np.isfinite(d) or d < 3.0:
             raise InputError(f"diameter {diameter} voxels is below 3: too few voxels per bead")
         if d > min(vol.shape) / 3.0:
             raise InputError(f"diameter {d:g} voxels exceeds a third of the smallest volume "
                              f"dimension {min(vol.shape)}")
+    _check_values(vol)
 
+
+_SCAN_BYTES = 64 << 20
+
+
+def _check_values(vol) -> None:
+    """Every voxel finite (float dtypes) and the volume not constant, slab by slab."""
+    nz = vol.shape[0]
+    plane = max(1, int(np.prod(vol.shape[1:])) * vol.dtype.itemsize)
+    step = max(1, _SCAN_BYTES // plane)
+    floating = vol.dtype.kind == "f"
+    probe = np.asarray(vol[::max(1, nz // 8), ::4, ::4])
+    contrast = probe.size > 0 and probe.min() != probe.max() and (
+        not floating or bool(np.isfinite(probe).all()))
+    if contrast and not floating:
+        return
+    lo = hi = None
+    for z0 in range(0, nz, step):
+        blk = np.asarray(vol[z0:z0 + step])
+        if floating and not np.isfinite(blk).all():
+            bad = np.argwhere(~np.isfinite(blk))[0]
+            raise InputError(f"the volume contains NaN or infinite values (first at z, y, x = "
+                             f"{z0 + bad[0]}, {bad[1]}, {bad[2]})")
+        if not contrast:
+            bmin, bmax = blk.min(), blk.max()
+            lo = bmin if lo is None else min(lo, bmin)
+            hi = bmax if hi is None else max(hi, bmax)
+    if not contrast and lo == hi:
+        raise InputError(f"the volume is constant (every voxel is {lo}): no contrast between "
+                         f"grains and void")
 
 
 def normalise(volume, *, levels=None, sample: int = 2_000_000):
@@ -63,7 +100,8 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
     Raises
     ------
     InputError
-        Constant or non-finite image, or no two-phase histogram.
+        Constant or non-finite image (every voxel is checked, with or without ``levels``),
+        non-finite levels, or no two-phase histogram.
     """
     from scipy.ndimage import gaussian_filter1d
 
@@ -80,6 +118,8 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
 
         nb = 256
         hist, edges = np.histogram(sub, bins=nb, range=(lo, hi))
+        if np.count_nonzero(hist) < 2:  # e.g. a handful of voxels: nothing for Otsu to split
+            raise InputError("no two-phase histogram: cannot tell grains from void")
         centres_h = 0.5 * (edges[1:] + edges[:-1])
         sm = gaussian_filter1d(hist.astype(np.float64), 1.5)
         # Otsu splits void from grain; each level is the mode of its side (a third, smaller
@@ -109,11 +149,18 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
             raise InputError("no two-phase histogram: cannot tell grains from void")
     else:
         void, grain = (float(v) for v in levels)
+        if not (np.isfinite(void) and np.isfinite(grain)):
+            raise InputError(f"grey levels must be finite, got void {void}, grain {grain}")
         if grain == void:
             raise InputError("grain and void levels are equal")
     norm = np.empty(vol.shape, np.float32)
     np.subtract(vol, void, out=norm, casting="unsafe")
     norm *= np.float32(1.0 / (grain - void))
+    if vol.dtype.kind not in "iub" and not np.isfinite(norm).all():
+        # the whole volume, also when the levels are given (the chunked path) or the
+        # sample missed the bad voxels; float64 values beyond float32's range land here too
+        raise InputError("the volume contains NaN or infinite values (or values beyond "
+                         "float32's range)")
     return norm, void, grain
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, NoGrainsError
 from .diameter import contact_peak, estimate_diameter
 from .fit import refine
 from .levels import normalise, unmodelled_mask, validate_volume
@@ -234,7 +234,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     info["threshold"] = thr
     log(f"{len(cen)} correlation peaks above {thr:.3f}")
     if len(cen) == 0:
-        raise InputError("no grains found (no correlation peak above the threshold); "
+        raise NoGrainsError("no grains found (no correlation peak above the threshold); "
                          "check the diameter")
     added = np.zeros(len(cen), bool)
     t0 = time.perf_counter()
@@ -243,7 +243,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                  tol=max(tol, 0.2) if residual_pass else tol, final=not residual_pass)
     log(f"fit: {fit.n_iter} iterations")
     if not fit.alive.any():
-        raise InputError("no grains found (no correlation peak survived the fit); "
+        raise NoGrainsError("no grains found (no correlation peak survived the fit); "
                          "check the diameter")
     if residual_pass:
         rmed = float(np.median(fit.radii[fit.alive]))
@@ -285,7 +285,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive
     if not alive.any():
-        raise InputError("no grains found (no correlation peak survived the fit)")
+        raise NoGrainsError("no grains found (no correlation peak survived the fit)")
     c = fit.centres[alive]
     r = fit.radii[alive]
     added = added[alive]

@@ -1,0 +1,101 @@
+"""Chunked detection on every dask scheduler: the same grains as the whole-volume run, and
+bit-identical tables run after run and scheduler to scheduler (issue 14).
+
+The race this guards against: pyFFTW plans (and their input/output buffers) were shared by
+every thread transforming an array of one shape, so two slabs of the same shape on the
+threaded scheduler overwrote each other's buffers and got each other's spectra; grains were
+lost at random (300 == 106). ``xct2kg.fft`` now holds a per-plan lock while a plan's buffers
+are in use. The threaded runs here use the pyFFTW backend explicitly, where the race lived.
+
+Bit-identity across schedulers also needs the fit's slab-parallel partial sums not to depend
+on the number of numba threads (``_kernels._nslab`` is fixed), which differs between a dask
+worker process and the parent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from xct2kg.detect import FLAG_OUTSIDE, detect, detect_chunked
+
+FIELDS = ("centres", "radii", "score", "residual", "flag", "centre_std")
+REPEATS_FAST = {"threads": 3, "processes": 1, "distributed": 1}
+REPEATS_SLOW = 20
+CHUNK = 24
+MATCH_TOL = 0.03  # voxel: slab fits vs the whole-volume fit (test_chunked's bound)
+
+
+@pytest.fixture(scope="module")
+def volume():
+    from synthetic.ls import lubachevsky_stillinger
+    from synthetic.render import Imaging, plan_render, render
+
+    plan = plan_render(lubachevsky_stillinger(150, 0.05, seed=3).packing, 12.0)
+    return render(plan, imaging=Imaging(blur=1.0, snr=10.0, dtype="uint16"), seed=3)
+
+
+@pytest.fixture(scope="module")
+def reference(volume):
+    return detect_chunked(volume, 12.0, chunk_slices=CHUNK, scheduler="synchronous",
+                          backend="pyfftw")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as lc, \
+            distributed.Client(lc) as client:
+        yield client
+
+
+def assert_identical(det, ref, label):
+    for f in FIELDS:
+        a, b = getattr(det, f), getattr(ref, f)
+        assert a.shape == b.shape, f"{label}: {f} shape {a.shape} != {b.shape}"
+        assert np.array_equal(a, b, equal_nan=True), f"{label}: {f} differs"
+    assert det.diameter == ref.diameter and det.blur == ref.blur, label
+
+
+def test_reference_has_the_whole_volume_grains(volume, reference):
+    whole = detect(volume, 12.0, blur=1.0, backend="pyfftw")
+    a = whole.centres[(whole.flag & FLAG_OUTSIDE) == 0]
+    b = reference.centres[(reference.flag & FLAG_OUTSIDE) == 0]
+    assert len(reference.info["slabs"]) >= 3
+    assert len(a) == len(b) > 100
+    dist, _ = cKDTree(a).query(b)
+    assert dist.max() < MATCH_TOL
+
+
+def run_many(volume, scheduler, n, ref, label, backend="pyfftw"):
+    for i in range(n):
+        det = detect_chunked(volume, 12.0, chunk_slices=CHUNK, scheduler=scheduler,
+                             backend=backend)
+        assert_identical(det, ref, f"{label} run {i}")
+
+
+def test_threads_repeatedly_identical(volume, reference):
+    run_many(volume, "threads", REPEATS_FAST["threads"], reference, "threads")
+
+
+def test_processes_identical(volume, reference):
+    run_many(volume, "processes", REPEATS_FAST["processes"], reference, "processes")
+
+
+def test_local_cluster_identical(volume, reference, cluster):
+    run_many(volume, cluster, REPEATS_FAST["distributed"], reference, "LocalCluster")
+
+
+def test_scipy_backend_threads_identical_to_its_synchronous_run(volume):
+    ref = detect_chunked(volume, 12.0, chunk_slices=CHUNK, scheduler="synchronous",
+                         backend="scipy")
+    run_many(volume, "threads", 2, ref, "threads/scipy", backend="scipy")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheduler", ["threads", "processes", "distributed"])
+def test_twenty_runs_identical(volume, reference, scheduler, request):
+    sched = request.getfixturevalue("cluster") if scheduler == "distributed" else scheduler
+    run_many(volume, sched, REPEATS_SLOW, reference, scheduler)
