@@ -154,8 +154,9 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
         if grain == void:
             raise InputError("grain and void levels are equal")
     norm = np.empty(vol.shape, np.float32)
-    np.subtract(vol, void, out=norm, casting="unsafe")
-    norm *= np.float32(1.0 / (grain - void))
+    with np.errstate(over="ignore", invalid="ignore"):  # non-finite results raise below
+        np.subtract(vol, void, out=norm, casting="unsafe")
+        norm *= np.float32(1.0 / (grain - void))
     if vol.dtype.kind not in "iub" and not np.isfinite(norm).all():
         # the whole volume, also when the levels are given (the chunked path) or the
         # sample missed the bad voxels; float64 values beyond float32's range land here too
