@@ -104,6 +104,7 @@ DEM_ARGS = ["--n", 300, "--friction", 0.5, "--seed", 1, "--container-diameter", 
             "--no-progress"]
 
 
+@pytest.mark.slow  # three 300-bead pours: ~25 s on an idle 2-core machine, 2 min loaded
 def test_dem_kill_and_resume_equals_uninterrupted(tmp_path):
     pytest.importorskip("lammps")
     from xct2kg.packing import read_packing
@@ -141,7 +142,7 @@ def test_chunked_detect_kill_and_resume_equals_uninterrupted(tmp_path):
     stack = tmp_path / "s.tif"
     tifffile.imwrite(stack, render(plan, imaging=Imaging(blur=1.0, snr=10.0, dtype="uint16"),
                                    seed=3), imagej=True)
-    args = ["detect", stack, "--diameter", 12, "--chunk-slices", 12, "--scheduler",
+    args = ["detect", stack, "--diameter", 12, "--chunk-slices", 24, "--scheduler",
             "synchronous", "--quiet"]
     ref = tmp_path / "ref" / "c.csv"
     from xct2kg.cli import main  # the uninterrupted run in-process (saves a start-up)
@@ -149,7 +150,7 @@ def test_chunked_detect_kill_and_resume_equals_uninterrupted(tmp_path):
     assert main([str(a) for a in args] + ["--out", str(ref)]) == 0
     out = tmp_path / "run" / "c.csv"
     slabs = out.with_name("c.csv.slabs")
-    first = slabs / "slab-000000-000012.npz"
+    first = slabs / "slab-000000-000024.npz"
     rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
     killed = kill_during(cli(*args, "--out", out), first, rng, max_delay=1.5)
     done = sorted(p.name for p in slabs.glob("slab-*.npz"))

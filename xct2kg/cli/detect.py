@@ -213,11 +213,17 @@ def run_detection(args):
 def summary_line(det) -> str:
     import json
 
-    keys = {"n_grains": int(det.inside.sum()), "diameter": round(det.diameter, 5),
-            "diameter_std": round(det.diameter_std, 5), "blur": round(det.blur, 4),
-            "diameter_gr": round(det.info.get("diameter_gr", float("nan")), 4),
-            "seconds": round(det.info["seconds"], 2)}
-    return json.dumps(keys)
+    import math
+
+    def num(v, nd):  # strict JSON on stdout: a non-finite figure (no g(r) peak) is null
+        v = float(v)
+        return round(v, nd) if math.isfinite(v) else None
+
+    keys = {"n_grains": int(det.inside.sum()), "diameter": num(det.diameter, 5),
+            "diameter_std": num(det.diameter_std, 5), "blur": num(det.blur, 4),
+            "diameter_gr": num(det.info.get("diameter_gr", float("nan")), 4),
+            "seconds": num(det.info["seconds"], 2)}
+    return json.dumps(keys, allow_nan=False)
 
 
 def run(args) -> int:

@@ -14,11 +14,13 @@ truth is 0.08 voxel RMS (d = 12, blur 1, SNR 10), and the diameter by 2e-4 (``te
 Scheduling goes through dask; every scheduler gives bit-identical tables (issue 14). The
 threaded scheduler is the default: it was a race until :mod:`xct2kg.fft` locked each pyFFTW
 plan's shared buffers (two slabs of one shape swapped spectra and lost grains), and, measured
-on 2 cores (96^3, 4 slabs, scipy FFT), it is the fastest: threads 0.70x the synchronous
-wall time, a 2-worker ``dask.distributed.LocalCluster`` 1.28x, ``"processes"`` 2.1x (each
-process imports numba and loads its kernels; the numba kernels are themselves parallel, so
-process-level parallelism only oversubscribes the cores). A ``dask.distributed.Client`` is
-what scales past one machine. A file path is sent to the workers, or else each task's own
+on 2 cores (96^3, 768 grains, 4 slabs, scipy FFT, 5 interleaved repeats on a loaded machine),
+it is the fastest: wall time 0.55-0.70x the synchronous scheduler's, a 2-worker
+``dask.distributed.LocalCluster`` 1.28-1.4x, ``"processes"`` 1.85-2.1x. The numba kernels
+are themselves parallel (``prange``) and FFTs threaded, so one slab already uses both cores;
+threads overlap the GIL-free numpy/FFT parts of two slabs, while processes pay start-up
+(imports, loading the cached kernels) and oversubscribe the cores. A
+``dask.distributed.Client`` is what scales past one machine. A file path is sent to the workers, or else each task's own
 rows, never the whole array.
 
 Resume: with ``cache`` each finished slab is written to its own file (atomically) beside a
