@@ -31,15 +31,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
 
-hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, event, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from xct2kg.cli import main
 
-from xct2kg.cli import main  # noqa: E402
-
-FAST = dict(deadline=None, derandomize=True, database=None, print_blob=True,
-            suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+# derandomize: the same examples every run (reproducible CI); no deadline (a detection takes
+# a second), no example database written into the repository
+FAST = {"deadline": None, "derandomize": True, "database": None, "print_blob": True,
+        "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large]}
 FUZZ_SLOW_EXAMPLES = 300
 
 
@@ -145,10 +145,9 @@ def stacks(draw):
                                     ["8", "auto", "3", "2.5", "1e6", "-4", "nan", "inf", "0",
                                      "eight"]))
     chunked = draw(st.booleans())
-    if plausible and draw(st.booleans()):  # one bad voxel in an otherwise good stack
-        if dtype.kind == "f":
-            vol.flat[rng.integers(vol.size)] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
-            content = "balls+nonfinite"
+    if plausible and draw(st.booleans()) and dtype.kind == "f":  # one bad voxel, good stack
+        vol.flat[rng.integers(vol.size)] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+        content = "balls+nonfinite"
     return {"vol": vol, "content": content, "corrupt": corrupt, "cut": cut,
             "diameter": diameter, "chunked": chunked}
 
@@ -194,7 +193,7 @@ def check_detect_case(case):
         argv = ["detect", stack, "--diameter", case["diameter"], "--out", out, "--quiet"]
         if case["chunked"]:
             argv += ["--chunk-slices", "12", "--scheduler", "synchronous"]
-        rc, stdout, err = run_cli(argv)
+        rc, _, err = run_cli(argv)
         check_error_contract(rc, err, tmp, [stack])
         COUNTS[(f"stack {case['content']}/{case['corrupt']}", f"exit {rc}")] += 1
         if rc == 0:
@@ -326,7 +325,7 @@ def check_stats_case(case):
         table = tmp / "p.csv"
         side = write_table_case(case, table)
         out = tmp / "stats"
-        rc, stdout, err = run_cli(["stats", table, "--out", out, "--bootstrap", "20",
+        rc, _, err = run_cli(["stats", table, "--out", out, "--bootstrap", "20",
                                    "--quiet"])
         check_error_contract(rc, err, tmp, [table, side])
         COUNTS[(f"table {case['flaw']}", f"exit {rc}")] += 1

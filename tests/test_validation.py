@@ -49,10 +49,17 @@ def test_normalise_checks_every_voxel_also_with_given_levels():
 
 
 def test_chunked_refuses_nan_before_fitting():
-    vol = good_volume((48, 40, 40))
-    vol[47, 39, 39] = np.nan   # the last voxel: after every strided level sample
-    with pytest.raises(InputError, match="NaN or infinite"):
+    vol = good_volume((256, 24, 24))
+    vol[1, 5, 5] = np.nan      # off the z stride (4) of the whole-volume level sample, and
+    with pytest.raises(InputError, match="NaN or infinite"):  # the slabs get given levels
         detect_chunked(vol, 8.0, chunk_slices=16, scheduler="synchronous")
+
+
+def test_detect_refuses_nan_off_the_histogram_sample():
+    vol = good_volume((256, 256, 256))  # 16.8 M voxels: the histogram samples every 2nd
+    vol[1, 1, 1] = np.nan
+    with pytest.raises(InputError, match="NaN or infinite"):
+        detect(vol, 8.0)
 
 
 def test_constant_and_near_constant_volumes():
