@@ -9,7 +9,8 @@ a core grain and its blur footprint, so each core grain is fitted in the same co
 the whole volume; what differs is the slab's own fit of the common radius, blur and grey
 levels, and where the fit stops (5e-3 voxel step tolerance): measured, centres differ from
 the whole-volume fit by 0.006 voxel RMS (0.017 max) where their 3-D error against the
-truth is 0.08 voxel RMS (d = 12, blur 1, SNR 10), and the diameter by 2e-4 (``tests/test_chunked.py``).
+truth is 0.08 voxel RMS (d = 12, blur 1, SNR 10), and the diameter by 2e-4
+(``tests/test_chunked.py``).
 
 Scheduling goes through dask; every scheduler gives bit-identical tables (issue 14). The
 threaded scheduler is the default: it was a race until :mod:`xct2kg.fft` locked each pyFFTW
@@ -20,8 +21,8 @@ it is the fastest: wall time 0.55-0.70x the synchronous scheduler's, a 2-worker
 are themselves parallel (``prange``) and FFTs threaded, so one slab already uses both cores;
 threads overlap the GIL-free numpy/FFT parts of two slabs, while processes pay start-up
 (imports, loading the cached kernels) and oversubscribe the cores. A
-``dask.distributed.Client`` is what scales past one machine. A file path is sent to the workers, or else each task's own
-rows, never the whole array.
+``dask.distributed.Client`` is what scales past one machine. A path is sent to the workers,
+or else each task's own rows, never the whole array.
 
 Resume: with ``cache`` each finished slab is written to its own file (atomically) beside a
 manifest of the job; ``resume=True`` reuses them, so a killed run redoes only the slabs that
@@ -71,9 +72,9 @@ def plan_slabs(nz: int, chunk_slices: int, halo: int,
 
 def _open(source):
     if isinstance(source, (str, Path)):
-        from ..stack import read_stack
+        from ..stack import open_volume
 
-        return read_stack(source).data
+        return open_volume(source).data
     return source
 
 
@@ -129,10 +130,10 @@ def _detect_slab(source, core0, core1, read0, read1, nz, diameter, kwargs, cache
         if done is not None:
             done["info"]["cached"] = True
             return done
-    if isinstance(source, (str, Path)):
-        block = np.asarray(_open(source)[read0:read1])
-    else:
+    if isinstance(source, np.ndarray):  # the task's own rows
         block = np.asarray(source)
+    else:
+        block = np.asarray(_open(source)[read0:read1])
     try:
         det = detect(block, diameter, **kwargs)
     except NoGrainsError:  # an empty slab (e.g. above a poured bed): nothing to own
@@ -183,9 +184,12 @@ def _source_identity(source, vol) -> dict:
     import hashlib
 
     if isinstance(source, (str, Path)):
-        st = Path(source).stat()
-        return {"path": str(Path(source).resolve()), "bytes": st.st_size,
-                "mtime_ns": st.st_mtime_ns}
+        from ..stack import parse_volume_path
+
+        src = parse_volume_path(source)
+        st = Path(src.path).stat()
+        return {"path": str(Path(src.path).resolve()), "key": getattr(src, "key", None),
+                "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
     h = hashlib.sha1()
     for z0 in range(0, vol.shape[0], 16):
         h.update(np.ascontiguousarray(vol[z0:z0 + 16]).tobytes())
@@ -213,9 +217,11 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     Parameters
     ----------
     source : path-like or (nz, ny, nx) array
-        A TIFF stack path (each task memory-maps it) or an array (a numpy memmap is fine;
-        each task is given its own rows, so a process or distributed scheduler receives one
-        slab per task, never the whole array).
+        A volume path as :func:`xct2kg.stack.open_volume` takes it (TIFF, ``FILE.h5:/data``,
+        Zarr; each task opens it and reads its slab) or an array: a numpy array or memmap
+        (each task is given its own rows, so a process or distributed scheduler receives
+        one slab per task, never the whole array) or a :class:`xct2kg.stack.LazyVolume`
+        (each task reads its rows).
     diameter : float or "auto"
         Bead diameter in voxels; ``"auto"`` is estimated once on the middle slab.
     chunk_slices : int, optional
@@ -281,8 +287,10 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
             "shape": [nz, ny, nx], "dtype": str(vol.dtype), "diameter": d,
             "chunk_slices": chunk_slices, "halo": halo, "kwargs": dict(sorted(kwargs.items()))})))
         _check_cache(cache, key, resume)
-    path_source = isinstance(source, (str, Path))
-    tasks = [dask.delayed(_detect_slab)(source if path_source else vol[s[2]:s[3]], *s, nz, d,
+    # numpy arrays: each task its own rows (a view; a process worker gets only those rows);
+    # paths and lazy volumes: each task reads its rows itself
+    own_rows = isinstance(source, np.ndarray)
+    tasks = [dask.delayed(_detect_slab)(vol[s[2]:s[3]] if own_rows else source, *s, nz, d,
                                         kwargs, None if cache is None else str(cache))
              for s in slabs]
     client = None if isinstance(scheduler, str) else scheduler
