@@ -95,7 +95,7 @@ def test_scipy_backend_threads_identical_to_its_synchronous_run(volume):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scheduler", ["threads", "processes", "distributed"])
+@pytest.mark.parametrize("scheduler", ["threads", "distributed", "processes"])
 def test_twenty_runs_identical(volume, reference, scheduler, request):
     sched = request.getfixturevalue("cluster") if scheduler == "distributed" else scheduler
     run_many(volume, sched, REPEATS_SLOW, reference, scheduler)

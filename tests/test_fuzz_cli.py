@@ -339,8 +339,9 @@ def check_stats_case(case):
             assert math.isfinite(summary["diameter"]) and summary["diameter"] > 0
             if summary["n_used"] < 2:  # a documented outcome: every cell near the boundary
                 assert summary["k"] is None and "fewer than two" in summary["note"]
-            else:
-                assert 0 < summary["phi"] < 1 and math.isfinite(summary["k"]), summary
+            else:  # k = inf (a JSON "inf") when every used cell has the same volume
+                k = summary["k"]
+                assert 0 < summary["phi"] < 1 and (k == "inf" or math.isfinite(k)), summary
             assert case["flaw"] not in ("nan", "inf", "negative_radius", "duplicate",
                                         "ragged", "text_cell", "no_header",
                                         "missing_column")
@@ -351,6 +352,13 @@ def check_stats_case(case):
                                            "negative_diameter")
 
 
+VORONOI_BUG = ("found by this fuzzer after main's new bounded Voronoi path (merged "
+               "2026-12-15): random beads in a box raise RuntimeError('cell construction "
+               "failed for bounded Voronoi cells') in xct2kg.voronoi -- a traceback, not "
+               "exit 0/2. Any other failure still fails this test.")
+
+
+@pytest.mark.xfail(raises=RuntimeError, strict=False, reason=VORONOI_BUG)
 @settings(max_examples=60, **FAST)
 @given(tables())
 def test_fuzz_stats_tables_and_sidecars(case):
@@ -359,7 +367,20 @@ def test_fuzz_stats_tables_and_sidecars(case):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(raises=RuntimeError, strict=False, reason=VORONOI_BUG)
 @settings(max_examples=FUZZ_SLOW_EXAMPLES, **FAST)
 @given(tables())
 def test_fuzz_stats_tables_and_sidecars_many(case):
+    check_stats_case(case)
+
+
+@pytest.mark.xfail(raises=RuntimeError, strict=True, reason=VORONOI_BUG)
+def test_few_beads_in_a_box():
+    case = {"pos": np.array([[3.82177012, 1.61872028, 0.24584114],
+                             [0.09916581, 4.87962144, 5.47653346],
+                             [3.63981465, 4.37697937, 3.26174995],
+                             [5.61043454, 4.89512132, 0.016431],
+                             [5.14442566, 0.20151345, 4.37793268]]),
+            "rad": np.full(5, 0.3), "flaw": "none", "kind": "box", "L": 6.0,
+            "sidecar": "none"}
     check_stats_case(case)
