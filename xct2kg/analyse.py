@@ -165,7 +165,7 @@ def read_volume(path, crop=None, *, lazy: bool = False) -> Stack:
 def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  fit_radius: bool = False, threshold: float | None = None, backend=None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
-                 progress: bool = False):
+                 progress: bool = False, cache=None, resume: bool = False):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -188,6 +188,9 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         Name of the stack recorded in the packing's metadata (default the path).
     progress : bool
         Progress messages on stderr.
+    cache, resume :
+        For ``chunk_slices``: the per-slab cache folder and whether to reuse its finished
+        slabs (:func:`xct2kg.detect.detect_chunked`).
 
     Returns
     -------
@@ -236,7 +239,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
             source = str(meta["path"])  # workers memory-map the file themselves
         det = detect_chunked(source, diameter, chunk_slices=chunk_slices, scheduler=scheduler,
                              blur=1.0 if blur is None else blur, fit_radius=fit_radius,
-                             threshold=threshold, backend=backend, progress=progress)
+                             threshold=threshold, backend=backend, progress=progress,
+                             cache=cache, resume=resume)
     else:
         det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius,
                      threshold=threshold, backend=backend, progress=progress)
