@@ -352,13 +352,6 @@ def check_stats_case(case):
                                            "negative_diameter")
 
 
-VORONOI_BUG = ("found by this fuzzer after main's new bounded Voronoi path (merged "
-               "2026-12-15): random beads in a box raise RuntimeError('cell construction "
-               "failed for bounded Voronoi cells') in xct2kg.voronoi -- a traceback, not "
-               "exit 0/2. Any other failure still fails this test.")
-
-
-@pytest.mark.xfail(raises=RuntimeError, strict=False, reason=VORONOI_BUG)
 @settings(max_examples=60, **FAST)
 @given(tables())
 def test_fuzz_stats_tables_and_sidecars(case):
@@ -367,15 +360,15 @@ def test_fuzz_stats_tables_and_sidecars(case):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(raises=RuntimeError, strict=False, reason=VORONOI_BUG)
 @settings(max_examples=FUZZ_SLOW_EXAMPLES, **FAST)
 @given(tables())
 def test_fuzz_stats_tables_and_sidecars_many(case):
     check_stats_case(case)
 
 
-@pytest.mark.xfail(raises=RuntimeError, strict=True, reason=VORONOI_BUG)
 def test_few_beads_in_a_box():
+    """Found by this fuzzer: a bounded Voronoi of fewer beads than the reach kernel's
+    neighbour count used to raise RuntimeError (a traceback, not exit 0/2)."""
     case = {"pos": np.array([[3.82177012, 1.61872028, 0.24584114],
                              [0.09916581, 4.87962144, 5.47653346],
                              [3.63981465, 4.37697937, 3.26174995],
