@@ -52,10 +52,10 @@ chunks, on Ctrl-C and at the end: the LAMMPS restart goes to a new file named by
 then ``state.json`` (replaced atomically) names it -- that replace is the commit -- and only
 then are older restart files removed, so a kill at any instant leaves a ``state.json`` and
 the restart file of the same step (issue 14: with one ``restart.bin`` replaced before the
-state, a kill between the two resumed with a state one checkpoint older than the atoms). Calling :func:`pour` again with the same
-parameters and ``workdir`` resumes from the checkpoint; every chunk is its own LAMMPS ``run``
-(neighbour lists rebuilt at each chunk boundary), so a resumed run reproduces the uninterrupted
-one.
+state, a kill between the two resumed with a state one checkpoint older than the atoms).
+Calling :func:`pour` again with the same parameters and ``workdir`` resumes from the
+checkpoint; every chunk is its own LAMMPS ``run`` (neighbour lists rebuilt at each chunk
+boundary), so a resumed run reproduces the uninterrupted one.
 """
 
 from __future__ import annotations

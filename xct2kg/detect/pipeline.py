@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError, NoGrainsError
+from ..errors import NoGrainsError
 from .diameter import contact_peak, estimate_diameter
 from .fit import refine
 from .levels import normalise, unmodelled_mask, validate_volume
