@@ -346,6 +346,7 @@ def compute_stats(packing: Packing, *, diameter: float | None = None, laguerre: 
 
     if margin is not None and not (np.isfinite(margin) and margin >= 0):
         raise InputError(f"--margin must be >= 0 bead diameters, got {margin}")
+    packing.check()  # bead count, positions, duplicates: before the diameter needs them
     bar = tqdm(total=3, desc="stats", disable=not progress, leave=False)
     bar.set_postfix_str("diameter")
     dchoice = choose_diameter(packing, diameter)
