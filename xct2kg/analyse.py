@@ -165,7 +165,7 @@ def read_volume(path, crop=None, *, lazy: bool = False) -> Stack:
 def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  fit_radius: bool = False, threshold: float | None = None, backend=None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
-                 progress: bool = False):
+                 progress: bool = False, cache=None, resume: bool = False):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -188,6 +188,9 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         Name of the stack recorded in the packing's metadata (default the path).
     progress : bool
         Progress messages on stderr.
+    cache, resume :
+        For ``chunk_slices``: the per-slab cache folder and whether to reuse its finished
+        slabs (:func:`xct2kg.detect.detect_chunked`).
 
     Returns
     -------
@@ -236,7 +239,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
             source = str(meta["path"])  # workers memory-map the file themselves
         det = detect_chunked(source, diameter, chunk_slices=chunk_slices, scheduler=scheduler,
                              blur=1.0 if blur is None else blur, fit_radius=fit_radius,
-                             threshold=threshold, backend=backend, progress=progress)
+                             threshold=threshold, backend=backend, progress=progress,
+                             cache=cache, resume=resume)
     else:
         det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius,
                      threshold=threshold, backend=backend, progress=progress)
@@ -259,7 +263,7 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
 
 def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             fit_radius: bool = False, threshold: float | None = None, backend=None,
-            chunk_slices: int | None = None, scheduler="threads", margin: float = 2.0,
+            chunk_slices: int | None = None, scheduler="threads", margin: float | None = None,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
             label=None, progress: bool = False) -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
@@ -271,8 +275,9 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
         Bead diameter, voxels.
     crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label :
         See :func:`detect_stack`.
-    margin : float
-        Leave out cells within this many diameters of the volume faces.
+    margin : float, optional
+        Leave out cells within this many diameters of the volume faces; default chosen from
+        the data (:func:`xct2kg.sample.select_sample`).
     laguerre : bool
         Radical tessellation from the per-grain radii (with ``fit_radius``), used only
         where their errors resolve the spread (estimated true CV above
@@ -313,14 +318,15 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     from .detect.radii import laguerre_decision
 
     radii = laguerre_decision(det.info.get("radii"), laguerre)
-    cells, summary = compute_stats(pk, diameter=det.diameter, laguerre=radii["used"],
-                                   margin=margin, n_boot=n_boot, seed=seed, progress=progress)
-    summary["radii"] = radii
+    stats = compute_stats(pk, diameter=det.diameter, laguerre=radii["used"], margin=margin,
+                          n_boot=n_boot, seed=seed, progress=progress)
+    cells, summary = stats.cells, stats.summary
+    summary["radii"] = radii  # the same dict as stats.summary: written with it
     if out is not None:
         data = volume.data if isinstance(volume, Stack) else volume
         with atomic_dir(out) as tmp:
             tmp = Path(tmp)
             write_packing(pk, tmp / "centres.csv")
             plot_slices(data, det, tmp / "slices.png")
-            write_stats_files(pk, cells, summary, tmp)
+            write_stats_files(pk, stats, tmp)
     return Analysis(detection=det, packing=pk, cells=cells, summary=summary)
