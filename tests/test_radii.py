@@ -132,7 +132,7 @@ def test_laguerre_decision():
     assert not laguerre_decision(yes | {}, requested=False)["used"]
 
 
-def test_analyse_monodisperse_falls_back_to_voronoi():
+def test_analyse_monodisperse_falls_back_to_voronoi(tmp_path):
     """Equal spheres: the fitted radii do not resolve a spread, so ``analyse(laguerre=True)``
     keeps Voronoi cells and says why in ``summary["radii"]``."""
     from xct2kg.analyse import analyse
@@ -140,11 +140,22 @@ def test_analyse_monodisperse_falls_back_to_voronoi():
     from ._common import make_case
 
     vol, _ = make_case(64, 16.0, 1.0, 10.0, seed=4)
-    res = analyse(vol, 16.0, fit_radius=True, laguerre=True, n_boot=50, backend="scipy")
+    res = analyse(vol, 16.0, fit_radius=True, laguerre=True, n_boot=50, backend="scipy",
+                  out=tmp_path / "o")
     rb = res.summary["radii"]
     print(f"\nmonodisperse: {rb}")
     assert rb["used"] is False and res.summary["tessellation"] == "voronoi"
     assert rb["cv_true"] < RESOLVED_RATIO * rb["cv_noise"]
+    # the written summary and the HTML report carry the block
+    import json
+    from html.parser import HTMLParser
+
+    from xct2kg.html_report import write_report
+
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["radii"] == rb
+    page = write_report(tmp_path / "o", command="test").read_text()
+    HTMLParser().feed(page)
+    assert "Per-grain radii for Laguerre cells" in page
 
 
 #: Laguerre k of the detected grains against the truth chain of the same packing: the issue's

@@ -297,6 +297,8 @@ def write_report(out_dir, *, command: str | None = None, title: str | None = Non
         (k, summary.get(k)) for k in SUMMARY_KEYS if k in summary))]
     if isinstance(summary.get("uncertainty"), dict):
         sections.append(("Uncertainty budget of k", _budget_table(summary["uncertainty"])))
+    if isinstance(summary.get("radii"), dict):
+        sections.append(("Per-grain radii for Laguerre cells", kv_table(summary["radii"].items())))
     sidecar = out_dir / "centres.json"
     if sidecar.exists():
         try:
