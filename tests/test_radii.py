@@ -176,8 +176,8 @@ def _laguerre_k_pair(n, vpd, seed, blur=1.2, snr=8.0):
     det = detect(vol, vpd, blur=blur, fit_radius=True, backend="scipy")
     found = as_periodic(det, plan, pk)
     decision = laguerre_decision(found.metadata["radii"])
-    _, s = compute_stats(found, laguerre=decision["used"], n_boot=10)
-    _, st = compute_stats(pk, laguerre=True, n_boot=10)
+    s = compute_stats(found, laguerre=decision["used"], n_boot=10).summary
+    st = compute_stats(pk, laguerre=True, n_boot=10).summary
     return s["k"], st["k"], decision, found.n
 
 
