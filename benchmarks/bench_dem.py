@@ -26,6 +26,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from synthetic import dem  # noqa: E402
+from synthetic._dem_driver import _Driver  # noqa: E402
 
 
 def chunking_overhead(n: int, friction: float, steps: int, work: Path) -> tuple[float, float]:
@@ -39,7 +40,7 @@ def chunking_overhead(n: int, friction: float, steps: int, work: Path) -> tuple[
     for chunk in (steps, p.chunk):
         sub = work / f"chunk{chunk}"
         sub.mkdir(parents=True)
-        drv = dem._Driver(p, sub, resume=False)
+        drv = _Driver(p, sub, resume=False)
         try:
             t = time.perf_counter()
             for _ in range(steps // chunk):

@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from xct2kg.errors import InputError
+from xct2kg.io import read_json
 from xct2kg.packing import read_packing
 
 dem = pytest.importorskip("synthetic.dem")
@@ -118,9 +119,11 @@ def test_same_seed_same_packing_other_seed_differs():
 
 def test_ctrl_c_leaves_no_output_and_resume_reproduces_the_uninterrupted_pour(
         small, tmp_path, monkeypatch):
+    from synthetic._dem_driver import _Driver
+
     out = tmp_path / "p.csv"
     calls = {"n": 0}
-    orig = dem._Driver.run
+    orig = _Driver.run
 
     def interrupted(self, nsteps):
         orig(self, nsteps)
@@ -128,14 +131,14 @@ def test_ctrl_c_leaves_no_output_and_resume_reproduces_the_uninterrupted_pour(
         if calls["n"] == 3:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(dem._Driver, "run", interrupted)
+    monkeypatch.setattr(_Driver, "run", interrupted)
     with pytest.raises(KeyboardInterrupt):
         dem.pour_to_file(out, **SMALL)
-    monkeypatch.setattr(dem._Driver, "run", orig)
+    monkeypatch.setattr(_Driver, "run", orig)
     assert not out.exists() and not out.with_suffix(".json").exists()
     assert not [f for f in tmp_path.iterdir() if f.name.endswith(".part")]
     work = dem.workdir_for(out)
-    state = dem.read_json(work / "state.json")
+    state = read_json(work / "state.json")
     assert state["steps"] == 3 * dem.PourParams(n=1, friction=0).chunk
     assert (work / state["restart"]).exists() and (work / "log.lammps").exists()
     assert [f.name for f in work.glob("restart*")] == [state["restart"]]

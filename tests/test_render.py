@@ -416,7 +416,10 @@ def test_write_stack_equals_render(tmp_path, reference):
 
 
 def test_bigtiff_past_imagej_limit(tmp_path, monkeypatch):
-    monkeypatch.setattr(R, "IMAGEJ_MAX_BYTES", 0)  # force the > 4 GiB path on a tiny stack
+    from synthetic import _stack_writer
+
+    # force the > 4 GiB path on a tiny stack
+    monkeypatch.setattr(_stack_writer, "IMAGEJ_MAX_BYTES", 0)
     p = Packing([[5.0, 5.0, 5.0]], 3.0, Box((0, 0, 0), (10, 10, 10)), units="mm")
     meta = R.write_stack(p, tmp_path / "b.tif", 3.0, progress=False, chunk_slices=3)
     assert meta["tiff"] == "bigtiff"
