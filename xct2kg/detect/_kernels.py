@@ -3,6 +3,13 @@ the forward model, the normal-equation sums of the fit, and the Fourier-space te
 
 Every kernel sees contiguous arrays of one dtype; the public stages (:mod:`.locate`,
 :mod:`.fit`, :mod:`.model`) validate and cast before calling them. Lengths are voxels.
+
+The radial table ``tab`` has shape ``(nw, m, 5)``: rows at ``r = 0, step, 2 step, ...`` of
+``(P, dP/dr, dP/dR, dP/ds, dP/dw)`` for ``nw`` directions ``w = cos^2(theta) = dz^2 / r^2``
+equally spaced in ``[0, 1]`` (bilinear interpolation in ``(w, r)``). ``nw = 1`` is an
+isotropic profile (``dP/dw = 0``); ``m = 0`` means the exact isotropic Gaussian profile
+(per-grain radii). Tables for an anisotropic or learned point spread come from
+:class:`~xct2kg.detect.psf.PointSpread`.
 """
 
 from __future__ import annotations
@@ -58,51 +65,168 @@ def _prof_d(r, R, s):
 
 @njit(cache=True)
 def _make_table(R, s, step):
-    """Rows (P, dP/dr, dP/dR, dP/ds) at r = 0, step, 2 step, ... past R + _NSIG s."""
+    """Isotropic rows (P, dP/dr, dP/dR, dP/ds, 0) at r = 0, step, ... past R + _NSIG s,
+    shape (1, m, 5)."""
     m = int(math.ceil((R + _NSIG * s + 2.0) / step)) + 2
-    tab = np.empty((m, 4))
+    tab = np.zeros((1, m, 5))
     for k in range(m):
         p, dr, dR, ds = _prof_d(k * step, R, s)
-        tab[k, 0] = p
-        tab[k, 1] = dr
-        tab[k, 2] = dR
-        tab[k, 3] = ds
+        tab[0, k, 0] = p
+        tab[0, k, 1] = dr
+        tab[0, k, 2] = dR
+        tab[0, k, 3] = ds
     return tab
 
 
 @njit(cache=True)
-def _lookup(tab, inv_step, r, R, s):
-    """P, dP/dr, dP/dR, dP/ds at r: interpolated from ``tab`` or, if it is empty, exact."""
-    m = tab.shape[0]
+def _make_table_aniso(R, s, ratio, nw, step, xg, wg):
+    """Rows for a ball blurred by a Gaussian of width ``s`` in-plane and ``ratio * s`` along
+    z, at ``nw`` directions ``w = cos^2(theta)`` in [0, 1]; shape (nw, m, 5).
+
+    The anisotropic blur is the isotropic one of the narrower width (analytic profile)
+    followed by the extra Gaussian along z (``ratio > 1``) or in-plane (``ratio < 1``), of
+    width ``s |ratio^2 - 1|^(1/2)``, integrated by Gauss-Hermite quadrature (nodes ``xg``,
+    weights ``wg`` summing to 1, for the standard normal). Columns P, dP/dR, dP/ds come
+    from the quadrature; dP/dr and dP/dw are the table's own differences (consistent with
+    its bilinear interpolation). Support: ``R + _NSIG * s * max(ratio, 1)``.
+    """
+    smax = s * max(ratio, 1.0)
+    m = int(math.ceil((R + _NSIG * smax) / step)) + 2  # support (m - 2) step: _support
+    tab = np.zeros((nw, m, 5))
+    ng = xg.shape[0]
+    if ratio >= 1.0:
+        s0 = s
+        ds0 = 1.0
+        c = math.sqrt(ratio * ratio - 1.0)
+    else:
+        s0 = ratio * s
+        ds0 = ratio
+        c = math.sqrt(1.0 - ratio * ratio)
+    se = s * c
+    kin = int((R - _NSIG * smax) / step) - 2
+    for q in range(nw):
+        w = q / (nw - 1.0) if nw > 1 else 0.0
+        cw = math.sqrt(w)
+        sw = math.sqrt(max(1.0 - w, 0.0))
+        for k in range(m):
+            if k < kin:
+                tab[q, k, 0] = 1.0
+                continue
+            r = k * step
+            z = r * cw
+            rho = r * sw
+            p = 0.0
+            dR = 0.0
+            ds = 0.0
+            if ratio >= 1.0:
+                for a in range(ng):
+                    zz = z + se * xg[a]
+                    rr = math.sqrt(rho * rho + zz * zz)
+                    pv, dr1, dR1, ds1 = _prof_d(rr, R, s0)
+                    p += wg[a] * pv
+                    dR += wg[a] * dR1
+                    ds += wg[a] * (ds1 * ds0 + dr1 * zz * xg[a] * c / max(rr, 1e-9))
+            else:
+                for a in range(ng):
+                    for b in range(ng):
+                        xx = rho + se * xg[a]
+                        yy = se * xg[b]
+                        rr = math.sqrt(xx * xx + yy * yy + z * z)
+                        wt = wg[a] * wg[b]
+                        pv, dr1, dR1, ds1 = _prof_d(rr, R, s0)
+                        p += wt * pv
+                        dR += wt * dR1
+                        ds += wt * (ds1 * ds0 + dr1 * (xx * xg[a] + yy * xg[b]) * c
+                                    / max(rr, 1e-9))
+            tab[q, k, 0] = p
+            tab[q, k, 2] = dR
+            tab[q, k, 3] = ds
+    for q in range(nw):
+        for k in range(m):
+            if k == 0:
+                tab[q, k, 1] = (tab[q, 1, 0] - tab[q, 0, 0]) / step
+            elif k == m - 1:
+                tab[q, k, 1] = (tab[q, k, 0] - tab[q, k - 1, 0]) / step
+            else:
+                tab[q, k, 1] = (tab[q, k + 1, 0] - tab[q, k - 1, 0]) / (2.0 * step)
+            if nw > 1:
+                dw = 1.0 / (nw - 1.0)
+                if q == 0:
+                    tab[q, k, 4] = (tab[1, k, 0] - tab[0, k, 0]) / dw
+                elif q == nw - 1:
+                    tab[q, k, 4] = (tab[q, k, 0] - tab[q - 1, k, 0]) / dw
+                else:
+                    tab[q, k, 4] = (tab[q + 1, k, 0] - tab[q - 1, k, 0]) / (2.0 * dw)
+    return tab
+
+
+@njit(cache=True)
+def _lookup(tab, inv_step, r, w, R, s):
+    """P, dP/dr, dP/dR, dP/ds, dP/dw at (r, w): interpolated from ``tab`` or, if it is
+    empty, the exact isotropic profile."""
+    m = tab.shape[1]
     if m == 0:
-        return _prof_d(r, R, s)
+        p, dr, dR, ds = _prof_d(r, R, s)
+        return p, dr, dR, ds, 0.0
     x = r * inv_step
     k = int(x)
     if k >= m - 1:
-        return 0.0, 0.0, 0.0, 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0.0
     f = x - k
     g = 1.0 - f
-    return (g * tab[k, 0] + f * tab[k + 1, 0], g * tab[k, 1] + f * tab[k + 1, 1],
-            g * tab[k, 2] + f * tab[k + 1, 2], g * tab[k, 3] + f * tab[k + 1, 3])
+    nw = tab.shape[0]
+    if nw == 1:
+        return (g * tab[0, k, 0] + f * tab[0, k + 1, 0], g * tab[0, k, 1] + f * tab[0, k + 1, 1],
+                g * tab[0, k, 2] + f * tab[0, k + 1, 2], g * tab[0, k, 3] + f * tab[0, k + 1, 3],
+                0.0)
+    y = w * (nw - 1)
+    q = int(y)
+    if q > nw - 2:
+        q = nw - 2
+    h = y - q
+    c00 = g * (1.0 - h)
+    c01 = f * (1.0 - h)
+    c10 = g * h
+    c11 = f * h
+    o0 = c00 * tab[q, k, 0] + c01 * tab[q, k + 1, 0] + c10 * tab[q + 1, k, 0] + c11 * tab[q + 1, k + 1, 0]
+    o1 = c00 * tab[q, k, 1] + c01 * tab[q, k + 1, 1] + c10 * tab[q + 1, k, 1] + c11 * tab[q + 1, k + 1, 1]
+    o2 = c00 * tab[q, k, 2] + c01 * tab[q, k + 1, 2] + c10 * tab[q + 1, k, 2] + c11 * tab[q + 1, k + 1, 2]
+    o3 = c00 * tab[q, k, 3] + c01 * tab[q, k + 1, 3] + c10 * tab[q + 1, k, 3] + c11 * tab[q + 1, k + 1, 3]
+    o4 = c00 * tab[q, k, 4] + c01 * tab[q, k + 1, 4] + c10 * tab[q + 1, k, 4] + c11 * tab[q + 1, k + 1, 4]
+    return o0, o1, o2, o3, o4
 
 
 @njit(cache=True)
-def _lookup_dr(tab, inv_step, r, R, s):
-    """dP/dr at r (interpolated, or exact for an empty table)."""
-    m = tab.shape[0]
+def _lookup_dr(tab, inv_step, r, w, R, s):
+    """dP/dr and dP/dw at (r, w) (interpolated, or exact for an empty table)."""
+    m = tab.shape[1]
     if m == 0:
-        return _prof_d(r, R, s)[1]
+        return _prof_d(r, R, s)[1], 0.0
     x = r * inv_step
     k = int(x)
     if k >= m - 1:
-        return 0.0
+        return 0.0, 0.0
     f = x - k
-    return (1.0 - f) * tab[k, 1] + f * tab[k + 1, 1]
+    nw = tab.shape[0]
+    if nw == 1:
+        return (1.0 - f) * tab[0, k, 1] + f * tab[0, k + 1, 1], 0.0
+    y = w * (nw - 1)
+    q = int(y)
+    if q > nw - 2:
+        q = nw - 2
+    h = y - q
+    c00 = (1.0 - f) * (1.0 - h)
+    c01 = f * (1.0 - h)
+    c10 = (1.0 - f) * h
+    c11 = f * h
+    o1 = c00 * tab[q, k, 1] + c01 * tab[q, k + 1, 1] + c10 * tab[q + 1, k, 1] + c11 * tab[q + 1, k + 1, 1]
+    o4 = c00 * tab[q, k, 4] + c01 * tab[q, k + 1, 4] + c10 * tab[q + 1, k, 4] + c11 * tab[q + 1, k + 1, 4]
+    return o1, o4
 
 
 @njit(cache=True)
-def _lookup_p(tab, inv_step, r, R, s):
-    m = tab.shape[0]
+def _lookup_p(tab, inv_step, r, w, R, s):
+    m = tab.shape[1]
     if m == 0:
         return _prof(r, R, s)
     x = r * inv_step
@@ -110,8 +234,24 @@ def _lookup_p(tab, inv_step, r, R, s):
     if k >= m - 1:
         return 0.0
     f = x - k
-    return (1.0 - f) * tab[k, 0] + f * tab[k + 1, 0]
+    nw = tab.shape[0]
+    if nw == 1:
+        return (1.0 - f) * tab[0, k, 0] + f * tab[0, k + 1, 0]
+    y = w * (nw - 1)
+    q = int(y)
+    if q > nw - 2:
+        q = nw - 2
+    h = y - q
+    return ((1.0 - f) * (1.0 - h) * tab[q, k, 0] + f * (1.0 - h) * tab[q, k + 1, 0]
+            + (1.0 - f) * h * tab[q + 1, k, 0] + f * h * tab[q + 1, k + 1, 0])
 
+
+@njit(cache=True)
+def _support(tab, inv_step, R, s):
+    """Outer radius of the profile: the table's end, or R + _NSIG s for the exact profile."""
+    if tab.shape[1] == 0:
+        return R + _NSIG * s
+    return (tab.shape[1] - 2) / inv_step
 
 
 # =========================================================================== model and fit sums
@@ -164,9 +304,10 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
     """Add one sphere's profile to rows z0..z1-1 of S (and dP/dR, dP/ds to the slab
     buffers JR, Js, indexed from z0, when ``deriv``)."""
     n0, n1, n2 = S.shape
-    ext = R + _NSIG * s
+    ext = min(R + _NSIG * s, _support(tab, inv_step, R, s)) if tab.shape[0] == 1 else \
+        _support(tab, inv_step, R, s)
     ext2 = ext * ext
-    inner = R - _NSIG * s
+    inner = R - (ext - R)
     inner2 = inner * inner if inner > 0.0 else -1.0
     k0, k1 = _span(cz, ext, n0)
     if k0 < z0:
@@ -188,13 +329,15 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
                 r2 = d2 + (i - cx) * (i - cx)
                 if r2 < inner2:
                     S[k, j, i] += w
-                elif deriv:
-                    p, dr, dR, ds = _lookup(tab, inv_step, math.sqrt(r2), R, s)
+                    continue
+                wz = dz2 / r2 if r2 > 1e-12 else 0.0
+                if deriv:
+                    p, dr, dR, ds, dw = _lookup(tab, inv_step, math.sqrt(r2), wz, R, s)
                     S[k, j, i] += p
                     JR[k - z0, j, i] += dR
                     Js[k - z0, j, i] += ds
                 else:
-                    S[k, j, i] += w * _lookup_p(tab, inv_step, math.sqrt(r2), R, s)
+                    S[k, j, i] += w * _lookup_p(tab, inv_step, math.sqrt(r2), wz, R, s)
 
 
 @njit(cache=True, parallel=True)
@@ -294,10 +437,12 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
         cx = cen[p, 2]
         R = rad[p]
         # derivatives beyond 3 s carry < 3e-5 of the information: skip them
-        ext = max(R + _NSIG_J * s, R + res_ext) if want_res else R + _NSIG_J * s
+        sj = _NSIG_J * s if tab.shape[0] == 1 else \
+            (_support(tab, inv_step, R, s) - R) * (_NSIG_J / _NSIG)
+        ext = max(R + sj, R + res_ext) if want_res else R + sj
         ext2 = ext * ext
-        outer2 = (R + _NSIG_J * s) * (R + _NSIG_J * s)
-        inner = R - _NSIG_J * s
+        outer2 = (R + sj) * (R + sj)
+        inner = R - sj
         inner2 = inner * inner if inner > 0.0 else -1.0
         rq2 = (R + res_ext) * (R + res_ext)
         k0, k1 = _span(cz, ext, n0)
@@ -331,16 +476,20 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
                         continue
                     e = float(img[k, j, i]) - b - D * float(S[k, j, i])
                     r = math.sqrt(r2)
+                    rr = max(r2, 1e-12)
+                    wz = dz * dz / rr
                     if with_r:
-                        pv, dr, dR, ds = _lookup(tab, inv_step, r, R, s)
+                        pv, dr, dR, ds, dw = _lookup(tab, inv_step, r, wz, R, s)
                         jR = D * dR
-                    else:  # centre columns only: one interpolation
-                        dr = _lookup_dr(tab, inv_step, r, R, s)
+                    else:  # centre columns only
+                        dr, dw = _lookup_dr(tab, inv_step, r, wz, R, s)
                         jR = 0.0
                     f = -D * dr / max(r, 1e-6)   # d model / d c = D dP/dr (c - x) / r
-                    jz = f * dz
-                    jy = f * dy
-                    jx = f * dx
+                    # + D dP/dw dw/dc with w = dz^2 / r^2
+                    fw = 2.0 * D * dw / rr
+                    jz = f * dz - fw * dz * (1.0 - wz)
+                    jy = f * dy + fw * wz * dy
+                    jx = f * dx + fw * wz * dx
                     h00 += jz * jz
                     h01 += jz * jy
                     h02 += jz * jx
@@ -376,12 +525,16 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
 
 
 
-def _table_for(radii, s):
-    """Radial table for a common radius; an empty table (exact profile) otherwise."""
+def _table_for(radii, s, psf=None):
+    """Radial table for a common radius (isotropic Gaussian, or ``psf.table`` for a
+    :class:`~xct2kg.detect.psf.PointSpread`); an empty table (exact isotropic profile) for
+    per-grain radii."""
     radii = np.asarray(radii, dtype=np.float64)
     if radii.size and np.all(radii == radii[0]):
+        if psf is not None and not psf.isotropic_gaussian:
+            return psf.table(float(radii[0]), float(s), _TAB_STEP)
         return _make_table(float(radii[0]), float(s), _TAB_STEP)
-    return np.empty((0, 4))
+    return np.empty((1, 0, 5))
 
 
 def _nslab(n0):
@@ -446,3 +599,70 @@ def _divide_visible(score, fz, fy, fx, fmin):
                 elif f < 0.999:
                     score[k, j, i] /= f
 
+
+
+# =========================================================================== learned profile
+
+@njit(cache=True, parallel=True)
+def _profile_sums_kernel(img, S, cen, rad, s, alive, a, b, tab, inv_step, wmask, t0, dt, nt,
+                         nbins):
+    """Binned sums of each grain's own profile ``y = (I - b) / (a - b) - (S - P_p)`` by
+    ``t = (r - R_p) / s`` (linear weights, bins ``t0 + k dt``) and direction bin
+    ``int(w nbins)``, ``w = dz^2 / r^2``. Returns (sum y, sum weight), each (nbins, nt)."""
+    n0, n1, n2 = img.shape
+    npart = cen.shape[0]
+    nchunk = max(1, min(npart, 4 * numba.get_num_threads()))
+    acc = np.zeros((nchunk, nbins, nt))
+    cnt = np.zeros((nchunk, nbins, nt))
+    use_mask = wmask.shape[0] == n0
+    inv_d = 1.0 / (a - b)
+    tmax = t0 + (nt - 1) * dt
+    for ch in prange(nchunk):
+        p0 = (npart * ch) // nchunk
+        p1 = (npart * (ch + 1)) // nchunk
+        for p in range(p0, p1):
+            if not alive[p]:
+                continue
+            cz = cen[p, 0]
+            cy = cen[p, 1]
+            cx = cen[p, 2]
+            R = rad[p]
+            lo = R + t0 * s
+            hi = R + tmax * s
+            lo2 = lo * lo if lo > 0.0 else -1.0
+            hi2 = hi * hi
+            k0, k1 = _span(cz, hi, n0)
+            j0, j1 = _span(cy, hi, n1)
+            for k in range(k0, k1 + 1):
+                dz = k - cz
+                for j in range(j0, j1 + 1):
+                    dy = j - cy
+                    d2 = dz * dz + dy * dy
+                    if d2 >= hi2:
+                        continue
+                    h = math.sqrt(hi2 - d2)
+                    i0, i1 = _span(cx, h, n2)
+                    for i in range(i0, i1 + 1):
+                        if use_mask and wmask[k, j, i] == 0:
+                            continue
+                        dx = i - cx
+                        r2 = d2 + dx * dx
+                        if r2 < lo2:
+                            continue
+                        r = math.sqrt(r2)
+                        wz = dz * dz / max(r2, 1e-12)
+                        own = _lookup_p(tab, inv_step, r, wz, R, s)
+                        y = (float(img[k, j, i]) - b) * inv_d - float(S[k, j, i]) + own
+                        x = ((r - R) / s - t0) / dt
+                        u = int(math.floor(x))
+                        f = x - u
+                        q = int(wz * nbins)
+                        if q > nbins - 1:
+                            q = nbins - 1
+                        if u >= 0 and u < nt:
+                            acc[ch, q, u] += (1.0 - f) * y
+                            cnt[ch, q, u] += 1.0 - f
+                        if u + 1 >= 0 and u + 1 < nt:
+                            acc[ch, q, u + 1] += f * y
+                            cnt[ch, q, u + 1] += f
+    return acc.sum(axis=0), cnt.sum(axis=0)

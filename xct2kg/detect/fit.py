@@ -148,7 +148,7 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
            fit_global: bool = True, max_iter: int = 30, tol: float = 5e-3,
            levels=(0.0, 1.0), levels_first: bool = True, final: bool = True,
-           exclude=None, progress=None) -> Fit:
+           exclude=None, psf=None, progress=None) -> Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -181,6 +181,10 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     exclude : (nz, ny, nx) bool, optional
         True for voxels to leave out of the fit (an unmodelled phase such as a container:
         :func:`~xct2kg.detect.levels.unmodelled_mask`).
+    psf : :class:`~xct2kg.detect.psf.PointSpread`, optional
+        A point spread other than the isotropic Gaussian (anisotropic or learned; used with
+        a common radius, per-grain radii fall back to the isotropic Gaussian); ``s`` is
+        then its in-plane width.
     progress : callable, optional
         Called as ``progress(iteration, largest_step, n_moving)`` after each iteration.
 
@@ -229,7 +233,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     active = alive.copy()
     adjacency = None
     for it in range(1, max_iter + 1):
-        tab = _table_for(rad, s)
+        tab = _table_for(rad, s, psf)
         if frozen:
             if S is None:
                 S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
@@ -279,7 +283,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         if frozen:
             moved = (smax > 0) & was_alive
             _update_model_kernel(S, old_cen, cen, rad, s, moved | (was_alive & ~alive),
-                                 moved & alive, nslab, _table_for(rad, s), inv_step)
+                                 moved & alive, nslab, _table_for(rad, s, psf), inv_step)
             # next: grains still moving and their neighbours
             big = (smax > 0.25 * tol) & alive
             active = big | ((adjacency @ big.astype(np.float64)) > 0)
@@ -299,7 +303,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
                    radius_std=float("nan"), s_std=float("nan"),
                    centre_std=np.full((npart, 3), np.nan), masked=nan.copy())
     # final quality pass at the converged parameters
-    tab = _table_for(rad, s)
+    tab = _table_for(rad, s, psf)
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
                                  wmask, gmask)
     nv = gsum[0]

@@ -61,7 +61,7 @@ def sphere_profile(r, radius, s):
     return 0.5 * (erf(u) + erf(v)) + s / (r * _SQRT2PI) * (np.exp(-v * v) - np.exp(-u * u))
 
 
-def render_model(shape, centres, radii, s, levels=(0.0, 1.0)) -> np.ndarray:
+def render_model(shape, centres, radii, s, levels=(0.0, 1.0), psf=None) -> np.ndarray:
     """Evaluate the forward model ``b + (a - b) * sum_i P(|x - c_i|; R_i, s)`` on a grid.
 
     Parameters
@@ -76,6 +76,9 @@ def render_model(shape, centres, radii, s, levels=(0.0, 1.0)) -> np.ndarray:
         image).
     levels : (b, a)
         Void and grain levels.
+    psf : :class:`~xct2kg.detect.psf.PointSpread`, optional
+        Anisotropic or learned point spread (``s`` its in-plane width); default the
+        isotropic Gaussian.
 
     Returns
     -------
@@ -84,7 +87,7 @@ def render_model(shape, centres, radii, s, levels=(0.0, 1.0)) -> np.ndarray:
     centres = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
     radii = np.broadcast_to(np.asarray(radii, dtype=np.float64), (centres.shape[0],)).copy()
     alive = np.ones(centres.shape[0], np.bool_)
-    tab = _table_for(radii, float(s))
+    tab = _table_for(radii, float(s), psf)
     S = _model_kernel(int(shape[0]), int(shape[1]), int(shape[2]), centres, radii, float(s),
                       alive, _nslab(int(shape[0])), tab, 1.0 / _TAB_STEP)
     b, a = levels
