@@ -27,17 +27,14 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    import argparse
     import json
     import sys
     import time
     from pathlib import Path
 
-
+    from ..analyse import analyse
     from ..errors import InputError
     from ..io import atomic_dir, write_json
-    from .analyse import analyse
-    from .detect import run_detection
 
     if not 20 <= args.n <= 20000:
         raise InputError(f"--n must be between 20 and 20000, got {args.n}")
@@ -65,20 +62,16 @@ def run(args) -> int:
             f"{plan.voxels_per_diameter:.3f} voxels, blur {args.blur}, SNR {args.snr} "
             f"({time.perf_counter() - t0:.1f} s)")
         # 3. detect + stats, exactly as 'xct2kg analyse stack.tif --diameter auto'
-        t0 = time.perf_counter()
-        ns = argparse.Namespace(stack=str(stack), stack_label=str(Path(args.out) / "stack.tif"),
-                                diameter="auto", blur=None,
-                                fit_radius=False, crop=None, threshold=None, fft="auto",
-                                quiet=True, margin=args.margin, laguerre=False,
-                                bootstrap=1000, seed=args.seed)
-        det, pk, volume = run_detection(ns)
-        t_det = time.perf_counter() - t0
-        summary = analyse(ns, det, pk, volume, tmp / "analysis", progress=False)
+        result = analyse(stack, "auto", margin=args.margin, seed=args.seed,
+                         out=tmp / "analysis", label=str(Path(args.out) / "stack.tif"))
+        det, summary = result.detection, result.summary
+        t_det = det.info["seconds"]
+        volume_shape = det.shape
         # 4. compare with the truth (every rendered sphere, periodic images included)
         d = plan.voxels_per_diameter
         from synthetic.score import score_detection
 
-        sc = score_detection(det.centres[det.inside], plan.centres_zyx, volume.shape, d)
+        sc = score_detection(det.centres[det.inside], plan.centres_zyx, volume_shape, d)
         from ..detect import cramer_rao_rms
 
         res = {
@@ -88,7 +81,7 @@ def run(args) -> int:
             "d_contact_peak_voxels": det.info.get("diameter_gr"),
             "found": sc["n_found"], "needed": sc["n_needed"],
             "false_positives": sc["false_pos"],
-            "rms_centre_error_d": sc["rms_inner"], "n_rms": sc["n_inner"],
+            "rms_centre_error_d": sc["rms3d_inner"], "n_rms": sc["n_inner"],
             "cramer_rao_isolated_d": cramer_rao_rms(d, args.blur, args.snr),
             "detect_seconds": t_det,
             "k": summary.get("k"), "k_ci95": summary.get("k_ci95"),
@@ -103,7 +96,7 @@ def run(args) -> int:
     print(f"  detection: {res['found']}/{res['needed']} grains found, "
           f"{res['false_positives']} false positives, d fitted {det.diameter:.3f} "
           f"+- {det.diameter_std:.3f} voxels (true {d:.3f}), in {t_det:.1f} s")
-    print(f"  centre error: RMS {res['rms_centre_error_d']:.5f} d over {res['n_rms']} grains "
+    print(f"  centre error: 3-D RMS {res['rms_centre_error_d']:.5f} d over {res['n_rms']} grains "
           f">= d from the faces "
           f"(Cramer-Rao bound of an isolated sphere {res['cramer_rao_isolated_d']:.5f} d)")
     k = res["k"]
