@@ -178,7 +178,7 @@ def read_volume(path, crop=None, *, lazy: bool = False) -> Stack:
 def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  fit_radius: bool = False, threshold: float | None = None, backend=None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
-                 progress: bool = False):
+                 container: bool = True, psf: str = "gaussian", progress: bool = False):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -199,6 +199,13 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         For ``chunk_slices``.
     label : str, optional
         Name of the stack recorded in the packing's metadata (default the path).
+    psf : str
+        Point spread of the model (see :func:`xct2kg.detect.detect`; whole-volume only).
+    container : bool
+        Look for a tube, its floor and the free surface of the pile
+        (:func:`xct2kg.detect.container.find_container`); where one is found wholly in view
+        the packing's domain is that ``cylinder`` (so ``stats`` keeps the interior) and
+        ``metadata["container"]`` describes it.
     progress : bool
         Progress messages on stderr.
 
@@ -208,7 +215,7 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         Voxel units, centres z, y, x of the (cropped) volume.
     packing : :class:`~xct2kg.packing.Packing`
         Grains centred inside the volume, x, y, z in voxels of the whole stack; the detection
-        figures in ``metadata["detection"]``.
+        figures in ``metadata["detection"]``; the domain the volume's box, or the tube.
 
     Raises
     ------
@@ -251,7 +258,7 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                              blur=1.0 if blur is None else blur, fit_radius=fit_radius,
                              threshold=threshold, backend=backend, progress=progress)
     else:
-        det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius,
+        det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius, psf=psf,
                      threshold=threshold, backend=backend, progress=progress)
     crop_zyx = meta.get("crop_zyx")
     pk = det.to_packing(voxel_size=st.voxel_size, metadata={
@@ -262,19 +269,61 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
            "void_level": det.void_level, "grain_level": det.grain_level,
            "noise": det.noise, "n_outside_fitted": int((~det.inside).sum())},
         "stack_units": meta.get("units")})
+    cyl = _find_tube(arr, det, progress) if container else None
+    if cyl is not None:
+        # the domain holds every centre (a packing's rule): glued wall beads centred in the
+        # wall and beads above the free surface widen it; the measured values stay in
+        # metadata["container"]
+        from dataclasses import replace
+
+        xyz = np.asarray(pk.positions)
+        rho = np.hypot(xyz[:, 0] - cyl.center_yx[1], xyz[:, 1] - cyl.center_yx[0])
+        eps = 1e-6 * max(arr.shape)
+        dom = replace(cyl, radius=max(cyl.radius, float(rho.max()) + eps),
+                      z_min=min(cyl.z_min, float(xyz[:, 2].min()) - eps),
+                      z_max=max(cyl.z_max, float(xyz[:, 2].max()) + eps))
+        pk = pk.replace(domain=dom.to_cylinder(),
+                        metadata=dict(pk.metadata, container=cyl.to_dict()))
     if crop_zyx:
+        from .packing import Cylinder
+
         shift = np.array([lo for lo, _ in crop_zyx], float)[::-1]  # x, y, z
-        pk = pk.replace(positions=pk.positions + shift,
-                        domain=Box(np.asarray(pk.domain.lower) + shift,
-                                   np.asarray(pk.domain.upper) + shift))
+        dom = pk.domain
+        dom = Cylinder(np.asarray(dom.center) + shift[:2], dom.radius, dom.z_min + shift[2],
+                       dom.z_max + shift[2]) if cyl is not None else \
+            Box(np.asarray(dom.lower) + shift, np.asarray(dom.upper) + shift)
+        pk = pk.replace(positions=pk.positions + shift, domain=dom)
     return det, pk
+
+
+def _find_tube(arr, det, progress):
+    """The container (:func:`~xct2kg.detect.container.find_container`) where it lies wholly
+    within the volume's x-y faces, clipped in z to the volume; else None."""
+    from .detect.container import find_container
+
+    nz, ny, nx = arr.shape
+    c = find_container(arr, det.centres[det.inside], det.diameter,
+                       (det.void_level, det.grain_level))
+    if c is None:
+        return None
+    cy, cx = c.center_yx
+    if min(cy + 0.5, cx + 0.5, ny - 0.5 - cy, nx - 0.5 - cx) < c.radius:
+        return None
+    from dataclasses import replace
+
+    c = replace(c, z_min=max(c.z_min, -0.5), z_max=min(c.z_max, nz - 0.5))
+    if progress:
+        print(f"detect: tube axis (y, x) ({cy:.2f}, {cx:.2f}), inner radius {c.radius:.2f}, "
+              f"z {c.z_min:.1f} - {c.z_max:.1f} voxels", file=sys.stderr)
+    return c
 
 
 def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             fit_radius: bool = False, threshold: float | None = None, backend=None,
             chunk_slices: int | None = None, scheduler="threads", margin: float = 2.0,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
-            label=None, progress: bool = False) -> Analysis:
+            label=None, psf: str = "gaussian", container: bool = True,
+            progress: bool = False) -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
 
     Parameters
@@ -282,10 +331,11 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     volume : path-like, :class:`~xct2kg.stack.Stack` or (nz, ny, nx) array
     diameter : float or "auto"
         Bead diameter, voxels.
-    crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label :
+    crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container :
         See :func:`detect_stack`.
     margin : float
-        Leave out cells within this many diameters of the volume faces.
+        Leave out cells within this many diameters of the domain's boundary: the volume
+        faces, or the tube, floor and free surface where ``container`` finds them.
     laguerre : bool
         Radical tessellation from the fitted radii (with ``fit_radius``).
     n_boot, seed : int
@@ -317,7 +367,8 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
         crop = None
     det, pk = detect_stack(volume, diameter, crop=crop, blur=blur, fit_radius=fit_radius,
                            threshold=threshold, backend=backend, chunk_slices=chunk_slices,
-                           scheduler=scheduler, label=label, progress=progress)
+                           scheduler=scheduler, label=label, psf=psf, container=container,
+                           progress=progress)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
     cells, summary = compute_stats(pk, diameter=det.diameter, laguerre=laguerre,

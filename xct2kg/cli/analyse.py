@@ -37,7 +37,8 @@ def run(args) -> int:
                   backend=None if args.fft == "auto" else args.fft,
                   chunk_slices=args.chunk_slices, scheduler=args.scheduler,
                   margin=args.margin, laguerre=args.laguerre, n_boot=args.bootstrap,
-                  seed=args.seed, out=args.out, progress=not args.quiet)
+                  seed=args.seed, out=args.out, psf=args.psf,
+                  container=not args.no_container, progress=not args.quiet)
     det, summary = res.detection, res.summary
     print(summary_line(det))
     keys = ("n_cells", "n_used", "diameter", "phi", "k", "k_ci95", "k_mle", "dk_dlnd")

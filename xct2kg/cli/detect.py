@@ -12,6 +12,15 @@ def add_common(p):
     p.add_argument("--blur", type=float, default=None,
                    help="starting PSF sigma in voxels (fitted; default 1)")
     p.add_argument("--fit-radius", action="store_true", help="fit one radius per grain")
+    p.add_argument("--psf", choices=("gaussian", "auto", "anisotropic", "learned"),
+                   default="gaussian",
+                   help="point spread of the model: isotropic Gaussian (default); auto = "
+                        "measure the z/in-plane blur ratio and refit if it is not 1; "
+                        "anisotropic = always; learned = the edge profile learned from the "
+                        "data (FBP overshoot)")
+    p.add_argument("--no-container", action="store_true",
+                   help="do not look for a tube (axis, radius, floor, free surface); by "
+                        "default a tube found in view becomes the table's cylinder domain")
     p.add_argument("--crop", metavar="Z0:Z1,Y0:Y1,X0:X1",
                    help="detect in this sub-volume only (voxel index ranges, Python style)")
     p.add_argument("--threshold", type=float, help="correlation threshold (default adaptive)")
@@ -57,6 +66,7 @@ def run(args) -> int:
 
     vol = read_volume(args.stack, args.crop, lazy=bool(args.chunk_slices))
     det, pk = detect_stack(vol, args.diameter, blur=args.blur, fit_radius=args.fit_radius,
+                           psf=args.psf, container=not args.no_container,
                            threshold=args.threshold,
                            backend=None if args.fft == "auto" else args.fft,
                            chunk_slices=args.chunk_slices, scheduler=args.scheduler,

@@ -161,6 +161,13 @@ def _make_table_aniso(R, s, ratio, nw, step, xg, wg):
 
 
 @njit(cache=True)
+def _bil(tab, q, k, c, c00, c01, c10, c11):
+    """Bilinear combination of column c at rows (q, k), (q, k + 1), (q + 1, k), (q + 1, k + 1)."""
+    return (c00 * tab[q, k, c] + c01 * tab[q, k + 1, c] + c10 * tab[q + 1, k, c]
+            + c11 * tab[q + 1, k + 1, c])
+
+
+@njit(cache=True)
 def _lookup(tab, inv_step, r, w, R, s):
     """P, dP/dr, dP/dR, dP/ds, dP/dw at (r, w): interpolated from ``tab`` or, if it is
     empty, the exact isotropic profile."""
@@ -188,11 +195,11 @@ def _lookup(tab, inv_step, r, w, R, s):
     c01 = f * (1.0 - h)
     c10 = g * h
     c11 = f * h
-    o0 = c00 * tab[q, k, 0] + c01 * tab[q, k + 1, 0] + c10 * tab[q + 1, k, 0] + c11 * tab[q + 1, k + 1, 0]
-    o1 = c00 * tab[q, k, 1] + c01 * tab[q, k + 1, 1] + c10 * tab[q + 1, k, 1] + c11 * tab[q + 1, k + 1, 1]
-    o2 = c00 * tab[q, k, 2] + c01 * tab[q, k + 1, 2] + c10 * tab[q + 1, k, 2] + c11 * tab[q + 1, k + 1, 2]
-    o3 = c00 * tab[q, k, 3] + c01 * tab[q, k + 1, 3] + c10 * tab[q + 1, k, 3] + c11 * tab[q + 1, k + 1, 3]
-    o4 = c00 * tab[q, k, 4] + c01 * tab[q, k + 1, 4] + c10 * tab[q + 1, k, 4] + c11 * tab[q + 1, k + 1, 4]
+    o0 = _bil(tab, q, k, 0, c00, c01, c10, c11)
+    o1 = _bil(tab, q, k, 1, c00, c01, c10, c11)
+    o2 = _bil(tab, q, k, 2, c00, c01, c10, c11)
+    o3 = _bil(tab, q, k, 3, c00, c01, c10, c11)
+    o4 = _bil(tab, q, k, 4, c00, c01, c10, c11)
     return o0, o1, o2, o3, o4
 
 
@@ -219,8 +226,8 @@ def _lookup_dr(tab, inv_step, r, w, R, s):
     c01 = f * (1.0 - h)
     c10 = (1.0 - f) * h
     c11 = f * h
-    o1 = c00 * tab[q, k, 1] + c01 * tab[q, k + 1, 1] + c10 * tab[q + 1, k, 1] + c11 * tab[q + 1, k + 1, 1]
-    o4 = c00 * tab[q, k, 4] + c01 * tab[q, k + 1, 4] + c10 * tab[q + 1, k, 4] + c11 * tab[q + 1, k + 1, 4]
+    o1 = _bil(tab, q, k, 1, c00, c01, c10, c11)
+    o4 = _bil(tab, q, k, 4, c00, c01, c10, c11)
     return o1, o4
 
 

@@ -141,7 +141,7 @@ class Detection:
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
            levels=None, threshold=None, max_iter: int = 30, tol: float = 5e-3,
            residual_pass: bool = True, mask_unmodelled: bool = True, backend=None,
-           progress: bool = False) -> Detection:
+           psf: str = "gaussian", progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -175,6 +175,12 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         ``<cache>/fft_backend.json``. With pyFFTW every new FFT shape is also planned once
         (up to 2 s per direction; kept as FFTW wisdom). Name a backend, or set
         ``XCT2KG_FFT_BACKEND``, to skip the measurement.
+    psf : {"gaussian", "auto", "anisotropic", "learned"}
+        Point spread of the model (:func:`~.psf.fit_point_spread`): the isotropic Gaussian;
+        ``auto`` measures the z/in-plane width ratio from the grains' edge profiles and
+        refits with an anisotropic Gaussian where it differs from 1; ``anisotropic`` always
+        does; ``learned`` refits with the tabulated edge profile learned from the data (FBP
+        overshoot, filter blur). ``info["psf"]`` describes the result.
     progress : bool
         Print stages to stderr.
 
@@ -270,6 +276,21 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                      max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
                      levels_first=False, exclude=bad)
         log(f"masked refit: {fit.n_iter} iterations, converged={fit.converged}")
+    if psf != "gaussian" and not fit_radius:
+        from .psf import fit_point_spread
+
+        excl = bad
+
+        def _refit(f, p):
+            # every grain of the fit, in order (a dropped one drops again): the per-grain
+            # arrays stay aligned
+            return refine(norm, f.centres, float(np.median(f.radii[f.alive])),
+                          blur=psf_sigma(f.s, 0.01), max_iter=max_iter, tol=tol,
+                          levels=(f.void, f.grain), levels_first=False, exclude=excl, psf=p)
+
+        fit, _, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl, log=log)
+        info.update(pinfo)
+        del excl, _refit
     del bad
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive

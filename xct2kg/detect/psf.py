@@ -141,10 +141,13 @@ class PointSpread:
 
     def to_dict(self, s: float) -> dict:
         """JSON-ready description for the sidecar (widths in voxels)."""
+        from .model import psf_sigma
+
         out = {"kind": "learned" if self.is_learned else
                ("gaussian" if self.ratio == 1.0 else "anisotropic_gaussian"),
                "ratio_z": self.ratio, "model_width_z": self.ratio * float(s),
-               "model_width_xy": float(s)}
+               "model_width_xy": float(s), "blur_z": psf_sigma(self.ratio * float(s)),
+               "blur_xy": psf_sigma(float(s))}
         if self.is_learned:
             out["direction_bins_cos2"] = [float(v) for v in self.w]
         return out
@@ -265,7 +268,6 @@ def _clean(learned: dict, ratio: float) -> PointSpread:
     t = learned["t"]
     prof = learned["profile"].copy()
     cnt = learned["count"]
-    nt = len(t)
     # bins with few samples (the far ends): the neighbouring well-sampled value
     for b in range(prof.shape[0]):
         good = cnt[b] > 0.2 * np.median(cnt[b][cnt[b] > 0])

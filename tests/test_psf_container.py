@@ -1,0 +1,170 @@
+"""Point spreads that are not an isotropic Gaussian, and the container found from the image
+(issue 12, items 2 and 3).
+
+Anisotropic volumes are crops of the LS packing rendered with a Gaussian blur of 2 voxels
+along z and 1 in-plane (``tests._common.make_case``). The renderer blurs with a reflecting
+boundary, which no forward model of an unbounded scene reproduces within 4 sigma of a face,
+so the fits here leave out the voxels within 9 (z) and 5 (y, x) voxels of the faces; the
+grains themselves are all fitted.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from synthetic.score import score_detection
+from tests._common import make_case
+from xct2kg.detect import detect, refine, render_model
+from xct2kg.detect.psf import PointSpread, fit_point_spread, learn_profile, width_ratio
+
+D = 12.0
+BLUR_ANISO = (2.0, 1.0, 1.0)
+#: model widths (blur^2 + 1/12 per axis) of BLUR_ANISO: z over in-plane
+RATIO_TRUE = math.sqrt(4 + 1 / 12) / math.sqrt(1 + 1 / 12)
+#: the issue's target: centres within 2x the isotropic error on z-blur-2x volumes
+TARGET_ANISO_OVER_ISO = 2.0
+#: the anisotropic table against the renderer, noise-free, true centres (measured 0.0015 of
+#: the contrast; the isotropic model's best width leaves 0.058)
+TOL_MODEL_RMS = 0.004
+
+
+def _face_mask(shape):
+    ex = np.zeros(shape, bool)
+    ex[:9] = ex[-9:] = True
+    ex[:, :5] = ex[:, -5:] = True
+    ex[:, :, :5] = ex[:, :, -5:] = True
+    return ex
+
+
+@pytest.fixture(scope="module")
+def aniso_case():
+    return make_case(48, D, BLUR_ANISO, 1000.0)
+
+
+def test_anisotropic_table_matches_renderer(aniso_case):
+    vol, truth = aniso_case
+    inner = (slice(9, -9), slice(9, -9), slice(9, -9))
+    s_xy = math.sqrt(1 + 1 / 12)
+    m_aniso = render_model(vol.shape, truth, 0.5 * D, s_xy,
+                           psf=PointSpread.anisotropic(RATIO_TRUE))
+    m_iso = render_model(vol.shape, truth, 0.5 * D, math.sqrt(2.5 + 1 / 12))
+    e_aniso = float(np.sqrt(((vol - m_aniso)[inner] ** 2).mean()))
+    e_iso = float(np.sqrt(((vol - m_iso)[inner] ** 2).mean()))
+    print(f"\nmodel rms vs renderer: anisotropic {e_aniso:.4f}, isotropic {e_iso:.4f}")
+    assert e_aniso < TOL_MODEL_RMS
+    assert e_iso > 10 * e_aniso
+
+
+def test_table_derivatives_match_differences():
+    R, s, h = 6.0, 1.04, 1e-4
+    for ratio in (1.9, 0.6):
+        p = PointSpread.anisotropic(ratio)
+        t = p.table(R, s)
+        for col, (a, b) in ((3, (p.table(R, s + h), p.table(R, s - h))),
+                            (2, (p.table(R + h, s), p.table(R - h, s)))):
+            m = min(a.shape[1], b.shape[1], t.shape[1]) - 2
+            num = (a[:, :m, 0] - b[:, :m, 0]) / (2 * h)
+            assert np.abs(num - t[:, :m, col]).max() < 1e-5 * np.abs(num).max()
+
+
+def test_ratio_measured_on_isotropic_volume_is_one():
+    vol, truth = make_case(48, D, 1.0, 1000.0)
+    ex = _face_mask(vol.shape)
+    fit = refine(vol, truth, 0.5 * D, blur=1.0, exclude=ex)
+    ratio, s = width_ratio(learn_profile(vol, fit, exclude=ex), 0.5 * D)
+    print(f"\nisotropic volume: measured z/in-plane ratio {ratio:.4f}, width {s:.4f}")
+    assert ratio == pytest.approx(1.0, abs=0.03)  # 3 %: well inside RATIO_MIN_CHANGE
+
+
+def test_anisotropic_centres_within_2x_isotropic():
+    errs = {}
+    for blur in ((1.0, 1.0, 1.0), BLUR_ANISO):
+        vol, truth = make_case(64, D, blur, 10.0)
+        det = detect(vol, D)
+        ex = _face_mask(vol.shape)
+        fit = refine(vol, det.centres, 0.5 * D, blur=1.0, levels_first=False, exclude=ex)
+
+        def refit(f, p, vol=vol, ex=ex):
+            return refine(vol, f.centres, float(f.radii[0]), blur=max(f.blur, 0.1),
+                          levels=(f.void, f.grain), levels_first=False, psf=p, exclude=ex)
+
+        iso = score_detection(fit.centres, truth, vol.shape, D)["rms3d_inner"]
+        f2, psf, info = fit_point_spread(vol, fit, refit, kind="auto", exclude=ex)
+        auto = score_detection(f2.centres, truth, vol.shape, D)["rms3d_inner"]
+        errs[blur] = (iso, auto, psf.ratio, 2 * float(f2.radii[0]))
+        print(f"\nblur {blur}: isotropic model {iso:.5f} d, auto {auto:.5f} d, "
+              f"ratio {psf.ratio:.3f} (true {RATIO_TRUE if blur == BLUR_ANISO else 1:.3f}), "
+              f"d {2 * float(f2.radii[0]):.3f}")
+    iso_ref = errs[(1.0, 1.0, 1.0)][1]
+    iso_model, aniso_model, ratio, diam = errs[BLUR_ANISO]
+    assert errs[(1.0, 1.0, 1.0)][2] == 1.0          # isotropic: no refit
+    assert aniso_model <= TARGET_ANISO_OVER_ISO * iso_ref
+    assert iso_model > TARGET_ANISO_OVER_ISO * iso_ref  # the isotropic model fails it
+    assert ratio == pytest.approx(RATIO_TRUE, rel=0.1)  # 10 %: two refits from 1.0
+    assert diam == pytest.approx(D, rel=0.01)
+
+
+# ----------------------------------------------------------------------------- container
+
+def _tube_scan():
+    """A small DEM-free tube: random non-overlapping beads (d = 10 voxels) in a PMMA tube
+    with a floor, scanned (parallel beam, beam hardening, Poisson, Hann FBP)."""
+    from synthetic import render as R
+    from synthetic import scanner as S
+    from xct2kg.packing import Cylinder, Packing
+
+    rng = np.random.default_rng(3)
+    Rt, H = 3.2, 3.0  # tube radius and fill height, bead diameters
+    pts = []
+    for _ in range(20000):
+        p = np.r_[rng.uniform(-Rt + 0.5, Rt - 0.5, 2), rng.uniform(0.5, H - 0.5)]
+        if np.hypot(p[0], p[1]) > Rt - 0.5:
+            continue
+        if all(np.sum((p - q) ** 2) >= 1.0 for q in pts):
+            pts.append(p)
+    pos = np.array(pts)
+    pk = Packing(pos, 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H), units="mm", diameter=1.0)
+    plan = R.plan_render(pk, 10, wall_thickness=0.3, margin=1.0)
+    sc = S.Scanner(S.Beam.two_energy(0.02, 3.0), flux=2e3, gain_error=0.003,
+                   detector_blur=0.5, filter="hann")
+    vol = S.scan(plan, sc, seed=5)
+    truth = np.asarray(plan.truth_xyz)[:, ::-1]
+    return vol, truth, plan
+
+
+#: axis within 0.5 voxel: the issue's brief; radius within 1.5 %: the glued or touching
+#: beads at the wall smear the inner edge of the wall ring (measured -0.7 % on pour_d12,
+#: -1.0 % on small_d12 with detected centres)
+TOL_AXIS = 0.5
+TOL_RADIUS = 0.015
+
+
+def test_container_found_from_the_image():
+    from xct2kg.detect.container import find_container
+
+    vol, truth, plan = _tube_scan()
+    info = plan.container
+    grey = vol.astype(np.float64)
+    # levels from the scan itself: void and grain medians at the true centres / far from
+    # beads (what the detector's fit provides)
+    zyx = np.round(truth).astype(int)
+    ok = np.all((zyx >= 0) & (zyx < np.array(vol.shape)), axis=1)
+    grain = float(np.median(grey[tuple(zyx[ok].T)]))
+    c = find_container(vol, truth[ok], 10.0, (float(np.percentile(grey[grey > 0], 5)), grain))
+    assert c is not None
+    cy, cx = info["center_yx"]
+    print(f"\ntube: axis ({c.center_yx[0]:.3f}, {c.center_yx[1]:.3f}) vs ({cy:.3f}, {cx:.3f}),"
+          f" radius {c.radius:.3f} vs {info['r_in']:.3f}, floor {c.z_min:.2f} vs "
+          f"{info['z_in']:.2f}, surface {c.z_max:.2f} (tube top {info['z_top']:.2f})")
+    assert math.hypot(c.center_yx[0] - cy, c.center_yx[1] - cx) < TOL_AXIS
+    assert c.radius == pytest.approx(info["r_in"], rel=TOL_RADIUS)
+    assert c.z_min == pytest.approx(info["z_in"], abs=1.0)
+    assert c.z_max < info["z_top"] + 0.5
+
+
+def test_no_container_in_a_box_render():
+    from xct2kg.detect.container import find_container
+
+    vol, truth = make_case(48, D, 1.0, 10.0)
+    assert find_container(vol, truth, D, (0.0, 1.0)) is None
