@@ -77,6 +77,23 @@ def test_ratio_measured_on_isotropic_volume_is_one():
     assert ratio == pytest.approx(1.0, abs=0.03)  # 3 %: well inside RATIO_MIN_CHANGE
 
 
+def test_anisotropic_model_fixes_the_centres(aniso_case):
+    """Fast: from perturbed true centres, the anisotropic model at the true ratio recovers
+    the centres of a (noise-free) z-blurred volume; the isotropic model does not."""
+    vol, truth = aniso_case
+    ex = _face_mask(vol.shape)
+    start = truth + np.random.default_rng(1).normal(0, 0.3, truth.shape)
+    rms = {}
+    for name, psf in (("iso", None), ("aniso", PointSpread.anisotropic(RATIO_TRUE))):
+        f = refine(vol, start, 0.5 * D, blur=1.0, exclude=ex, psf=psf)
+        rms[name] = score_detection(f.centres, truth, vol.shape, D)["rms3d_inner"]
+    print(f"\nnoise-free z-blur 2x: isotropic model {rms['iso']:.5f} d, anisotropic "
+          f"{rms['aniso']:.5f} d")
+    assert rms["aniso"] < 0.001          # measured 0.00023 d at 64^3
+    assert rms["iso"] > 10 * rms["aniso"]
+
+
+@pytest.mark.slow
 def test_anisotropic_centres_within_2x_isotropic():
     errs = {}
     for blur in ((1.0, 1.0, 1.0), BLUR_ANISO):
