@@ -178,7 +178,8 @@ def read_volume(path, crop=None, *, lazy: bool = False) -> Stack:
 def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  fit_radius: bool = False, threshold: float | None = None, backend=None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
-                 container: bool = True, psf: str = "gaussian", progress: bool = False):
+                 container: bool = True, psf: str = "gaussian", voxel_size=None,
+                 units: str | None = None, progress: bool = False):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -201,6 +202,13 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         Name of the stack recorded in the packing's metadata (default the path).
     psf : str
         Point spread of the model (see :func:`xct2kg.detect.detect`; whole-volume only).
+    voxel_size : "dz,dy,dx" or (dz, dy, dx), optional
+        Voxel edges in physical units: the stack is resampled to cubic voxels of the
+        smallest edge for detection (:mod:`xct2kg.detect.voxels`; ``diameter`` is then in
+        those voxels), and the packing is written in physical units ``units`` (default the
+        stack's, else "mm") with ``voxel_size`` in its sidecar. Whole-volume only.
+    units : str, optional
+        With ``voxel_size``: the units of its numbers ("mm" or "m").
     container : bool
         Look for a tube, its floor and the free surface of the pile
         (:func:`xct2kg.detect.container.find_container`); where one is found wholly in view
@@ -249,6 +257,21 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         mode = f", slabs of {chunk_slices} slices ({scheduler})" if chunk_slices else ""
         print(f"detect: {name} {'x'.join(map(str, arr.shape))} {arr.dtype}{mode}",
               file=sys.stderr)
+    vsize = None
+    if voxel_size is not None:
+        from .detect.voxels import parse_voxel_size, resample_isotropic
+
+        vsize = parse_voxel_size(voxel_size)
+        if chunk_slices:
+            raise InputError("--voxel-size works on the whole volume; drop --chunk-slices")
+        units = units or (meta.get("units") if meta.get("units") in ("mm", "m") else "mm")
+        if units not in ("mm", "m"):
+            raise InputError(f"voxel-size units must be mm or m, got {units!r}")
+        stack_shape = tuple(arr.shape)
+        arr, h_iso = resample_isotropic(arr, vsize)
+        if progress:
+            print(f"detect: resampled to cubic voxels of {h_iso:g} {units}: "
+                  f"{'x'.join(map(str, arr.shape))}", file=sys.stderr)
     if chunk_slices:
         source = arr
         if scheduler == "processes" and meta.get("path") and Path(meta["path"]).is_file() \
@@ -261,7 +284,7 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius, psf=psf,
                      threshold=threshold, backend=backend, progress=progress)
     crop_zyx = meta.get("crop_zyx")
-    pk = det.to_packing(voxel_size=st.voxel_size, metadata={
+    pk = det.to_packing(voxel_size=None if vsize else st.voxel_size, metadata={
         "source": {"kind": "xct2kg.detect", "stack": str(name), "crop_zyx": crop_zyx,
                    "diameter_argument": diameter_argument},
         "detection": {k: v for k, v in det.info.items() if not isinstance(v, np.ndarray)}
@@ -284,10 +307,16 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                       z_max=max(cyl.z_max, float(xyz[:, 2].max()) + eps))
         pk = pk.replace(domain=dom.to_cylinder(),
                         metadata=dict(pk.metadata, container=cyl.to_dict()))
+    if vsize is not None:
+        from .detect.voxels import to_physical
+
+        pk = to_physical(pk, h_iso, stack_shape, vsize, units)
     if crop_zyx:
         from .packing import Cylinder
 
         shift = np.array([lo for lo, _ in crop_zyx], float)[::-1]  # x, y, z
+        if vsize is not None:
+            shift = shift * np.asarray(vsize)[::-1]
         dom = pk.domain
         dom = Cylinder(np.asarray(dom.center) + shift[:2], dom.radius, dom.z_min + shift[2],
                        dom.z_max + shift[2]) if cyl is not None else \
@@ -322,8 +351,8 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             fit_radius: bool = False, threshold: float | None = None, backend=None,
             chunk_slices: int | None = None, scheduler="threads", margin: float = 2.0,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
-            label=None, psf: str = "gaussian", container: bool = True,
-            progress: bool = False) -> Analysis:
+            label=None, psf: str = "gaussian", container: bool = True, voxel_size=None,
+            units: str | None = None, progress: bool = False) -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
 
     Parameters
@@ -331,7 +360,8 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     volume : path-like, :class:`~xct2kg.stack.Stack` or (nz, ny, nx) array
     diameter : float or "auto"
         Bead diameter, voxels.
-    crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container :
+    crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container,
+    voxel_size, units :
         See :func:`detect_stack`.
     margin : float
         Leave out cells within this many diameters of the domain's boundary: the volume
@@ -368,10 +398,10 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     det, pk = detect_stack(volume, diameter, crop=crop, blur=blur, fit_radius=fit_radius,
                            threshold=threshold, backend=backend, chunk_slices=chunk_slices,
                            scheduler=scheduler, label=label, psf=psf, container=container,
-                           progress=progress)
+                           voxel_size=voxel_size, units=units, progress=progress)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
-    cells, summary = compute_stats(pk, diameter=det.diameter, laguerre=laguerre,
+    cells, summary = compute_stats(pk, diameter=pk.diameter or det.diameter, laguerre=laguerre,
                                    margin=margin, n_boot=n_boot, seed=seed, progress=progress)
     if out is not None:
         data = volume.data if isinstance(volume, Stack) else volume

@@ -38,7 +38,8 @@ def run(args) -> int:
                   chunk_slices=args.chunk_slices, scheduler=args.scheduler,
                   margin=args.margin, laguerre=args.laguerre, n_boot=args.bootstrap,
                   seed=args.seed, out=args.out, psf=args.psf,
-                  container=not args.no_container, progress=not args.quiet)
+                  container=not args.no_container, voxel_size=args.voxel_size,
+                  units=args.voxel_units, progress=not args.quiet)
     det, summary = res.detection, res.summary
     print(summary_line(det))
     keys = ("n_cells", "n_used", "diameter", "phi", "k", "k_ci95", "k_mle", "dk_dlnd")

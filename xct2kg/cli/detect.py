@@ -18,6 +18,12 @@ def add_common(p):
                         "measure the z/in-plane blur ratio and refit if it is not 1; "
                         "anisotropic = always; learned = the edge profile learned from the "
                         "data (FBP overshoot)")
+    p.add_argument("--voxel-size", metavar="DZ,DY,DX",
+                   help="voxel edges in mm (or --voxel-units): anisotropic voxels are "
+                        "resampled to cubic ones of the smallest edge (--diameter in those "
+                        "voxels) and the table is written in physical units")
+    p.add_argument("--voxel-units", choices=("mm", "m"), default=None,
+                   help="units of --voxel-size (default: the stack's, else mm)")
     p.add_argument("--no-container", action="store_true",
                    help="do not look for a tube (axis, radius, floor, free surface); by "
                         "default a tube found in view becomes the table's cylinder domain")
@@ -67,6 +73,7 @@ def run(args) -> int:
     vol = read_volume(args.stack, args.crop, lazy=bool(args.chunk_slices))
     det, pk = detect_stack(vol, args.diameter, blur=args.blur, fit_radius=args.fit_radius,
                            psf=args.psf, container=not args.no_container,
+                           voxel_size=args.voxel_size, units=args.voxel_units,
                            threshold=args.threshold,
                            backend=None if args.fft == "auto" else args.fft,
                            chunk_slices=args.chunk_slices, scheduler=args.scheduler,
@@ -88,5 +95,5 @@ def run(args) -> int:
             tifffile.imwrite(tmp, remap[lab], imagej=False, photometric="minisblack")
     write_packing(pk, args.out)
     print(summary_line(det))
-    print(f"wrote {args.out} and its .json sidecar ({pk.n} grains, voxel units)")
+    print(f"wrote {args.out} and its .json sidecar ({pk.n} grains, {pk.units} units)")
     return 0
