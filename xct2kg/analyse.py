@@ -101,32 +101,16 @@ def parse_crop(crop, shape):
 
 
 def _open_stack(path) -> Stack:
-    """A TIFF stack (file or folder of slices) opened lazily; unreadable -> InputError."""
-    path = Path(path)
-    if path.is_dir():
-        import tifffile
-
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".tif", ".tiff"))
-        if not files:
-            raise InputError(f"{path}: folder holds no .tif/.tiff slices")
-        try:
-            seq = tifffile.TiffSequence([str(f) for f in files], pattern=None)
-            data = seq.asarray()
-        except Exception as exc:  # noqa: BLE001 - any reader failure is bad input
-            raise InputError(f"{path}: cannot read the TIFF slices ({exc})") from None
-        data = np.squeeze(data)
-        if data.ndim != 3:
-            raise InputError(f"{path}: slices do not form a 3-D stack (shape {data.shape})")
-        return Stack(data, None, {"source": {"kind": "tiff_folder", "path": str(path)}})
-    from .stack import read_stack
+    """Any volume :func:`xct2kg.stack.open_volume` reads, opened lazily; bad -> InputError."""
+    from .stack import open_volume
 
     try:
-        st = read_stack(path)
+        st = open_volume(path)
     except InputError:
         raise
     except Exception as exc:  # noqa: BLE001 - e.g. a truncated TIFF fails inside tifffile
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise InputError(f"{path}: cannot read the TIFF stack (truncated or corrupt file?): "
+        raise InputError(f"{path}: cannot read the volume (truncated or corrupt file?): "
                          f"{msg}") from None
     data = st.data
     if data.ndim == 3 and data.shape[0] == 1:
@@ -138,16 +122,19 @@ def _open_stack(path) -> Stack:
 
 
 def read_volume(path, crop=None, *, lazy: bool = False) -> Stack:
-    """Read a TIFF stack, or a crop of it.
+    """Read a volume, or a crop of it.
 
     Parameters
     ----------
     path : path-like
-        A multi-page TIFF file or a folder of 2-D TIFF slices (sorted by name).
+        A multi-page TIFF file, a folder of 2-D TIFF slices (sorted by name), an HDF5
+        dataset ``FILE.h5[:/exchange/data]`` or a Zarr array ``FILE.zarr[:path]`` (OME-Zarr:
+        level 0); see :func:`xct2kg.stack.open_volume`.
     crop : str or three slices, optional
         Sub-volume, see :func:`parse_crop` (``"z0:z1,y0:y1,x0:x1"``).
     lazy : bool
-        Keep the data memory-mapped where the file allows it (a view, nothing read).
+        Keep the data memory-mapped (TIFF) or as a lazy HDF5/Zarr view where the file allows
+        it (nothing read until indexed).
 
     Returns
     -------
@@ -349,7 +336,7 @@ def _find_tube(arr, det, progress):
 
 def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             fit_radius: bool = False, threshold: float | None = None, backend=None,
-            chunk_slices: int | None = None, scheduler="threads", margin: float = 2.0,
+            chunk_slices: int | None = None, scheduler="threads", margin: float | None = None,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
             label=None, psf: str = "gaussian", container: bool = True, voxel_size=None,
             units: str | None = None, progress: bool = False) -> Analysis:
@@ -363,9 +350,10 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container,
     voxel_size, units :
         See :func:`detect_stack`.
-    margin : float
-        Leave out cells within this many diameters of the domain's boundary: the volume
-        faces, or the tube, floor and free surface where ``container`` finds them.
+    margin : float, optional
+        Leave out cells within this many diameters of the domain's boundary (the volume
+        faces, or the tube, floor and free surface where ``container`` finds them); default
+        chosen from the data (:func:`xct2kg.sample.select_sample`).
     laguerre : bool
         Radical tessellation from the fitted radii (with ``fit_radius``).
     n_boot, seed : int
@@ -401,13 +389,14 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
                            voxel_size=voxel_size, units=units, progress=progress)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
-    cells, summary = compute_stats(pk, diameter=pk.diameter or det.diameter, laguerre=laguerre,
-                                   margin=margin, n_boot=n_boot, seed=seed, progress=progress)
+    stats = compute_stats(pk, diameter=pk.diameter or det.diameter, laguerre=laguerre,
+                          margin=margin, n_boot=n_boot, seed=seed, progress=progress)
+    cells, summary = stats.cells, stats.summary
     if out is not None:
         data = volume.data if isinstance(volume, Stack) else volume
         with atomic_dir(out) as tmp:
             tmp = Path(tmp)
             write_packing(pk, tmp / "centres.csv")
             plot_slices(data, det, tmp / "slices.png")
-            write_stats_files(pk, cells, summary, tmp)
+            write_stats_files(pk, stats, tmp)
     return Analysis(detection=det, packing=pk, cells=cells, summary=summary)

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 def add_common(p):
     """Arguments shared by ``detect`` and ``analyse``."""
-    p.add_argument("stack", help="multi-page TIFF stack, or a folder of 2-D TIFF slices "
-                   "(sorted by name)")
+    p.add_argument("stack", help="multi-page TIFF stack, a folder of 2-D TIFF slices (sorted "
+                   "by name), an HDF5 dataset FILE.h5[:/exchange/data] or a Zarr array "
+                   "FILE.zarr[:path] (OME-Zarr: level 0); HDF5/Zarr are read by z slab")
     p.add_argument("--diameter", required=True, metavar="D|auto",
                    help="bead diameter in voxels, or 'auto' to estimate and fit it")
     p.add_argument("--blur", type=float, default=None,
