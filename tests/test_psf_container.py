@@ -157,10 +157,15 @@ TOL_AXIS = 0.5
 TOL_RADIUS = 0.015
 
 
-def test_container_found_from_the_image():
+@pytest.fixture(scope="module")
+def tube():
+    return _tube_scan()
+
+
+def test_container_found_from_the_image(tube):
     from xct2kg.detect.container import find_container
 
-    vol, truth, plan = _tube_scan()
+    vol, truth, plan = tube
     info = plan.container
     grey = vol.astype(np.float64)
     # levels from the scan itself: void and grain medians at the true centres / far from
@@ -180,8 +185,59 @@ def test_container_found_from_the_image():
     assert c.z_max < info["z_top"] + 0.5
 
 
+def test_cli_detect_writes_the_tube_as_cylinder_domain(tube, tmp_path):
+    import json
+
+    import tifffile
+
+    from xct2kg.cli import main
+
+    vol, truth, plan = tube
+    tifffile.imwrite(tmp_path / "tube.tif", vol)
+    out = tmp_path / "c.csv"
+    assert main(["detect", str(tmp_path / "tube.tif"), "--diameter", "10", "--out", str(out),
+                 "--quiet"]) == 0
+    side = json.loads((tmp_path / "c.json").read_text())
+    assert side["domain"]["kind"] == "cylinder"
+    found = side["container"]
+    info = plan.container
+    assert math.dist(found["center_yx"], info["center_yx"]) < TOL_AXIS
+    assert found["radius"] == pytest.approx(info["r_in"], rel=TOL_RADIUS)
+
+
 def test_no_container_in_a_box_render():
     from xct2kg.detect.container import find_container
 
     vol, truth = make_case(48, D, 1.0, 10.0)
     assert find_container(vol, truth, D, (0.0, 1.0)) is None
+
+
+# ----------------------------------------------------------------------------- voxel size
+
+#: centres of a stack with 2x coarser z sampling, detected after resampling, in physical
+#: units: 3-D RMS against truth (measured 0.0044 d at d = 12, SNR 20, 48^3; the z sampling
+#: halves the data and the interpolation blurs along z)
+TOL_VOXEL_SIZE_RMS = 0.02
+
+
+def test_voxel_size_resamples_and_reports_physical_units():
+    from xct2kg.analyse import detect_stack
+    from xct2kg.detect.voxels import parse_voxel_size
+    from xct2kg.errors import InputError
+
+    vol, truth = make_case(48, D, 1.0, 20.0)
+    coarse = np.ascontiguousarray(vol[::2])        # z step 2: voxels (2, 1, 1)
+    det, pk = detect_stack(coarse, D, voxel_size="2,1,1", units="mm", container=False)
+    assert pk.units == "mm" and pk.voxel_size == (2.0, 1.0, 1.0)
+    assert pk.diameter == pytest.approx(D, rel=0.01)
+    zyx = np.asarray(pk.positions)[:, ::-1]
+    shape_phys = (coarse.shape[0] * 2 - 1, vol.shape[1], vol.shape[2])
+    r = score_detection(zyx, truth, shape_phys, D)
+    print(f"\nvoxels (2, 1, 1): found {r['n_found']}/{r['n_needed']}, RMS "
+          f"{r['rms3d_inner']:.5f} d, d {pk.diameter:.4f} mm")
+    assert r["n_found"] == r["n_needed"] and r["false_pos"] == 0
+    assert r["rms3d_inner"] < TOL_VOXEL_SIZE_RMS
+    with pytest.raises(InputError):
+        parse_voxel_size("1,0,1")
+    with pytest.raises(InputError):
+        parse_voxel_size("a,b")
