@@ -53,9 +53,21 @@ One module per stage
 :mod:`.model`
     The forward model shared by the stages: :func:`sphere_profile`, :func:`render_model`,
     :func:`cramer_rao_rms`, :data:`PV_VARIANCE`.
+:mod:`.psf`
+    Point spreads other than the isotropic Gaussian: :class:`PointSpread` (anisotropic
+    Gaussian, long or short in z; a tabulated edge profile learned from the data by
+    :func:`learn_profile`), as the kernels' direction-dependent radial table;
+    :func:`fit_point_spread` is the detector's ``psf=`` stage.
+:mod:`.container`
+    :func:`find_container`: tube axis and inner radius, floor and free surface of a poured
+    packing from the image (the ``cylinder`` domain of the detect output).
+:mod:`.voxels`
+    Anisotropic voxels: :func:`resample_isotropic` to cubic voxels, results in physical
+    units.
 """
 
 from .chunked import detect_chunked, plan_slabs
+from .container import Container, find_container
 from .diameter import contact_peak, estimate_diameter
 from .fit import Fit, refine
 from .labels import watershed_labels
@@ -64,6 +76,8 @@ from .locate import (Template, find_peaks, locate, suppress_close, template_scor
                      visible_fraction_axes)
 from .model import (PV_VARIANCE, cramer_rao_rms, model_width, psf_sigma, render_model,
                     sphere_profile)
+from .psf import PointSpread, fit_point_spread, learn_profile
+from .voxels import resample_isotropic
 from .pipeline import (FLAG_ADDED, FLAG_CUT, FLAG_OUTSIDE, FLAG_POOR_FIT, FLAG_UNMODELLED,
                        Detection, detect, face_distance, face_flags)
 
@@ -73,5 +87,6 @@ __all__ = [
     "cramer_rao_rms", "validate_volume", "visible_fraction_axes", "FLAG_CUT", "FLAG_OUTSIDE",
     "FLAG_POOR_FIT", "FLAG_ADDED", "FLAG_UNMODELLED", "PV_VARIANCE", "unmodelled_mask",
     "Fit", "Template", "model_width", "psf_sigma", "face_distance", "face_flags",
-    "detect_chunked", "plan_slabs", "suppress_close",
+    "detect_chunked", "plan_slabs", "suppress_close", "PointSpread", "learn_profile",
+    "fit_point_spread", "Container", "find_container", "resample_isotropic",
 ]
