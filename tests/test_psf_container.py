@@ -151,8 +151,8 @@ def _tube_scan():
 
 
 #: axis within 0.5 voxel: the issue's brief; radius within 1.5 %: the glued or touching
-#: beads at the wall smear the inner edge of the wall ring (measured -0.7 % on pour_d12,
-#: -1.0 % on small_d12 with detected centres)
+#: beads at the wall smear the inner edge of the wall ring (measured -0.55 % here, -0.5 % on
+#: pour_d12, -0.9 % on small_d12; the outer radius comes out within 0.1 %)
 TOL_AXIS = 0.5
 TOL_RADIUS = 0.015
 

@@ -89,8 +89,9 @@ def _fit_circle(y, x):
 
 
 def _ray_edges(proj, cy, cx, rmax, mid):
-    """First up-crossing of ``mid`` beyond ``0.3 rmax`` (inner edge of the ring) and the
-    following down-crossing (outer edge) along rays from (cy, cx); NaN where absent."""
+    """First up-crossing of ``mid`` beyond ``0.3 rmax`` (inner edge of the ring), the
+    following down-crossing (outer edge) and the ring's peak value between them, along rays
+    from (cy, cx); NaN where absent."""
     from scipy.ndimage import map_coordinates
 
     step = 0.25
@@ -101,6 +102,7 @@ def _ray_edges(proj, cy, cx, rmax, mid):
     prof = map_coordinates(proj, [yy, xx], order=1, mode="nearest")
     inner = np.full(_N_RAYS, np.nan)
     outer = np.full(_N_RAYS, np.nan)
+    peak = np.full(_N_RAYS, np.nan)
     i0 = int(0.3 * rmax / step)
     for a in range(_N_RAYS):
         p = prof[a]
@@ -113,7 +115,8 @@ def _ray_edges(proj, cy, cx, rmax, mid):
         if dn.size:
             j = k + 1 + dn[0]
             outer[a] = r[j] + step * (p[j] - mid) / (p[j] - p[j + 1])
-    return th, inner, outer
+            peak[a] = float(p[k:j + 1].max())
+    return th, inner, outer, peak
 
 
 def find_container(volume, centres, diameter, levels, *, wall_level=None):
@@ -164,21 +167,18 @@ def find_container(volume, centres, diameter, levels, *, wall_level=None):
     result = None
     for _ in range(3):
         if wall_level is None:
-            th, inner, outer = _ray_edges(proj, cy, cx, rmax, low + 0.15)
-            ok = np.isfinite(inner)
+            # the wall level: the peak of the ring on each ray (a thin wall, blurred, has no
+            # plateau: a value taken at a fixed depth into it halves the edge's level)
+            th, inner, outer, peak = _ray_edges(proj, cy, cx, rmax, low + 0.15)
+            ok = np.isfinite(peak)
             if ok.sum() < _N_RAYS // 2:
                 return None
-            # the wall plateau: the projection just beyond the inner edge
-            from scipy.ndimage import map_coordinates
-
-            rr = inner[ok] + 1.5
-            wl = float(np.median(map_coordinates(
-                proj, [cy + np.sin(th[ok]) * rr, cx + np.cos(th[ok]) * rr], order=1)))
+            wl = float(np.median(peak[ok]))
         else:
             wl = float(wall_level)
         if wl - low < 0.08:
             return None
-        th, inner, outer = _ray_edges(proj, cy, cx, rmax, 0.5 * (low + wl))
+        th, inner, outer, _ = _ray_edges(proj, cy, cx, rmax, 0.5 * (low + wl))
         ok = np.isfinite(inner)
         if ok.sum() < _N_RAYS // 2:
             return None
