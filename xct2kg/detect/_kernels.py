@@ -612,13 +612,14 @@ def _divide_visible(score, fz, fy, fx, fmin):
 
 @njit(cache=True, parallel=True)
 def _profile_sums_kernel(img, S, cen, rad, s, alive, a, b, tab, inv_step, wmask, t0, dt, nt,
-                         nbins):
+                         nbins, nchunk):
     """Binned sums of each grain's own profile ``y = (I - b) / (a - b) - (S - P_p)`` by
     ``t = (r - R_p) / s`` (linear weights, bins ``t0 + k dt``) and direction bin
-    ``int(w nbins)``, ``w = dz^2 / r^2``. Returns (sum y, sum weight), each (nbins, nt)."""
+    ``int(w nbins)``, ``w = dz^2 / r^2``, over ``nchunk`` parallel chunks of grains.
+    Returns (sum y, sum weight), each (nbins, nt)."""
     n0, n1, n2 = img.shape
     npart = cen.shape[0]
-    nchunk = max(1, min(npart, 4 * numba.get_num_threads()))
+    nchunk = max(1, min(npart, nchunk))
     acc = np.zeros((nchunk, nbins, nt))
     cnt = np.zeros((nchunk, nbins, nt))
     use_mask = wmask.shape[0] == n0

@@ -200,7 +200,7 @@ def learn_profile(norm, fit, *, psf: PointSpread | None = None, exclude=None,
     S = _model_kernel(n0, n1, n2, cen, rad, s, alive, _nslab(n0), tab, 1.0 / _TAB_STEP)
     acc, cnt = _profile_sums_kernel(img, S, cen, rad, s, alive, float(fit.grain),
                                     float(fit.void), tab, 1.0 / _TAB_STEP, wmask, -tmax, _DT,
-                                    nt, n_bins)
+                                    nt, n_bins, _nslab(len(cen)))
     prof = acc / np.maximum(cnt, 1e-12)
     w = (np.arange(n_bins) + 0.5) / n_bins
     return {"t": t, "w": w, "profile": prof, "count": cnt, "s": s}
