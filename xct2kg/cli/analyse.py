@@ -40,6 +40,8 @@ def run(args) -> int:
                   seed=args.seed, out=args.out, psf=args.psf,
                   container=not args.no_container, voxel_size=args.voxel_size,
                   units=args.voxel_units, progress=not args.quiet)
+    from ..html_report import write_report
+    write_report(args.out, command=getattr(args, "command_line", None))
     det, summary = res.detection, res.summary
     print(summary_line(det))
     keys = ("n_cells", "n_used", "diameter", "phi", "k", "k_ci95", "k_mle", "dk_dlnd")
@@ -50,5 +52,5 @@ def run(args) -> int:
         line["k_std_from_diameter"] = abs(summary["dk_dlnd"]) * det.diameter_std / det.diameter
     print(json.dumps(line))
     print(f"wrote {args.out}/centres.csv, cells.csv, summary.json, volume_pdf.png, "
-          "collapse.png, slices.png")
+          "collapse.png, slices.png, report.html")
     return 0
