@@ -166,7 +166,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  fit_radius: bool = False, threshold: float | None = None, backend=None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
                  container: bool = True, psf: str = "gaussian", voxel_size=None,
-                 units: str | None = None, progress: bool = False):
+                 units: str | None = None, progress: bool = False, cache=None,
+                 resume: bool = False):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -203,6 +204,9 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         ``metadata["container"]`` describes it.
     progress : bool
         Progress messages on stderr.
+    cache, resume :
+        For ``chunk_slices``: the per-slab cache folder and whether to reuse its finished
+        slabs (:func:`xct2kg.detect.detect_chunked`).
 
     Returns
     -------
@@ -266,7 +270,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
             source = str(meta["path"])  # workers memory-map the file themselves
         det = detect_chunked(source, diameter, chunk_slices=chunk_slices, scheduler=scheduler,
                              blur=1.0 if blur is None else blur, fit_radius=fit_radius,
-                             threshold=threshold, backend=backend, progress=progress)
+                             threshold=threshold, backend=backend, progress=progress,
+                             cache=cache, resume=resume)
     else:
         det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius, psf=psf,
                      threshold=threshold, backend=backend, progress=progress)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 def add_common(p):
     """Arguments shared by ``detect`` and ``analyse``."""
@@ -50,6 +52,9 @@ def add_parser(subparsers):
                     "voxels of the stack, extras score, flag, residual) and its JSON sidecar.")
     add_common(p)
     p.add_argument("--out", required=True, help="output table C.csv (+ C.json)")
+    p.add_argument("--resume", action="store_true",
+                   help="with --chunk-slices: reuse the slabs a killed run finished (kept in "
+                        "OUT.slabs/ until the table is written)")
     p.add_argument("--labels", metavar="LABELS.tif",
                    help="also write a watershed label stack (uint32; label = table row + 1, "
                         "0 = void or a grain centred outside the volume)")
@@ -57,28 +62,50 @@ def add_parser(subparsers):
     return p
 
 
+def slab_cache(args):
+    """``OUT.slabs/``: the per-slab cache of ``detect --chunk-slices``."""
+    out = Path(args.out)
+    return out.with_name(out.name + ".slabs")
+
+
 def summary_line(det) -> str:
     import json
+    import math
 
-    keys = {"n_grains": int(det.inside.sum()), "diameter": round(det.diameter, 5),
-            "diameter_std": round(det.diameter_std, 5), "blur": round(det.blur, 4),
-            "diameter_gr": round(det.info.get("diameter_gr", float("nan")), 4),
-            "seconds": round(det.info["seconds"], 2)}
-    return json.dumps(keys)
+    def num(v, nd):  # strict JSON on stdout: a non-finite figure (no g(r) peak) is null
+        v = float(v)
+        return round(v, nd) if math.isfinite(v) else None
+
+    keys = {"n_grains": int(det.inside.sum()), "diameter": num(det.diameter, 5),
+            "diameter_std": num(det.diameter_std, 5), "blur": num(det.blur, 4),
+            "diameter_gr": num(det.info.get("diameter_gr", float("nan")), 4),
+            "seconds": num(det.info["seconds"], 2)}
+    return json.dumps(keys, allow_nan=False)
 
 
 def run(args) -> int:
+    import shutil
+
     from ..analyse import detect_stack, read_volume
+    from ..errors import InputError
     from ..packing import write_packing
 
-    vol = read_volume(args.stack, args.crop, lazy=bool(args.chunk_slices))
-    det, pk = detect_stack(vol, args.diameter, blur=args.blur, fit_radius=args.fit_radius,
-                           psf=args.psf, container=not args.no_container,
-                           voxel_size=args.voxel_size, units=args.voxel_units,
-                           threshold=args.threshold,
-                           backend=None if args.fft == "auto" else args.fft,
-                           chunk_slices=args.chunk_slices, scheduler=args.scheduler,
-                           progress=not args.quiet)
+    cache = slab_cache(args) if args.chunk_slices else None
+    try:
+        vol = read_volume(args.stack, args.crop, lazy=bool(args.chunk_slices))
+        det, pk = detect_stack(vol, args.diameter, blur=args.blur, fit_radius=args.fit_radius,
+                               psf=args.psf, container=not args.no_container,
+                               voxel_size=args.voxel_size, units=args.voxel_units,
+                               threshold=args.threshold,
+                               backend=None if args.fft == "auto" else args.fft,
+                               chunk_slices=args.chunk_slices, scheduler=args.scheduler,
+                               progress=not args.quiet, cache=cache, resume=args.resume)
+    except InputError:
+        # bad input fails the same way again: no slabs worth keeping (a kept cache is the
+        # user's when resuming)
+        if cache is not None and cache.exists() and not args.resume:
+            shutil.rmtree(cache, ignore_errors=True)
+        raise
     if args.labels:
         arr = vol.data
         import numpy as np
@@ -95,6 +122,8 @@ def run(args) -> int:
         with atomic_path(args.labels) as tmp:
             tifffile.imwrite(tmp, remap[lab], imagej=False, photometric="minisblack")
     write_packing(pk, args.out)
+    if cache is not None and cache.exists():  # the table is written: the slabs have served
+        shutil.rmtree(cache, ignore_errors=True)
     print(summary_line(det))
     print(f"wrote {args.out} and its .json sidecar ({pk.n} grains, {pk.units} units)")
     return 0
