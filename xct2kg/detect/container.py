@@ -25,6 +25,7 @@ __all__ = ["Container", "find_container"]
 
 _PCT = 1.0       # percentile over z (and per slice) that sees the void between beads
 _N_RAYS = 180
+_CHUNK_BYTES = 1 << 27  # float32 working set per block (the volume is read block by block)
 
 
 @dataclass(frozen=True)
@@ -142,21 +143,26 @@ def find_container(volume, centres, diameter, levels, *, wall_level=None):
         None where no tube wall is seen (fewer than half of the rays find the ring, or the
         circle does not fit the edge points to within 1.5 voxels RMS).
     """
-    vol = np.asarray(volume)
+    vol = volume if hasattr(volume, "shape") and hasattr(volume, "__getitem__") else \
+        np.asarray(volume)
     nz, ny, nx = vol.shape
     b, a = (float(v) for v in levels)
     c = np.asarray(centres, np.float64).reshape(-1, 3)
-    if len(c) < 10:
+    c = c[np.all(np.isfinite(c), axis=1)]
+    if len(c) < 10 or not (math.isfinite(a - b) and a - b > 0) or not diameter > 0:
         return None
     d = float(diameter)
     zlo = int(max(0, math.floor(np.percentile(c[:, 0], 5))))
     zhi = int(min(nz, math.ceil(np.percentile(c[:, 0], 95)) + 1))
     if zhi - zlo < 3:
         return None
-    slab = (vol[zlo:zhi].astype(np.float32) - np.float32(b)) * np.float32(1.0 / (a - b))
     k = max(0, int(round(_PCT / 100 * (zhi - zlo))) - 1)
-    proj = np.partition(slab, k, axis=0)[k]
-    del slab
+    proj = np.empty((ny, nx), np.float32)
+    by = max(1, _CHUNK_BYTES // (4 * (zhi - zlo) * nx))
+    for y0 in range(0, ny, by):  # blocks of rows: bounded memory on a memory-mapped stack
+        blk = np.asarray(vol[zlo:zhi, y0:y0 + by], dtype=np.float32)
+        proj[y0:y0 + by] = np.partition(blk, k, axis=0)[k]
+    proj = np.nan_to_num((proj - np.float32(b)) * np.float32(1.0 / (a - b)))
     cy, cx = np.median(c[:, 1]), np.median(c[:, 2])
     rho = np.hypot(c[:, 1] - cy, c[:, 2] - cx)
     r_guess = float(np.percentile(rho, 99)) + 0.5 * d
@@ -180,7 +186,7 @@ def find_container(volume, centres, diameter, levels, *, wall_level=None):
             return None
         th, inner, outer, _ = _ray_edges(proj, cy, cx, rmax, 0.5 * (low + wl))
         ok = np.isfinite(inner)
-        if ok.sum() < _N_RAYS // 2:
+        if ok.sum() < max(_N_RAYS // 2, 10):
             return None
         py, px = cy + np.sin(th[ok]) * inner[ok], cx + np.cos(th[ok]) * inner[ok]
         ncy, ncx, r = _fit_circle(py, px)
@@ -204,19 +210,31 @@ def find_container(volume, centres, diameter, levels, *, wall_level=None):
                      z_max=z_max, floor_found=floor, radius_rms=rms, n_edge_points=npts)
 
 
-def _disc_slices(vol, cy, cx, r):
-    """(nz, n_disc) normalised-later voxels of every slice within radius r of the axis."""
+def _slice_stat(vol, cy, cx, r, b, a, fn):
+    """``fn`` of the normalised voxels of every slice within radius ``r`` of the axis,
+    (nz,) array; read in z blocks (bounded memory); NaN for an empty disc."""
     nz, ny, nx = vol.shape
-    yy, xx = np.meshgrid(np.arange(ny) - cy, np.arange(nx) - cx, indexing="ij")
+    y0, y1 = max(0, int(cy - r) - 1), min(ny, int(cy + r) + 2)
+    x0, x1 = max(0, int(cx - r) - 1), min(nx, int(cx + r) + 2)
+    yy, xx = np.meshgrid(np.arange(y0, y1) - cy, np.arange(x0, x1) - cx, indexing="ij")
     m = np.hypot(yy, xx) < r
-    return vol[:, m]
+    out = np.full(nz, np.nan)
+    if not m.any():
+        return out
+    bz = max(1, _CHUNK_BYTES // (4 * m.size))
+    for z0 in range(0, nz, bz):
+        blk = np.asarray(vol[z0:z0 + bz, y0:y1, x0:x1], dtype=np.float32)[:, m]
+        out[z0:z0 + bz] = fn((blk - np.float32(b)) * np.float32(1.0 / (a - b)))
+    return out
 
 
 def _floor(vol, cy, cx, r, b, a, low, wl):
     """Top of the floor slab: the highest z of the lowest run of slices whose low
     percentile inside the cavity is at the wall level; (-0.5, False) if none."""
-    disc = (_disc_slices(vol, cy, cx, r - 1.0).astype(np.float32) - b) / (a - b)
-    prof = np.percentile(disc, _PCT, axis=1)
+    prof = _slice_stat(vol, cy, cx, r - 1.0, b, a,
+                       lambda v: np.percentile(v, _PCT, axis=1))
+    if not np.isfinite(prof).all():
+        return -0.5, False
     mid = 0.5 * (low + wl)
     above = prof >= mid
     if not above.any():
@@ -235,8 +253,9 @@ def _free_surface(vol, cy, cx, r, b, a, d, z_min):
     """Height where the grain fraction of the slices inside the cavity falls to half of its
     bulk value (scanning down from the top); ``nz - 0.5`` if it never does."""
     nz = vol.shape[0]
-    disc = (_disc_slices(vol, cy, cx, r - 0.5 * d).astype(np.float32) - b) / (a - b)
-    frac = (disc > 0.5).mean(axis=1)
+    frac = _slice_stat(vol, cy, cx, r - 0.5 * d, b, a, lambda v: (v > 0.5).mean(axis=1))
+    if not np.isfinite(frac).all():
+        return float(nz - 0.5)
     z0 = max(0, int(math.ceil(z_min)) + int(2 * d))
     body = frac[z0:]
     if body.size < 3:
