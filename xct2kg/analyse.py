@@ -165,7 +165,9 @@ def read_volume(path, crop=None, *, lazy: bool = False) -> Stack:
 def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  fit_radius: bool = False, threshold: float | None = None, backend=None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
-                 progress: bool = False, cache=None, resume: bool = False):
+                 container: bool = True, psf: str = "gaussian", voxel_size=None,
+                 units: str | None = None, progress: bool = False, cache=None,
+                 resume: bool = False):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -186,6 +188,20 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         For ``chunk_slices``.
     label : str, optional
         Name of the stack recorded in the packing's metadata (default the path).
+    psf : str
+        Point spread of the model (see :func:`xct2kg.detect.detect`; whole-volume only).
+    voxel_size : "dz,dy,dx" or (dz, dy, dx), optional
+        Voxel edges in physical units: the stack is resampled to cubic voxels of the
+        smallest edge for detection (:mod:`xct2kg.detect.voxels`; ``diameter`` is then in
+        those voxels), and the packing is written in physical units ``units`` (default the
+        stack's, else "mm") with ``voxel_size`` in its sidecar. Whole-volume only.
+    units : str, optional
+        With ``voxel_size``: the units of its numbers ("mm" or "m").
+    container : bool
+        Look for a tube, its floor and the free surface of the pile
+        (:func:`xct2kg.detect.container.find_container`); where one is found wholly in view
+        the packing's domain is that ``cylinder`` (so ``stats`` keeps the interior) and
+        ``metadata["container"]`` describes it.
     progress : bool
         Progress messages on stderr.
     cache, resume :
@@ -198,7 +214,7 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         Voxel units, centres z, y, x of the (cropped) volume.
     packing : :class:`~xct2kg.packing.Packing`
         Grains centred inside the volume, x, y, z in voxels of the whole stack; the detection
-        figures in ``metadata["detection"]``.
+        figures in ``metadata["detection"]``; the domain the volume's box, or the tube.
 
     Raises
     ------
@@ -232,6 +248,21 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         mode = f", slabs of {chunk_slices} slices ({scheduler})" if chunk_slices else ""
         print(f"detect: {name} {'x'.join(map(str, arr.shape))} {arr.dtype}{mode}",
               file=sys.stderr)
+    vsize = None
+    if voxel_size is not None:
+        from .detect.voxels import parse_voxel_size, resample_isotropic
+
+        vsize = parse_voxel_size(voxel_size)
+        if chunk_slices:
+            raise InputError("--voxel-size works on the whole volume; drop --chunk-slices")
+        units = units or (meta.get("units") if meta.get("units") in ("mm", "m") else "mm")
+        if units not in ("mm", "m"):
+            raise InputError(f"voxel-size units must be mm or m, got {units!r}")
+        stack_shape = tuple(arr.shape)
+        arr, h_iso = resample_isotropic(arr, vsize)
+        if progress:
+            print(f"detect: resampled to cubic voxels of {h_iso:g} {units}: "
+                  f"{'x'.join(map(str, arr.shape))}", file=sys.stderr)
     if chunk_slices:
         source = arr
         if scheduler == "processes" and meta.get("path") and Path(meta["path"]).is_file() \
@@ -242,10 +273,10 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                              threshold=threshold, backend=backend, progress=progress,
                              cache=cache, resume=resume)
     else:
-        det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius,
+        det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius, psf=psf,
                      threshold=threshold, backend=backend, progress=progress)
     crop_zyx = meta.get("crop_zyx")
-    pk = det.to_packing(voxel_size=st.voxel_size, metadata={
+    pk = det.to_packing(voxel_size=None if vsize else st.voxel_size, metadata={
         "source": {"kind": "xct2kg.detect", "stack": str(name), "crop_zyx": crop_zyx,
                    "diameter_argument": diameter_argument},
         "detection": {k: v for k, v in det.info.items() if not isinstance(v, np.ndarray)}
@@ -253,19 +284,67 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
            "void_level": det.void_level, "grain_level": det.grain_level,
            "noise": det.noise, "n_outside_fitted": int((~det.inside).sum())},
         "stack_units": meta.get("units")})
+    cyl = _find_tube(arr, det, progress) if container else None
+    if cyl is not None:
+        # the domain holds every centre (a packing's rule): glued wall beads centred in the
+        # wall and beads above the free surface widen it; the measured values stay in
+        # metadata["container"]
+        from dataclasses import replace
+
+        xyz = np.asarray(pk.positions)
+        rho = np.hypot(xyz[:, 0] - cyl.center_yx[1], xyz[:, 1] - cyl.center_yx[0])
+        eps = 1e-6 * max(arr.shape)
+        dom = replace(cyl, radius=max(cyl.radius, float(rho.max()) + eps),
+                      z_min=min(cyl.z_min, float(xyz[:, 2].min()) - eps),
+                      z_max=max(cyl.z_max, float(xyz[:, 2].max()) + eps))
+        pk = pk.replace(domain=dom.to_cylinder(),
+                        metadata=dict(pk.metadata, container=cyl.to_dict()))
+    if vsize is not None:
+        from .detect.voxels import to_physical
+
+        pk = to_physical(pk, h_iso, stack_shape, vsize, units)
     if crop_zyx:
+        from .packing import Cylinder
+
         shift = np.array([lo for lo, _ in crop_zyx], float)[::-1]  # x, y, z
-        pk = pk.replace(positions=pk.positions + shift,
-                        domain=Box(np.asarray(pk.domain.lower) + shift,
-                                   np.asarray(pk.domain.upper) + shift))
+        if vsize is not None:
+            shift = shift * np.asarray(vsize)[::-1]
+        dom = pk.domain
+        dom = Cylinder(np.asarray(dom.center) + shift[:2], dom.radius, dom.z_min + shift[2],
+                       dom.z_max + shift[2]) if cyl is not None else \
+            Box(np.asarray(dom.lower) + shift, np.asarray(dom.upper) + shift)
+        pk = pk.replace(positions=pk.positions + shift, domain=dom)
     return det, pk
+
+
+def _find_tube(arr, det, progress):
+    """The container (:func:`~xct2kg.detect.container.find_container`) where it lies wholly
+    within the volume's x-y faces, clipped in z to the volume; else None."""
+    from .detect.container import find_container
+
+    nz, ny, nx = arr.shape
+    c = find_container(arr, det.centres[det.inside], det.diameter,
+                       (det.void_level, det.grain_level))
+    if c is None:
+        return None
+    cy, cx = c.center_yx
+    if min(cy + 0.5, cx + 0.5, ny - 0.5 - cy, nx - 0.5 - cx) < c.radius:
+        return None
+    from dataclasses import replace
+
+    c = replace(c, z_min=max(c.z_min, -0.5), z_max=min(c.z_max, nz - 0.5))
+    if progress:
+        print(f"detect: tube axis (y, x) ({cy:.2f}, {cx:.2f}), inner radius {c.radius:.2f}, "
+              f"z {c.z_min:.1f} - {c.z_max:.1f} voxels", file=sys.stderr)
+    return c
 
 
 def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             fit_radius: bool = False, threshold: float | None = None, backend=None,
             chunk_slices: int | None = None, scheduler="threads", margin: float | None = None,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
-            label=None, progress: bool = False) -> Analysis:
+            label=None, psf: str = "gaussian", container: bool = True, voxel_size=None,
+            units: str | None = None, progress: bool = False) -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
 
     Parameters
@@ -273,11 +352,13 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     volume : path-like, :class:`~xct2kg.stack.Stack` or (nz, ny, nx) array
     diameter : float or "auto"
         Bead diameter, voxels.
-    crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label :
+    crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container,
+    voxel_size, units :
         See :func:`detect_stack`.
     margin : float, optional
-        Leave out cells within this many diameters of the volume faces; default chosen from
-        the data (:func:`xct2kg.sample.select_sample`).
+        Leave out cells within this many diameters of the domain's boundary (the volume
+        faces, or the tube, floor and free surface where ``container`` finds them); default
+        chosen from the data (:func:`xct2kg.sample.select_sample`).
     laguerre : bool
         Radical tessellation from the fitted radii (with ``fit_radius``).
     n_boot, seed : int
@@ -309,11 +390,12 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
         crop = None
     det, pk = detect_stack(volume, diameter, crop=crop, blur=blur, fit_radius=fit_radius,
                            threshold=threshold, backend=backend, chunk_slices=chunk_slices,
-                           scheduler=scheduler, label=label, progress=progress)
+                           scheduler=scheduler, label=label, psf=psf, container=container,
+                           voxel_size=voxel_size, units=units, progress=progress)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
-    stats = compute_stats(pk, diameter=det.diameter, laguerre=laguerre, margin=margin,
-                          n_boot=n_boot, seed=seed, progress=progress)
+    stats = compute_stats(pk, diameter=pk.diameter or det.diameter, laguerre=laguerre,
+                          margin=margin, n_boot=n_boot, seed=seed, progress=progress)
     cells, summary = stats.cells, stats.summary
     if out is not None:
         data = volume.data if isinstance(volume, Stack) else volume
