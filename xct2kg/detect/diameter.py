@@ -11,16 +11,18 @@ from ..errors import InputError
 __all__ = ["estimate_diameter", "contact_peak"]
 
 
-def estimate_diameter(norm) -> float:
+def estimate_diameter(norm, outside=None) -> float:
     """Rough bead diameter (voxels) from the distance transform of the grain phase.
 
     The median of the distance-transform maxima of ``norm > 0.5`` (one per grain, at least
     a radius apart) plus half a voxel, times two. Good to a few per cent; :func:`detect`
-    then fits the radius.
+    then fits the radius. Voxels ``outside`` the field of view (bool mask) count as void.
     """
     from scipy.ndimage import distance_transform_edt, maximum_filter
 
     mask = norm > 0.5
+    if outside is not None:
+        mask &= ~outside
     if mask.mean() < 1e-3:
         raise InputError("no grains found: almost no voxel is above the mid grey level")
     edt = distance_transform_edt(mask).astype(np.float32)

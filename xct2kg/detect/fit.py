@@ -58,6 +58,18 @@ class Fit:
         Standard errors of the centres (NaN when not final).
     masked : (N,) float64
         Fraction of each grain's near voxels left out by the mask (NaN when not final).
+    diverged : str
+        Empty when the fit stayed physical; otherwise what left its bounds (non-finite
+        values, the grey levels crossing, a global parameter pinned at a bound).
+    at_bounds : tuple of str
+        Global parameters that ended at a bound (``"R"``, ``"s"``).
+    radius_std_model : float
+        Standard error of the common radius from the normal equations alone (white noise);
+        :attr:`radius_std` is the larger of it and the block jackknife over grains.
+    radius_std_jackknife : float
+        Block-jackknife standard error of the common radius (NaN when too few blocks).
+    n_moving : int
+        Grains whose last step exceeded the tolerance.
     """
 
     centres: np.ndarray
@@ -74,6 +86,11 @@ class Fit:
     s_std: float
     centre_std: np.ndarray
     masked: np.ndarray
+    diverged: str = ""
+    at_bounds: tuple = ()
+    radius_std_model: float = float("nan")
+    radius_std_jackknife: float = float("nan")
+    n_moving: int = 0
 
     def __post_init__(self):
         for name in ("centres", "radii", "alive", "residual", "centre_std", "masked"):
@@ -118,7 +135,7 @@ def _global_system(gsum, a, b, with_R, with_s):
     return H, np.array([gv[n] for n in names]), names
 
 
-def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
+def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global, fit_blur=True):
     """One Gauss-Newton step: block-diagonal grain steps (relaxed block Jacobi against the
     full-model residual) and the exact joint step of the global parameters.
 
@@ -130,7 +147,8 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
     """
     npart = H.shape[0]
     k = 4 if fit_radius else 3
-    Hg, gg, names = _global_system(gsum, a, b, fit_global and not fit_radius, fit_global)
+    Hg, gg, names = _global_system(gsum, a, b, fit_global and not fit_radius,
+                                   fit_global and fit_blur)
     A = H[:, :k, :k].copy()
     diag = np.einsum("nii->ni", A)
     ok = alive & (diag.min(axis=1) > 1e-9)
@@ -142,13 +160,16 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
         dglob = np.linalg.solve(Hg, gg)
     except np.linalg.LinAlgError:
         dglob = np.zeros(len(names))
+    if not np.all(np.isfinite(dglob)):
+        dglob = np.zeros(len(names))
     return np.clip(OMEGA * step, -2.0, 2.0), dglob, names
 
 
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
-           fit_global: bool = True, max_iter: int = 30, tol: float = 5e-3,
-           levels=(0.0, 1.0), levels_first: bool = True, final: bool = True,
-           exclude=None, progress=None) -> Fit:
+           fit_global: bool = True, fit_blur: bool = True, max_iter: int = 30,
+           tol: float = 5e-3, levels=(0.0, 1.0), levels_first: bool = True,
+           final: bool = True, exclude=None, radius_bounds=None, blur_bounds=(0.0, 6.0),
+           max_moving: float = 0.0, progress=None) -> Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -166,8 +187,11 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     fit_global : bool
         Fit the common radius (unless ``fit_radius``) and the blur; the grey levels are
         always fitted.
+    fit_blur : bool
+        With ``fit_global``: fit the blur too (False freezes it at ``blur``).
     max_iter, tol :
-        Outer iterations; stop when the largest centre step is below ``tol`` voxels and
+        Outer iterations; stop when the largest centre step is below ``tol`` voxels
+        (``max_moving``: a fraction of the grains may still move, see below) and
         the global parameters change by less than ``min(tol / 10, 2e-4)`` relative. Once the
         globals have converged they are frozen, the model is updated in place and only grains
         still moving (and their neighbours) are refitted.
@@ -181,6 +205,14 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     exclude : (nz, ny, nx) bool, optional
         True for voxels to leave out of the fit (an unmodelled phase such as a container:
         :func:`~xct2kg.detect.levels.unmodelled_mask`).
+    radius_bounds : (lo, hi), optional
+        Bounds of the common radius, voxels (default ``[1, inf)``); a radius pinned at a
+        bound is reported in :attr:`Fit.at_bounds` and :attr:`Fit.diverged`.
+    blur_bounds : (lo, hi)
+        Bounds of the PSF sigma, voxels.
+    max_moving : float
+        Fraction of the grains allowed to still move by more than ``tol`` at convergence
+        (grains oscillating at an unmodelled phase; reported as :attr:`Fit.n_moving`).
     progress : callable, optional
         Called as ``progress(iteration, largest_step, n_moving)`` after each iteration.
 
@@ -202,22 +234,33 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         # chosen from the residual would bias the ones it cuts
         from scipy.spatial import cKDTree
 
-        bad = np.argwhere(wmask == 0)
-        if len(bad):
+        from scipy.ndimage import binary_erosion
+
+        ex = np.asarray(exclude, dtype=bool)
+        # distance to the excluded set = distance to its boundary for centres outside it
+        edge = np.argwhere(ex & ~binary_erosion(ex, border_value=1))
+        if len(edge):
+            c0 = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
             r0 = float(np.max(radius)) + _NSIG * model_width(blur) + 1
-            d, _ = cKDTree(bad).query(np.asarray(centres).reshape(-1, 3),
-                                      distance_upper_bound=r0)
-            clear = ~np.isfinite(d)
+            d, _ = cKDTree(edge).query(c0, distance_upper_bound=r0)
+            idx = np.clip(np.rint(c0).astype(np.int64), 0, np.array(ex.shape) - 1)
+            clear = ~np.isfinite(d) & ~ex[tuple(idx.T)]
             if clear.sum() >= 20:
                 gmask = clear
     cen = np.array(centres, dtype=np.float64).reshape(-1, 3)
     npart = cen.shape[0]
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (npart,)).copy()
     s = model_width(blur)
+    r_lo, r_hi = (1.0, math.inf) if radius_bounds is None else (float(v) for v in radius_bounds)
+    s_lo = max(0.3, model_width(blur_bounds[0]))
+    s_hi = model_width(blur_bounds[1])
+    diverged = ""
+    pinned = set()
     b, a = (float(v) for v in levels)
     alive = np.ones(npart, np.bool_)
     nslab = _nslab(n0)
     converged = False
+    n_moving = 0
     it = 0
     res_ext = 2.0
     inv_step = 1.0 / _TAB_STEP
@@ -243,7 +286,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         # first iteration: the grey levels only (linear least squares, exact)
         first = it == 1 and levels_first
         step, dglob, names = _joint_step(H, g, gsum, a, b, alive & active, fit_radius,
-                                         fit_global and not first)
+                                         fit_global and not first, fit_blur)
         if frozen:
             dglob[:] = 0.0
         if first:
@@ -256,14 +299,28 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         a += dglob[0]
         b += dglob[1]
         rel = 0.0
+        pinned.clear()
         for ii, nm in enumerate(names[2:], start=2):
             dv = float(np.clip(dglob[ii], -0.5, 0.5))
             if nm == "R":
+                new = float(np.clip(rad[0] + dv, r_lo, r_hi))
+                if new in (r_lo, r_hi):
+                    pinned.add("R")
+                dv = new - float(rad[0])
                 rad += dv
                 rel = max(rel, abs(dv) / max(float(rad.mean()), 1.0))
             else:
-                s = max(0.3, s + dv)
-                rel = max(rel, abs(dv) / s)
+                new = float(np.clip(s + dv, s_lo, s_hi))
+                if new in (s_lo, s_hi) and fit_blur:
+                    pinned.add("s")
+                rel = max(rel, abs(new - s) / new)
+                s = new
+        if not (math.isfinite(a) and math.isfinite(b) and np.isfinite(cen).all()):
+            diverged = "non-finite parameters"
+            break
+        if not (a - b > 0.2 and abs(a) < 4.0 and abs(b) < 4.0):
+            diverged = f"grey levels left their bounds (void {b:.3g}, grain {a:.3g})"
+            break
         # grains whose centre left the volume by more than R - 1 are invisible: drop
         lim = (rad - 1.0)[:, None]
         gone = ((cen < -0.5 - lim) | (cen > shape_hi + lim)).any(axis=1)
@@ -273,7 +330,8 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         if progress is not None:
             progress(it, dmax, int((smax[alive] > 0.1).sum()))
         glob_ok = rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol
-        if dmax < tol and glob_ok:
+        n_moving = int((smax[alive] >= tol).sum())
+        if glob_ok and (dmax < tol or n_moving <= max_moving * max(int(alive.sum()), 1)):
             converged = True
             break
         if frozen:
@@ -292,12 +350,21 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
             adjacency = tree.sparse_distance_matrix(tree, reach, output_type="coo_matrix").tocsr()
             adjacency.data[:] = 1.0
     S = None
-    if not final:
+    at_bounds = tuple(sorted(pinned))
+    if at_bounds and not diverged:
+        diverged = "global parameter at its bound: " + ", ".join(
+            {"R": f"radius {rad[0]:.3g} in [{r_lo:.3g}, {r_hi:.3g}]",
+             "s": f"blur {psf_sigma(s):.3g} in [{blur_bounds[0]:.3g}, {blur_bounds[1]:.3g}]"}[k]
+            for k in at_bounds)
+    if diverged:
+        converged = False
+    if not final or diverged:
         nan = np.full(npart, np.nan)
         return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive,
                    noise=float("nan"), residual=nan, n_iter=it, converged=converged,
                    radius_std=float("nan"), s_std=float("nan"),
-                   centre_std=np.full((npart, 3), np.nan), masked=nan.copy())
+                   centre_std=np.full((npart, 3), np.nan), masked=nan.copy(),
+                   diverged=diverged, at_bounds=at_bounds, n_moving=n_moving)
     # final quality pass at the converged parameters
     tab = _table_for(rad, s)
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
@@ -305,7 +372,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     nv = gsum[0]
     noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
     H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True,
-                         fit_radius, wmask)
+                         True, wmask)
     del S
     resid = np.sqrt(Q[:, 0] / np.maximum(Q[:, 1], 1.0)) / max(noise, 1e-12)
     masked = Q[:, 2] / np.maximum(Q[:, 1] + Q[:, 2], 1.0)
@@ -313,15 +380,62 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     cstd = np.full((npart, 3), np.nan)
     okk = alive & (np.einsum("nii->ni", H[:, :3, :3]).min(axis=1) > 1e-9)
     if okk.any():
-        cov = np.linalg.inv(H[okk, :3, :3])
+        cov = np.linalg.pinv(H[okk, :3, :3])  # pinv: a singular block gives no exception
         cstd[okk] = noise * np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
     Hg, _, names = _global_system(gsum, a, b, not fit_radius, True)
     try:
         cg = np.linalg.inv(Hg) * noise**2
         r_std = math.sqrt(cg[2, 2]) if "R" in names else float("nan")
         s_std = math.sqrt(cg[names.index("s"), names.index("s")])
-    except np.linalg.LinAlgError:
+    except (np.linalg.LinAlgError, ValueError):
         r_std = s_std = float("nan")
+    r_jk = float("nan")
+    if not fit_radius:
+        r_jk = _radius_jackknife(H, g, cen, alive, float(rad[0]), noise)
+    r_model = r_std
+    if math.isfinite(r_jk):
+        r_std = max(r_std, r_jk) if math.isfinite(r_std) else r_jk
     return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive, noise=noise,
                residual=resid, n_iter=it, converged=converged, radius_std=r_std, s_std=s_std,
-               centre_std=cstd, masked=masked)
+               centre_std=cstd, masked=masked, diverged=diverged, at_bounds=at_bounds,
+               radius_std_model=r_model, radius_std_jackknife=r_jk, n_moving=n_moving)
+
+
+def _radius_jackknife(H, g, cen, alive, R, noise, *, min_blocks: int = 8):
+    """Block-jackknife standard error of the common radius (voxels).
+
+    Each grain's own Gauss-Newton radius offset ``dR_i`` (its 4x4 system at the common
+    fit: centre and radius) is a local estimate of ``R``; their inverse-variance weighted
+    mean over spatial blocks of about 3 diameters (at least ``min_blocks`` blocks) is
+    jackknifed block by block. Correlated noise, slowly varying levels and model error
+    that the white-noise covariance misses show up in the spread between blocks.
+    """
+    ok = alive & (np.einsum("nii->ni", H).min(axis=1) > 1e-9)
+    if ok.sum() < 4 * min_blocks:
+        return float("nan")
+    Hk = H[ok] + 1e-9 * np.eye(4)
+    try:
+        step = np.linalg.solve(Hk, g[ok][..., None])[..., 0]
+        var = noise**2 * np.linalg.inv(Hk)[:, 3, 3]
+    except np.linalg.LinAlgError:
+        return float("nan")
+    dR = step[:, 3]
+    good = np.isfinite(dR) & (var > 0) & (np.abs(dR) < 0.5 * max(R, 1.0))
+    if good.sum() < 4 * min_blocks:
+        return float("nan")
+    c, dR, w = cen[ok][good], dR[good], 1.0 / var[good]
+    span = c.max(axis=0) - c.min(axis=0) + 1.0
+    side = max(6.0 * R, float(np.prod(span) / (2 * min_blocks)) ** (1 / 3))
+    while True:
+        key = np.floor((c - c.min(axis=0)) / side).astype(np.int64)
+        _, blk = np.unique(key, axis=0, return_inverse=True)
+        nb = int(blk.max()) + 1
+        if nb >= min_blocks or side <= 2.0 * R:
+            break
+        side *= 0.7
+    if nb < min_blocks:
+        return float("nan")
+    sw = np.bincount(blk.ravel(), w, nb)
+    swx = np.bincount(blk.ravel(), w * dR, nb)
+    loo = (swx.sum() - swx) / (sw.sum() - sw)
+    return float(math.sqrt((nb - 1) / nb * ((loo - loo.mean()) ** 2).sum()))

@@ -16,14 +16,22 @@ import numpy as np
 from ..errors import InputError
 from .model import render_model
 
-__all__ = ["validate_volume", "normalise", "unmodelled_mask"]
+__all__ = ["validate_volume", "field_of_view", "normalise", "unmodelled_mask", "level_field",
+           "apply_level_field"]
 
 
-def validate_volume(volume, diameter=None) -> None:
+def _slabs(n0, n1, n2, target=4_000_000):
+    """z ranges of about ``target`` voxels each (bounded temporaries)."""
+    step = max(1, int(target // max(1, n1 * n2)))
+    return [(z0, min(n0, z0 + step)) for z0 in range(0, n0, step)]
+
+
+def validate_volume(volume, diameter=None, *, check_values: bool = True) -> None:
     """Raise :class:`InputError` for volumes and diameters detection cannot use.
 
-    Checks: 3-D, at least 8 voxels along every axis, finite values, not constant;
-    ``3 <= diameter <= min(shape) / 3`` voxels.
+    Checks: 3-D, at least 8 voxels along every axis, numeric; with ``check_values`` every
+    voxel is finite and the volume is not constant (read slab by slab, so a memmap is
+    fine); ``3 <= diameter <= min(shape) / 3`` voxels.
     """
     vol = volume
     if vol.ndim != 3:
@@ -32,6 +40,15 @@ def validate_volume(volume, diameter=None) -> None:
         raise InputError(f"volume {vol.shape} is too small (need at least 8 voxels per axis)")
     if vol.dtype.kind not in "iufb":
         raise InputError(f"volume dtype {vol.dtype} is not numeric")
+    if check_values:
+        lo, hi = math.inf, -math.inf
+        for z0, z1 in _slabs(*vol.shape):
+            blk = np.asarray(vol[z0:z1])
+            if blk.dtype.kind == "f" and not np.isfinite(blk).all():
+                raise InputError("the volume contains NaN or infinite values")
+            lo, hi = min(lo, float(blk.min())), max(hi, float(blk.max()))
+        if not hi > lo:
+            raise InputError("the volume is constant (no contrast between grains and void)")
     if diameter is not None and diameter != "auto":
         d = float(diameter)
         if not np.isfinite(d) or d < 3.0:
@@ -41,8 +58,57 @@ def validate_volume(volume, diameter=None) -> None:
                              f"dimension {min(vol.shape)}")
 
 
+def field_of_view(volume, *, min_fraction: float = 0.002, max_fraction: float = 0.95):
+    """The constant region outside the reconstruction circle (or any constant padding).
 
-def normalise(volume, *, levels=None, sample: int = 2_000_000):
+    A CT reconstruction is 0 (or another constant) outside the circle the detector saw;
+    that region is no grey phase. It is found as the voxels exactly equal to the most
+    frequent value on the volume's faces, in 6-connected components that touch a face.
+
+    Parameters
+    ----------
+    volume : (nz, ny, nx) array
+    min_fraction : float
+        Below this fraction of the voxels no region is reported (returns None).
+    max_fraction : float
+        Above it the volume holds almost no data: :class:`InputError`.
+
+    Returns
+    -------
+    outside : (nz, ny, nx) bool or None
+        True outside the field of view; None when there is no such region.
+    """
+    from scipy.ndimage import label
+
+    vol = volume
+    faces = np.concatenate([np.asarray(f).ravel() for f in (
+        vol[0], vol[-1], vol[:, 0], vol[:, -1], vol[:, :, 0], vol[:, :, -1])])
+    vals, counts = np.unique(faces, return_counts=True)
+    v0 = vals[np.argmax(counts)]
+    if counts.max() < min_fraction * faces.size:
+        return None
+    const = np.empty(vol.shape, bool)
+    for z0, z1 in _slabs(*vol.shape):
+        np.equal(vol[z0:z1], v0, out=const[z0:z1])
+    if const.mean() < min_fraction:
+        return None
+    lab, n = label(const)
+    border = np.zeros(n + 1, bool)
+    for f in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
+        border[np.unique(f)] = True
+    border[0] = False
+    outside = border[lab]
+    del lab
+    frac = float(outside.mean())
+    if frac < min_fraction:
+        return None
+    if frac > max_fraction:
+        raise InputError(f"{100 * frac:.1f} % of the volume is one constant value "
+                         f"({v0}) connected to its faces: no field of view to detect in")
+    return outside
+
+
+def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
     """Map the volume to void 0, grain 1 from the two main peaks of its histogram.
 
     Parameters
@@ -52,6 +118,10 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
         Known grey levels; skip the histogram.
     sample : int
         Number of voxels (strided) used for the histogram.
+    outside : (nz, ny, nx) bool, optional
+        Voxels outside the field of view (:func:`field_of_view`): left out of the
+        histogram and set to the mean normalised grey of the field of view, a neutral value
+        for the correlation (the fit must leave them out: ``refine(exclude=outside)``).
 
     Returns
     -------
@@ -68,11 +138,19 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
     from scipy.ndimage import gaussian_filter1d
 
     vol = np.asarray(volume)
+    if vol.dtype.kind == "f":  # every voxel, also when the levels are given
+        for z0, z1 in _slabs(*vol.shape):
+            if not np.isfinite(vol[z0:z1]).all():
+                raise InputError("the volume contains NaN or infinite values")
     if levels is None:
-        step = max(1, int((vol.size / sample) ** (1 / 3)))
-        sub = np.asarray(vol[::step, ::step, ::step], dtype=np.float64).ravel()
-        if not np.all(np.isfinite(sub)):
-            raise InputError("the volume contains NaN or infinite values")
+        inside = None if outside is None else ~outside
+        step = max(1, int(((vol.size if inside is None else inside.sum()) / sample) ** (1 / 3)))
+        sub = np.asarray(vol[::step, ::step, ::step], dtype=np.float64)
+        if inside is not None:
+            sub = sub[inside[::step, ::step, ::step]]
+        sub = sub.ravel()
+        if sub.size < 64:
+            raise InputError("too few voxels inside the field of view for a histogram")
         lo, hi = np.percentile(sub, [0.1, 99.9])
         if not hi > lo:
             raise InputError("the volume is constant (no contrast between grains and void)")
@@ -109,16 +187,21 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000):
             raise InputError("no two-phase histogram: cannot tell grains from void")
     else:
         void, grain = (float(v) for v in levels)
+        if not (math.isfinite(void) and math.isfinite(grain)):
+            raise InputError(f"grey levels must be finite, got {levels}")
         if grain == void:
             raise InputError("grain and void levels are equal")
     norm = np.empty(vol.shape, np.float32)
     np.subtract(vol, void, out=norm, casting="unsafe")
     norm *= np.float32(1.0 / (grain - void))
+    if outside is not None and outside.any():
+        fill = float(norm[~outside].mean(dtype=np.float64))
+        norm[outside] = np.float32(fill)
     return norm, void, grain
 
 
 def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
-                    min_fraction: float = 0.02):
+                    min_fraction: float = 0.02, outside=None):
     """Voxels the sphere model cannot explain (a container wall or floor, debris).
 
     The residual of the fit, in units of the contrast, smoothed by a Gaussian of ``smooth``
@@ -130,6 +213,8 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         Normalised volume (:func:`normalise`).
     fit : :class:`~xct2kg.detect.fit.Fit`
         The fit whose model is subtracted.
+    outside : (nz, ny, nx) bool, optional
+        Outside the field of view: residual taken as 0 (the caller excludes it anyway).
 
     Returns
     -------
@@ -158,6 +243,8 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
                          levels=(fit.void, fit.grain))
         np.subtract(norm[a0:a1], r, out=r)
         r *= inv
+        if outside is not None:
+            r[outside[a0:a1]] = 0.0
         gaussian_filter(r, smooth, output=r, mode="nearest")
         bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
         del r
@@ -166,3 +253,115 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         return bad
     return binary_dilation(bad, iterations=grow)
 
+
+
+def _block_edges(n, block):
+    """Start indices of blocks of about ``block`` voxels covering ``range(n)``."""
+    nb = max(1, int(round(n / block)))
+    return np.linspace(0, n, nb + 1).round().astype(int)
+
+
+def _interp_matrix(n, edges):
+    """(n, nb) linear interpolation weights from block centres to voxel centres."""
+    cen = 0.5 * (edges[1:] + edges[:-1]) - 0.5
+    nb = cen.size
+    W = np.zeros((n, nb))
+    if nb == 1:
+        W[:, 0] = 1.0
+        return W
+    x = np.clip(np.arange(n, dtype=np.float64), cen[0], cen[-1])
+    k = np.clip(np.searchsorted(cen, x, side="right") - 1, 0, nb - 2)
+    f = (x - cen[k]) / (cen[k + 1] - cen[k])
+    W[np.arange(n), k] = 1.0 - f
+    W[np.arange(n), k + 1] = f
+    return W
+
+
+def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float = 0.6,
+                min_spread: float = 0.02):
+    """Slowly varying grey levels (cupping, radial and z drifts) on a coarse grid.
+
+    In each block of about ``block`` voxels the normalised volume is regressed on the
+    fitted model's sphere sum ``S`` (0 void, 1 grain): ``norm ~ b + (a - b) S``, a linear
+    least-squares fit per block over the voxels not excluded. Blocks with too few voxels or
+    too little spread of ``S`` are filled by weighted Gaussian smoothing (``smooth``
+    blocks), which also regularises the others.
+
+    Parameters
+    ----------
+    norm : (nz, ny, nx) float32
+        Normalised volume.
+    model : (nz, ny, nx) float32
+        The fitted sphere sum ``S`` (:func:`~xct2kg.detect.model.render_model` with levels
+        (0, 1)).
+    exclude : (nz, ny, nx) bool, optional
+        Voxels to leave out (outside the field of view, an unmodelled phase).
+    block : float
+        Block size, voxels (about two bead diameters is a good choice).
+
+    Returns
+    -------
+    field : dict
+        ``void`` and ``grain`` coarse grids (float64, shape of the block grid), ``edges``
+        (three arrays of block boundaries, voxels), ``weight`` (per block) and ``spread``
+        (max - min over the blocks of the grain level, the void level and the contrast, in
+        normalised units).
+    """
+    from scipy.ndimage import gaussian_filter
+
+    nz, ny, nx = norm.shape
+    edges = [_block_edges(n, block) for n in norm.shape]
+    iz, iy, ix = (e[:-1] for e in edges)
+    sums = np.zeros((5, iz.size, iy.size, ix.size))
+    for kz in range(iz.size):
+        z0, z1 = edges[0][kz], edges[0][kz + 1]
+        I = norm[z0:z1].astype(np.float64)
+        S = model[z0:z1].astype(np.float64)
+        w = np.ones_like(I) if exclude is None else (~exclude[z0:z1]).astype(np.float64)
+        for q, arr in enumerate((w, w * S, w * S * S, w * I, w * I * S)):
+            sums[q, kz] = np.add.reduceat(np.add.reduceat(arr.sum(axis=0), iy, 0), ix, 1)
+    n, sS, sSS, sI, sIS = sums
+    var = sSS - sS**2 / np.maximum(n, 1)
+    ok = (n > 0.25 * block**3 * 0.2) & (var > min_spread * np.maximum(n, 1))
+    D = np.where(ok, (sIS - sS * sI / np.maximum(n, 1)) / np.where(ok, var, 1.0), 0.0)
+    b = np.where(ok, (sI - D * sS) / np.maximum(n, 1), 0.0)
+    a = b + D
+    wgt = np.where(ok, var, 0.0)
+    if not ok.any():
+        return None
+    sm = lambda x: gaussian_filter(x, smooth, mode="nearest")  # noqa: E731
+    ws = sm(wgt)
+    good = ws > 1e-12 * wgt.max()
+    if not good.all():
+        ws = np.where(good, ws, 1.0)
+    a_s = np.where(good, sm(wgt * a) / ws, np.nan)
+    b_s = np.where(good, sm(wgt * b) / ws, np.nan)
+    # blocks no smoothing reached (a large hole): the weighted mean
+    a_s[~good] = float((wgt * a).sum() / wgt.sum())
+    b_s[~good] = float((wgt * b).sum() / wgt.sum())
+    spread = {"grain": float(a_s.max() - a_s.min()), "void": float(b_s.max() - b_s.min()),
+              "contrast": float((a_s - b_s).max() - (a_s - b_s).min())}
+    return {"void": b_s, "grain": a_s, "edges": edges, "weight": wgt, "spread": spread}
+
+
+def apply_level_field(norm, field, outside=None):
+    """Flatten ``norm`` in place by a :func:`level_field`: ``(norm - b(x)) / (a(x) - b(x))``.
+
+    The coarse grids are interpolated linearly between block centres (constant beyond the
+    outer ones), slab by slab. Voxels ``outside`` the field of view are reset to the new
+    mean of the field of view (neutral for the correlation).
+    """
+    nz, ny, nx = norm.shape
+    Wz, Wy, Wx = (_interp_matrix(n, e) for n, e in zip(norm.shape, field["edges"]))
+    # contract y and x first: (Bz, ny, nx)
+    tb = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["void"])
+    ta = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["grain"])
+    for z in range(nz):
+        bz = np.tensordot(Wz[z], tb, axes=1)
+        az = np.tensordot(Wz[z], ta, axes=1)
+        inv = (1.0 / np.maximum(az - bz, 1e-3)).astype(np.float32)
+        norm[z] -= bz.astype(np.float32)
+        norm[z] *= inv
+    if outside is not None and outside.any():
+        norm[outside] = np.float32(norm[~outside].mean(dtype=np.float64))
+    return norm

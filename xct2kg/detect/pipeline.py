@@ -16,7 +16,8 @@ import numpy as np
 from ..errors import InputError
 from .diameter import contact_peak, estimate_diameter
 from .fit import refine
-from .levels import normalise, unmodelled_mask, validate_volume
+from .levels import (apply_level_field, field_of_view, level_field, normalise, unmodelled_mask,
+                     validate_volume)
 from .locate import locate
 from .model import psf_sigma, render_model
 
@@ -153,9 +154,66 @@ def _drop_duplicates(cen, score, radius):
     return keep
 
 
+def _fov_distance(outside, centres):
+    """Distance (voxels) from each centre to the region outside the field of view; 0 for
+    centres in it; inf when there is none."""
+    from scipy.ndimage import binary_erosion
+    from scipy.spatial import cKDTree
+
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    if outside is None or not outside.any() or not len(c):
+        return np.full(len(c), np.inf)
+    edge = np.argwhere(outside & ~binary_erosion(outside, border_value=1))
+    d, _ = cKDTree(edge).query(c)
+    idx = np.clip(np.rint(c).astype(np.int64), 0, np.array(outside.shape) - 1)
+    d[outside[tuple(idx.T)]] = 0.0
+    return d
+
+
+def _fit_holds(fit) -> bool:
+    return bool(fit.converged and not fit.diverged and fit.alive.any())
+
+
+def _why(fit) -> str:
+    if fit.diverged:
+        return fit.diverged
+    if not fit.alive.any():
+        return "no grain survived the fit"
+    return (f"not converged after {fit.n_iter} iterations "
+            f"({fit.n_moving} grains still moving)")
+
+
+def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, levels,
+                           exclude, radius_bounds, blur_bounds, fallbacks, log,
+                           levels_first=False):
+    """The final fit, then on failure the fallback ladder: freeze the blur, then freeze the
+    radius too; each rung restarts from the initial values. Returns the first fit that
+    holds, or raises :class:`InputError` naming what failed."""
+    rungs = [("full", {}), ("freeze blur", {"fit_blur": False}),
+             ("freeze radius and blur", {"fit_global": False})]
+    if fit_radius:
+        rungs = rungs[:2]
+    tried = []
+    for name, kw in rungs:
+        fit = refine(norm, cen, rad0, blur=blur, fit_radius=fit_radius, max_iter=max_iter,
+                     tol=tol, levels=levels, levels_first=levels_first, exclude=exclude,
+                     radius_bounds=radius_bounds, blur_bounds=blur_bounds,
+                     max_moving=0.002, **kw)
+        if _fit_holds(fit):
+            if name != "full":
+                fallbacks.append(name)
+            log(f"fit ({name}): {fit.n_iter} iterations, converged")
+            return fit
+        tried.append(f"{name}: {_why(fit)}")
+        log(f"fit ({name}) failed: {_why(fit)}")
+    raise InputError("the grain fit failed (" + "; ".join(tried) + "); try --blur, a "
+                     "given --diameter, or --crop to the sample")
+
+
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
-           levels=None, threshold=None, max_iter: int = 30, tol: float = 5e-3,
-           residual_pass: bool = True, mask_unmodelled: bool = True, backend=None,
+           levels=None, threshold=None, max_iter: int = 40, tol: float = 5e-3,
+           residual_pass: bool = True, mask_unmodelled: bool = True,
+           field_of_view_mask: bool = True, level_drift: bool = True, backend=None,
            progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
@@ -164,9 +222,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     volume : (nz, ny, nx) array, any integer or float dtype (a numpy memmap is fine)
     diameter : float or "auto"
         Bead diameter, voxels; ``"auto"`` estimates it (:func:`estimate_diameter`) and fits
-        it. A given diameter is the starting value; the common radius is always fitted.
+        it, and refuses (:class:`InputError`) when the estimate, the fit and the contact
+        peak of g(r) disagree. A given diameter is the starting value; the common radius
+        is always fitted, within 0.7-1.4 times the start (0.6-1.6 for ``"auto"``).
     blur : float, optional
-        PSF sigma in voxels (starting value; fitted). Default 1.
+        PSF sigma in voxels (starting value; fitted within 0-6 voxels). Default 1.
     fit_radius : bool
         Fit one radius per grain.
     levels : (void, grain), optional
@@ -181,6 +241,16 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         Leave out voxels the sphere model cannot explain (a container wall or floor:
         :func:`unmodelled_mask`) and refit; grains next to them are flagged
         :data:`FLAG_UNMODELLED`.
+    field_of_view_mask : bool
+        Find the constant region outside the reconstruction circle
+        (:func:`~xct2kg.detect.levels.field_of_view`) and leave it out of the histogram,
+        the correlation (filled with the mean grey) and the fit; grains whose centre lies
+        in it are flagged :data:`FLAG_OUTSIDE`, grains it cuts :data:`FLAG_CUT`.
+    level_drift : bool
+        Model slowly varying grey levels (cupping, drifts): after the first fits, grain
+        and void levels are regressed on the model in blocks of about two diameters
+        (:func:`~xct2kg.detect.levels.level_field`), the volume is flattened by them and
+        refitted.
     backend : {None, "auto", "scipy", "pyfftw"}, optional
         FFT backend (:mod:`xct2kg.fft`). ``None``/``"auto"`` has a hidden one-off cost: the
         first call on a machine times both backends (one forward + inverse real FFT of a
@@ -196,11 +266,19 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     Returns
     -------
     Detection
+        ``info["quality"]`` holds: ``converged``, ``iterations`` (of the final fit),
+        ``fallbacks`` (rungs of the fallback ladder used), ``poor_fit_fraction``,
+        ``residual_over_noise`` (RMS fit residual over the RMS residual in grain cores,
+        where the model is flat: 1 = no model error), ``n_moving``,
+        ``diameter_std_model`` / ``diameter_std_jackknife`` (the quoted ``diameter_std`` is
+        the larger), ``outside_fov_fraction``, ``level_spread``.
 
     Raises
     ------
     InputError
-        Not a 3-D numeric volume, constant image, bad diameter, no grains found.
+        Not a 3-D numeric volume, non-finite or constant image, bad diameter, no grains
+        found, a fit that diverges or does not converge through the fallbacks, or (with
+        ``"auto"``) diameter estimates that disagree.
     """
     import sys
     import time
@@ -213,38 +291,63 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             print(f"detect: {msg} ({time.perf_counter() - t_start:.1f} s)", file=sys.stderr)
 
     validate_volume(volume, diameter)
+    auto = isinstance(diameter, str) and diameter == "auto"
     blur0 = 1.0 if blur is None else float(blur)
+    if not (math.isfinite(blur0) and 0.0 <= blur0 <= 6.0):
+        raise InputError(f"blur {blur} voxels is outside 0-6")
     t0 = time.perf_counter()
-    norm, void, grain = normalise(volume, levels=levels)
-    times["normalise"] = time.perf_counter() - t0
+    outside = field_of_view(volume) if field_of_view_mask else None
     info = {}
-    if diameter == "auto":
+    quality = {"outside_fov_fraction": 0.0 if outside is None else float(outside.mean())}
+    if outside is not None:
+        log(f"field of view: {100 * quality['outside_fov_fraction']:.1f} % of the voxels "
+            "outside (constant), masked")
+    norm, void, grain = normalise(volume, levels=levels, outside=outside)
+    times["normalise"] = time.perf_counter() - t0
+    if auto:
         t0 = time.perf_counter()
-        d0 = estimate_diameter(norm)
+        d0 = estimate_diameter(norm, outside=outside)
         info["diameter_initial"] = d0
         times["estimate_diameter"] = time.perf_counter() - t0
         log(f"initial diameter estimate {d0:.2f} voxels")
-        validate_volume(volume, d0)
+        if d0 > min(norm.shape) / 3.0:
+            raise InputError(f"the diameter estimate {d0:.1f} voxels exceeds a third of the "
+                             f"smallest volume dimension {min(norm.shape)}; pass --diameter")
+        r_bounds = (0.3 * d0, 0.8 * d0)
     else:
         d0 = float(diameter)
+        r_bounds = (0.35 * d0, 0.7 * d0)
+    d0 = max(d0, 3.0)
     R0 = 0.5 * d0
+    b_bounds = (0.0, max(6.0, 0.25 * d0))
+    fallbacks = []
     t0 = time.perf_counter()
     cen, sc, thr = locate(norm, d0, blur=blur0, threshold=threshold, backend=backend)
     times["correlate_peaks"] = time.perf_counter() - t0
     info["threshold"] = thr
     log(f"{len(cen)} correlation peaks above {thr:.3f}")
+    if outside is not None and len(cen):
+        keep = _fov_distance(outside, cen) > 0.0
+        cen, sc = cen[keep], sc[keep]
     if len(cen) == 0:
         raise InputError("no grains found (no correlation peak above the threshold); "
                          "check the diameter")
     added = np.zeros(len(cen), bool)
     t0 = time.perf_counter()
+    common = dict(fit_radius=fit_radius, max_iter=max_iter, radius_bounds=r_bounds,
+                  blur_bounds=b_bounds)
     # coarse fit, then look for missed grains in the residual, then the full fit
-    fit = refine(norm, cen, R0, blur=blur0, fit_radius=fit_radius, max_iter=max_iter,
-                 tol=max(tol, 0.2) if residual_pass else tol, final=not residual_pass)
-    log(f"fit: {fit.n_iter} iterations")
-    if not fit.alive.any():
-        raise InputError("no grains found (no correlation peak survived the fit); "
-                         "check the diameter")
+    fit = refine(norm, cen, R0, blur=blur0, tol=max(tol, 0.2) if residual_pass else tol,
+                 final=False, exclude=outside, **common)
+    log(f"coarse fit: {fit.n_iter} iterations")
+    if fit.diverged or not fit.alive.any():
+        # a bad start for the globals: the coarse fit again with them frozen
+        fallbacks.append("coarse fit with frozen radius and blur")
+        fit = refine(norm, cen, R0, blur=blur0, tol=max(tol, 0.2), final=False,
+                     exclude=outside, fit_global=False, **common)
+        if fit.diverged or not fit.alive.any():
+            raise InputError(f"the grain fit failed from the start ({_why(fit)}); check "
+                             "--diameter and --blur")
     if residual_pass:
         rmed = float(np.median(fit.radii[fit.alive]))
         keep = fit.alive & _drop_duplicates(fit.centres, sc, rmed)
@@ -252,9 +355,14 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                              levels=(fit.void, fit.grain))
         np.subtract(norm, model, out=model)
         model *= np.float32(1.0 / (fit.grain - fit.void))
+        if outside is not None:
+            model[outside] = 0.0
         new, nsc, _ = locate(model, 2 * rmed, blur=psf_sigma(fit.s, 0.01),
                              threshold=max(thr, 0.5), mean=0.0, backend=backend)
         del model
+        if len(new) and outside is not None:
+            inn = _fov_distance(outside, new) > 0.0
+            new, nsc = new[inn], nsc[inn]
         if len(new) and keep.any():
             from scipy.spatial import cKDTree
 
@@ -265,32 +373,52 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         sc = np.r_[sc[keep], nsc]
         added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
-        fit = refine(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01),
-                     fit_radius=fit_radius, max_iter=max_iter, tol=tol,
-                     levels=(fit.void, fit.grain), levels_first=False)
+        fit = refine(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01), tol=tol,
+                     levels=(fit.void, fit.grain), levels_first=False, exclude=outside,
+                     max_moving=0.002, **common)
         log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
+    excl = outside
     # an unmodelled phase (container wall, floor): mask it out and refit
-    bad = unmodelled_mask(norm, fit) if mask_unmodelled else None
+    bad = unmodelled_mask(norm, fit, outside=outside) if mask_unmodelled and not \
+        fit.diverged else None
     if bad is not None and bad.any():
         info["masked_fraction"] = float(bad.mean())
-        log(f"masking {100 * info['masked_fraction']:.2f} % unmodelled voxels, refit")
-        keep = fit.alive
-        cen, sc, added = fit.centres[keep], sc[keep], added[keep]
-        rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
-        fit = refine(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01), fit_radius=fit_radius,
-                     max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
-                     levels_first=False, exclude=bad)
-        log(f"masked refit: {fit.n_iter} iterations, converged={fit.converged}")
+        log(f"masking {100 * info['masked_fraction']:.2f} % unmodelled voxels")
+        excl = bad if outside is None else (bad | outside)
     del bad
+    # slowly varying levels: regress them on the model block by block, flatten, refit
+    quality["level_spread"] = None
+    if level_drift and fit.alive.any() and not fit.diverged:
+        S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
+        field = level_field(norm, S, excl, block=max(16.0, 2.0 * float(np.median(
+            fit.radii[fit.alive])) * 2.0))
+        del S
+        if field is not None:
+            quality["level_spread"] = field["spread"]
+            if max(field["spread"].values()) > 0.01:
+                log("grey levels drift by {grain:.3f} (grain), {void:.3f} (void) of the "
+                    "contrast: flattened".format(**field["spread"]))
+                apply_level_field(norm, field, outside)
+                info["levels_flattened"] = True
+    keep = fit.alive
+    cen, sc, added = fit.centres[keep], sc[keep], added[keep]
+    rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
+    lev = (0.0, 1.0) if info.get("levels_flattened") else (fit.void, fit.grain)
+    fit = _refine_with_fallbacks(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01),
+                                 fit_radius=fit_radius, max_iter=max_iter, tol=tol,
+                                 levels=lev, exclude=excl, radius_bounds=r_bounds,
+                                 blur_bounds=b_bounds, fallbacks=fallbacks, log=log)
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive
-    if not alive.any():
-        raise InputError("no grains found (no correlation peak survived the fit)")
     c = fit.centres[alive]
     r = fit.radii[alive]
     added = added[alive]
     sc = sc[alive]
     flag = face_flags(c, r, norm.shape)
+    if outside is not None:
+        dfov = _fov_distance(outside, c)
+        flag[dfov < r] |= FLAG_CUT
+        flag[dfov <= 0.0] |= FLAG_OUTSIDE
     resid = fit.residual[alive]
     med = float(np.median(resid))
     flag[resid > max(1.25, 1.25 * med)] |= FLAG_POOR_FIT
@@ -302,21 +430,83 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         # per-grain radii: the diameter from the grains not cut by a face
         whole = r[(flag & FLAG_CUT) == 0]
         whole = whole if whole.size >= 2 else r
-        diameter = 2.0 * float(np.median(whole))
+        diameter_fit = 2.0 * float(np.median(whole))
         diameter_std = 2.0 * 1.2533 * float(np.std(whole)) / math.sqrt(whole.size)
     else:
-        diameter = 2.0 * float(np.mean(r))
+        diameter_fit = 2.0 * float(np.mean(r))
         diameter_std = 2.0 * fit.radius_std
-    info["diameter_gr"] = contact_peak(c, diameter)
+    inside = (flag & FLAG_OUTSIDE) == 0
+    d_gr = contact_peak(c[inside], diameter_fit)
+    info["diameter_gr"] = d_gr
+    if auto:
+        _check_auto_diameter(d0, diameter_fit, d_gr, c[inside], "radius" in
+                             " ".join(fallbacks))
+    quality.update({
+        "converged": bool(fit.converged), "iterations": int(fit.n_iter),
+        "fallbacks": list(fallbacks), "n_moving": int(fit.n_moving),
+        "poor_fit_fraction": float(np.mean((flag & FLAG_POOR_FIT) != 0)),
+        "residual_over_noise": _residual_over_noise(norm, fit, excl),
+        "diameter_std_model": 2.0 * fit.radius_std_model,
+        "diameter_std_jackknife": 2.0 * fit.radius_std_jackknife,
+        "at_bounds": list(fit.at_bounds),
+    })
     info.update({
         "n_iter": fit.n_iter, "converged": fit.converged, "n_found": int(len(c)),
-        "n_inside": int((flag & FLAG_OUTSIDE == 0).sum()), "n_added": int(added.sum()),
+        "n_inside": int(inside.sum()), "n_added": int(added.sum()),
         "model_width": fit.s, "blur_std": fit.s_std * fit.s / max(blur_fit, 1e-9),
         "seconds": time.perf_counter() - t_start,
         **{f"seconds_{k}": v for k, v in times.items()},
+        "quality": quality,
     })
+    # levels in the input's units (the mean over the volume when they were flattened)
     return Detection(
         centres=c, radii=r, score=sc, residual=resid, flag=flag,
-        centre_std=fit.centre_std[alive], diameter=diameter, diameter_std=diameter_std,
+        centre_std=fit.centre_std[alive], diameter=diameter_fit, diameter_std=diameter_std,
         blur=blur_fit, void_level=void + fit.void * scale, grain_level=void + fit.grain * scale,
         noise=fit.noise * scale, shape=tuple(int(v) for v in norm.shape), info=info)
+
+
+def _check_auto_diameter(d0, d_fit, d_gr, centres, radius_frozen):
+    """Refuse an automatic diameter when its estimates disagree (InputError)."""
+    if radius_frozen:
+        raise InputError(f"--diameter auto: the radius could not be fitted (estimate "
+                         f"{d0:.2f} voxels); pass --diameter D")
+    if not 0.75 < d_fit / d0 < 1.33:
+        raise InputError(f"--diameter auto: the fitted diameter {d_fit:.2f} voxels is far "
+                         f"from the estimate {d0:.2f}; pass --diameter D")
+    # the contact peak is a check only where the grains touch (>= 2 contacts per grain)
+    if math.isfinite(d_gr) and len(centres) >= 20:
+        from scipy.spatial import cKDTree
+
+        n_pairs = len(cKDTree(centres).query_pairs(1.1 * d_fit))
+        if n_pairs >= len(centres) and not 0.92 < d_gr / d_fit < 1.08:
+            raise InputError(f"--diameter auto: the fitted diameter {d_fit:.2f} voxels and "
+                             f"the contact peak of g(r) {d_gr:.2f} disagree; pass "
+                             "--diameter D")
+
+
+def _residual_over_noise(norm, fit, exclude, *, max_slices: int = 24):
+    """RMS fit residual over the RMS residual in grain cores (where the model is flat and
+    only noise is left), on up to ``max_slices`` evenly spaced z slices."""
+    nz = norm.shape[0]
+    zs = np.unique(np.linspace(0, nz - 1, min(nz, max_slices)).round().astype(int))
+    alive = fit.alive
+    num = den = 0.0
+    nn = nd = 0
+    for z in zs:
+        near = np.abs(fit.centres[:, 0] - z) < fit.radii + 6 * fit.s
+        sel = alive & near
+        if not sel.any():
+            continue
+        cen = fit.centres[sel] - np.array([z, 0.0, 0.0])
+        S = render_model((1,) + norm.shape[1:], cen, fit.radii[sel], fit.s)[0]
+        e = norm[z] - (fit.void + (fit.grain - fit.void) * S)
+        use = np.ones(e.shape, bool) if exclude is None else ~exclude[z]
+        core = use & (S > 0.999)
+        num += float((e[use] ** 2).sum())
+        nn += int(use.sum())
+        den += float((e[core] ** 2).sum())
+        nd += int(core.sum())
+    if nn == 0 or nd < 50 or den <= 0:
+        return float("nan")
+    return math.sqrt((num / nn) / (den / nd))
