@@ -303,9 +303,10 @@ def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float
     -------
     field : dict
         ``void`` and ``grain`` coarse grids (float64, shape of the block grid), ``edges``
-        (three arrays of block boundaries, voxels), ``weight`` (per block) and ``spread``
-        (max - min over the blocks of the grain level, the void level and the contrast, in
-        normalised units).
+        (three arrays of block boundaries, voxels), ``weight`` (per block), ``mean`` (the
+        weighted mean void and grain levels) and ``spread`` (max - min of the grain level,
+        the void level and the contrast, normalised units, over the full blocks clear of
+        the volume faces when there are at least 8, else over all).
     """
     from scipy.ndimage import gaussian_filter
 
@@ -339,9 +340,24 @@ def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float
     # blocks no smoothing reached (a large hole): the weighted mean
     a_s[~good] = float((wgt * a).sum() / wgt.sum())
     b_s[~good] = float((wgt * b).sum() / wgt.sum())
-    spread = {"grain": float(a_s.max() - a_s.min()), "void": float(b_s.max() - b_s.min()),
-              "contrast": float((a_s - b_s).max() - (a_s - b_s).min())}
-    return {"void": b_s, "grain": a_s, "edges": edges, "weight": wgt, "spread": spread}
+    # the spread over full blocks clear of the volume faces (caps of grains cut by a face,
+    # too thin to detect, shift the levels of face blocks: no drift), else over all
+    full = ok & (n >= 0.9 * _block_volumes(edges))
+    inner = np.zeros_like(full)
+    inner[tuple(slice(1, -1) if m > 2 else slice(None) for m in full.shape)] = True
+    sel = full & inner if (full & inner).sum() >= 8 else ok
+    aa, bb = a_s[sel], b_s[sel]
+    spread = {"grain": float(aa.max() - aa.min()), "void": float(bb.max() - bb.min()),
+              "contrast": float((aa - bb).max() - (aa - bb).min()), "n_blocks": int(sel.sum())}
+    wm = wgt / wgt.sum()
+    return {"void": b_s, "grain": a_s, "edges": edges, "weight": wgt, "spread": spread,
+            "mean": (float((wm * b_s).sum()), float((wm * a_s).sum()))}
+
+
+def _block_volumes(edges):
+    """Voxel count of every block of a grid given its edges."""
+    dz, dy, dx = (np.diff(e).astype(np.float64) for e in edges)
+    return dz[:, None, None] * dy[None, :, None] * dx[None, None, :]
 
 
 def apply_level_field(norm, field, outside=None):

@@ -213,7 +213,8 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
            levels=None, threshold=None, max_iter: int = 40, tol: float = 5e-3,
            residual_pass: bool = True, mask_unmodelled: bool = True,
-           field_of_view_mask: bool = True, level_drift: bool = True, backend=None,
+           field_of_view_mask: bool = True, level_drift: bool = True,
+           drift_min: float = 0.02, backend=None,
            progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
@@ -250,7 +251,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         Model slowly varying grey levels (cupping, drifts): after the first fits, grain
         and void levels are regressed on the model in blocks of about two diameters
         (:func:`~xct2kg.detect.levels.level_field`), the volume is flattened by them and
-        refitted.
+        refitted, when the levels of the blocks clear of the faces spread by more than
+        ``drift_min`` of the contrast.
+    drift_min : float
+        See ``level_drift``.
     backend : {None, "auto", "scipy", "pyfftw"}, optional
         FFT backend (:mod:`xct2kg.fft`). ``None``/``"auto"`` has a hidden one-off cost: the
         first call on a machine times both backends (one forward + inverse real FFT of a
@@ -388,6 +392,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     del bad
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
+    flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
     if level_drift and fit.alive.any() and not fit.diverged:
         S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
         field = level_field(norm, S, excl, block=max(16.0, 2.0 * float(np.median(
@@ -395,11 +400,12 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         del S
         if field is not None:
             quality["level_spread"] = field["spread"]
-            if max(field["spread"].values()) > 0.01:
+            if max(field["spread"][k] for k in ("grain", "void", "contrast")) > drift_min:
                 log("grey levels drift by {grain:.3f} (grain), {void:.3f} (void) of the "
                     "contrast: flattened".format(**field["spread"]))
                 apply_level_field(norm, field, outside)
                 info["levels_flattened"] = True
+                flat_b, flat_a = field["mean"]
     keep = fit.alive
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
@@ -424,7 +430,9 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     flag[resid > max(1.25, 1.25 * med)] |= FLAG_POOR_FIT
     flag[added] |= FLAG_ADDED
     flag[fit.masked[alive] > 0.02] |= FLAG_UNMODELLED
-    scale = grain - void
+    # back to the input's grey units (the mean levels where they were flattened)
+    scale = (grain - void) * (flat_a - flat_b)
+    void = void + (grain - void) * flat_b
     blur_fit = fit.blur
     if fit_radius:
         # per-grain radii: the diameter from the grains not cut by a face
