@@ -18,7 +18,7 @@ from .diameter import contact_peak, estimate_diameter
 from .fit import refine
 from .levels import (apply_level_field, field_of_view, level_field, normalise, unmodelled_mask,
                      validate_volume)
-from .locate import locate
+from .locate import locate, suppress_close
 from .model import psf_sigma, render_model
 
 __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FLAG_OUTSIDE",
@@ -137,21 +137,6 @@ class Detection:
                                                                axis=1))},
                        voxel_size=voxel_size, metadata=meta)
 
-
-
-def _drop_duplicates(cen, score, radius):
-    """Keep-mask dropping the weaker of every pair of centres closer than ``radius``."""
-    from scipy.spatial import cKDTree
-
-    if len(cen) < 2:
-        return np.ones(len(cen), bool)
-    tree = cKDTree(cen)
-    pairs = tree.query_pairs(0.5 * 2 * radius, output_type="ndarray")
-    keep = np.ones(len(cen), bool)
-    for i, j in pairs:
-        if keep[i] and keep[j]:
-            keep[j if score[j] < score[i] else i] = False
-    return keep
 
 
 def _fov_distance(outside, centres):
@@ -354,7 +339,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                              "--diameter and --blur")
     if residual_pass:
         rmed = float(np.median(fit.radii[fit.alive]))
-        keep = fit.alive & _drop_duplicates(fit.centres, sc, rmed)
+        # duplicates: of two live centres closer than a radius, the weaker peak goes
+        keep = fit.alive.copy()
+        live = np.flatnonzero(keep)
+        keep[live] = suppress_close(fit.centres[live], rmed,
+                                    order=np.argsort(-sc[live], kind="stable"))
         model = render_model(norm.shape, fit.centres[keep], fit.radii[keep], fit.s,
                              levels=(fit.void, fit.grain))
         np.subtract(norm, model, out=model)
