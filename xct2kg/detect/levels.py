@@ -316,10 +316,10 @@ def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float
     sums = np.zeros((5, iz.size, iy.size, ix.size))
     for kz in range(iz.size):
         z0, z1 = edges[0][kz], edges[0][kz + 1]
-        I = norm[z0:z1].astype(np.float64)
+        img = norm[z0:z1].astype(np.float64)
         S = model[z0:z1].astype(np.float64)
-        w = np.ones_like(I) if exclude is None else (~exclude[z0:z1]).astype(np.float64)
-        for q, arr in enumerate((w, w * S, w * S * S, w * I, w * I * S)):
+        w = np.ones_like(img) if exclude is None else (~exclude[z0:z1]).astype(np.float64)
+        for q, arr in enumerate((w, w * S, w * S * S, w * img, w * img * S)):
             sums[q, kz] = np.add.reduceat(np.add.reduceat(arr.sum(axis=0), iy, 0), ix, 1)
     n, sS, sSS, sI, sIS = sums
     var = sSS - sS**2 / np.maximum(n, 1)
