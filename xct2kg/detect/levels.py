@@ -111,6 +111,10 @@ def field_of_view(volume, *, min_fraction: float = 0.002, max_fraction: float = 
 def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
     """Map the volume to void 0, grain 1 from the two main peaks of its histogram.
 
+    Each level is the mode of its side of the Otsu threshold; when the two modes lie
+    closer than a fifth of the 0.1-99.9 percentile range (small beads, whose partial-volume
+    voxels fill the histogram between the phases), the medians of the two Otsu classes.
+
     Parameters
     ----------
     volume : (nz, ny, nx) array, any integer or float dtype
@@ -183,6 +187,11 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
                     off = float(np.clip(0.5 * (y0 - y2) / den, -0.5, 0.5))
             out.append(centres_h[i] + off * (edges[1] - edges[0]))
         void, grain = (float(v) for v in out)
+        if not grain - void > 0.2 * (hi - lo):
+            # the modes do not stand apart (small beads: partial volume fills the histogram
+            # between them): the medians of the two Otsu classes, refined by the fit
+            void = float(np.median(sub[sub < t]))
+            grain = float(np.median(sub[sub >= t]))
         if not grain > void:
             raise InputError("no two-phase histogram: cannot tell grains from void")
     else:
@@ -277,8 +286,8 @@ def _interp_matrix(n, edges):
     return W
 
 
-def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float = 0.6,
-                min_spread: float = 0.02):
+def level_field(norm, model, exclude=None, *, suspect=None, block: float = 24.0,
+                smooth: float = 0.6, min_spread: float = 0.02, max_suspect: float = 0.03):
     """Slowly varying grey levels (cupping, radial and z drifts) on a coarse grid.
 
     In each block of about ``block`` voxels the normalised volume is regressed on the
@@ -296,6 +305,11 @@ def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float
         (0, 1)).
     exclude : (nz, ny, nx) bool, optional
         Voxels to leave out (outside the field of view, an unmodelled phase).
+    suspect : (nz, ny, nx) bool, optional
+        Voxels of an unmodelled phase (:func:`unmodelled_mask`, a container wall): blocks
+        where more than ``max_suspect`` of the voxels are suspect get no levels of their own
+        (the blur tail of a wall reaches beyond its mask and would lift the void level);
+        the smoothing fills them from their neighbours.
     block : float
         Block size, voxels (about two bead diameters is a good choice).
 
@@ -313,7 +327,7 @@ def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float
     nz, ny, nx = norm.shape
     edges = [_block_edges(n, block) for n in norm.shape]
     iz, iy, ix = (e[:-1] for e in edges)
-    sums = np.zeros((5, iz.size, iy.size, ix.size))
+    sums = np.zeros((6, iz.size, iy.size, ix.size))
     for kz in range(iz.size):
         z0, z1 = edges[0][kz], edges[0][kz + 1]
         img = norm[z0:z1].astype(np.float64)
@@ -321,9 +335,13 @@ def level_field(norm, model, exclude=None, *, block: float = 24.0, smooth: float
         w = np.ones_like(img) if exclude is None else (~exclude[z0:z1]).astype(np.float64)
         for q, arr in enumerate((w, w * S, w * S * S, w * img, w * img * S)):
             sums[q, kz] = np.add.reduceat(np.add.reduceat(arr.sum(axis=0), iy, 0), ix, 1)
-    n, sS, sSS, sI, sIS = sums
+        if suspect is not None:
+            sus = suspect[z0:z1].sum(axis=0, dtype=np.float64)
+            sums[5, kz] = np.add.reduceat(np.add.reduceat(sus, iy, 0), ix, 1)
+    n, sS, sSS, sI, sIS, nsus = sums
     var = sSS - sS**2 / np.maximum(n, 1)
-    ok = (n > 0.25 * block**3 * 0.2) & (var > min_spread * np.maximum(n, 1))
+    ok = (n > 0.05 * block**3) & (var > min_spread * np.maximum(n, 1)) & \
+        (nsus <= max_suspect * _block_volumes(edges))
     D = np.where(ok, (sIS - sS * sI / np.maximum(n, 1)) / np.where(ok, var, 1.0), 0.0)
     b = np.where(ok, (sI - D * sS) / np.maximum(n, 1), 0.0)
     a = b + D

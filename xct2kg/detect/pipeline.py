@@ -184,6 +184,15 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
                      tol=tol, levels=levels, levels_first=levels_first, exclude=exclude,
                      radius_bounds=radius_bounds, blur_bounds=blur_bounds,
                      max_moving=0.002, **kw)
+        if not fit.converged and not fit.diverged and fit.alive.any():
+            # still moving, not diverging: continue from where it stopped
+            fit = refine(norm, fit.centres, fit.radii if fit_radius else float(fit.radii[0]),
+                         blur=psf_sigma(fit.s, 0.01), fit_radius=fit_radius,
+                         max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
+                         levels_first=False, exclude=exclude, radius_bounds=radius_bounds,
+                         blur_bounds=blur_bounds, max_moving=0.002, **kw)
+            if _fit_holds(fit):
+                fallbacks.append(f"{name}: {max_iter} more iterations")
         if _fit_holds(fit):
             if name != "full":
                 fallbacks.append(name)
@@ -199,7 +208,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
            levels=None, threshold=None, max_iter: int = 40, tol: float = 5e-3,
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
-           drift_min: float = 0.02, backend=None,
+           drift_min: float = 0.015, backend=None,
            progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
@@ -236,8 +245,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         Model slowly varying grey levels (cupping, drifts): after the first fits, grain
         and void levels are regressed on the model in blocks of about two diameters
         (:func:`~xct2kg.detect.levels.level_field`), the volume is flattened by them and
-        refitted, when the levels of the blocks clear of the faces spread by more than
-        ``drift_min`` of the contrast.
+        refitted, when the grain levels of the blocks clear of the faces spread by more
+        than ``drift_min`` of the contrast.
     drift_min : float
         See ``level_drift``.
     backend : {None, "auto", "scipy", "pyfftw"}, optional
@@ -335,8 +344,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         fit = refine(norm, cen, R0, blur=blur0, tol=max(tol, 0.2), final=False,
                      exclude=outside, fit_global=False, **common)
         if fit.diverged or not fit.alive.any():
-            raise InputError(f"the grain fit failed from the start ({_why(fit)}); check "
-                             "--diameter and --blur")
+            raise InputError(f"no grains found: the grain fit failed from the start "
+                             f"({_why(fit)}); check --diameter and --blur")
     if residual_pass:
         rmed = float(np.median(fit.radii[fit.alive]))
         # duplicates: of two live centres closer than a radius, the weaker peak goes
@@ -378,23 +387,26 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         info["masked_fraction"] = float(bad.mean())
         log(f"masking {100 * info['masked_fraction']:.2f} % unmodelled voxels")
         excl = bad if outside is None else (bad | outside)
-    del bad
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
     flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
     if level_drift and fit.alive.any() and not fit.diverged:
         S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
-        field = level_field(norm, S, excl, block=max(16.0, 2.0 * float(np.median(
-            fit.radii[fit.alive])) * 2.0))
+        field = level_field(norm, S, excl, suspect=bad, block=max(16.0, 4.0 * float(
+            np.median(fit.radii[fit.alive]))))
         del S
         if field is not None:
             quality["level_spread"] = field["spread"]
-            if max(field["spread"][k] for k in ("grain", "void", "contrast")) > drift_min:
+            # the grain level carries the drift (cupping scales the attenuation); the void
+            # level of a dense packing is poorly determined by its small pores and picks up
+            # the blur tails of a masked wall or floor, so it does not trigger
+            if field["spread"]["grain"] > drift_min:
                 log("grey levels drift by {grain:.3f} (grain), {void:.3f} (void) of the "
                     "contrast: flattened".format(**field["spread"]))
                 apply_level_field(norm, field, outside)
                 info["levels_flattened"] = True
                 flat_b, flat_a = field["mean"]
+    del bad
     keep = fit.alive
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
