@@ -12,7 +12,9 @@ One module per stage
     :func:`validate_volume`; :func:`normalise` -- void and grain grey levels from the two
     main peaks of the histogram (a third phase such as a container wall, smaller than both,
     is ignored), the volume mapped to void 0, grain 1 (float32); :func:`unmodelled_mask` --
-    voxels a fitted model cannot explain (a container wall or floor).
+    voxels a fitted model cannot explain (a container wall or floor); :func:`field_of_view`
+    -- the constant region outside a reconstruction circle; :func:`level_field` and
+    :func:`apply_level_field` -- slowly varying grain and void levels (cupping).
 :mod:`.locate`
     :func:`template_score` -- FFT correlation (:mod:`xct2kg.fft`) of the mean-free volume with
     a zero-mean "Mexican hat" sphere template ``P(r; R) - (R/R_out)^3 P(r; R_out)`` of the
@@ -37,7 +39,9 @@ One module per stage
     rebuilt. Kernels are numba (:mod:`._kernels`, parallel over z slabs / grains) and only
     visit each grain's local window. Returns a read-only :class:`Fit`.
 :mod:`.diameter`
-    :func:`estimate_diameter` (distance transform) and :func:`contact_peak` (g(r)).
+    :func:`autocorrelation_diameter` (first neighbour peak of the image autocorrelation:
+    the ``"auto"`` start), :func:`estimate_diameter` (distance transform) and
+    :func:`contact_peak` (g(r)).
 :mod:`.labels`
     :func:`watershed_labels` (scikit-image): one label per grain from the centres; not
     needed for the centres and off the default path.
@@ -56,10 +60,11 @@ One module per stage
 """
 
 from .chunked import detect_chunked, plan_slabs
-from .diameter import contact_peak, estimate_diameter
+from .diameter import autocorrelation_diameter, contact_peak, estimate_diameter
 from .fit import Fit, refine
 from .labels import watershed_labels
-from .levels import normalise, unmodelled_mask, validate_volume
+from .levels import (apply_level_field, field_of_view, level_field, normalise, unmodelled_mask,
+                     validate_volume)
 from .locate import (Template, find_peaks, locate, suppress_close, template_score,
                      visible_fraction_axes)
 from .model import (PV_VARIANCE, cramer_rao_rms, model_width, psf_sigma, render_model,
@@ -69,7 +74,8 @@ from .pipeline import (FLAG_ADDED, FLAG_CUT, FLAG_OUTSIDE, FLAG_POOR_FIT, FLAG_U
 
 __all__ = [
     "Detection", "normalise", "template_score", "find_peaks", "locate", "refine", "detect",
-    "estimate_diameter", "contact_peak", "watershed_labels", "sphere_profile", "render_model",
+    "estimate_diameter", "contact_peak", "autocorrelation_diameter", "field_of_view",
+    "level_field", "apply_level_field", "watershed_labels", "sphere_profile", "render_model",
     "cramer_rao_rms", "validate_volume", "visible_fraction_axes", "FLAG_CUT", "FLAG_OUTSIDE",
     "FLAG_POOR_FIT", "FLAG_ADDED", "FLAG_UNMODELLED", "PV_VARIANCE", "unmodelled_mask",
     "Fit", "Template", "model_width", "psf_sigma", "face_distance", "face_flags",

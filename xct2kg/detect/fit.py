@@ -70,6 +70,8 @@ class Fit:
         Block-jackknife standard error of the common radius (NaN when too few blocks).
     n_moving : int
         Grains whose last step exceeded the tolerance.
+    moving : (N,) bool
+        Those grains (the detector flags them as poor fits).
     """
 
     centres: np.ndarray
@@ -91,6 +93,7 @@ class Fit:
     radius_std_model: float = float("nan")
     radius_std_jackknife: float = float("nan")
     n_moving: int = 0
+    moving: np.ndarray = None
 
     def __post_init__(self):
         for name in ("centres", "radii", "alive", "residual", "centre_std", "masked"):
@@ -211,8 +214,9 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     blur_bounds : (lo, hi)
         Bounds of the PSF sigma, voxels.
     max_moving : float
-        Fraction of the grains allowed to still move by more than ``tol`` at convergence
-        (grains oscillating at an unmodelled phase; reported as :attr:`Fit.n_moving`).
+        Fraction of the grains allowed to still move by more than ``tol`` (but less than
+        ``20 tol``) at convergence (grains oscillating at an unmodelled phase or in heavy
+        noise; reported as :attr:`Fit.moving`).
     progress : callable, optional
         Called as ``progress(iteration, largest_step, n_moving)`` after each iteration.
 
@@ -261,6 +265,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     nslab = _nslab(n0)
     converged = False
     n_moving = 0
+    moving = np.zeros(npart, np.bool_)
     it = 0
     res_ext = 2.0
     inv_step = 1.0 / _TAB_STEP
@@ -330,8 +335,10 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         if progress is not None:
             progress(it, dmax, int((smax[alive] > 0.1).sum()))
         glob_ok = rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol
-        n_moving = int((smax[alive] >= tol).sum())
-        if glob_ok and (dmax < tol or n_moving <= max_moving * max(int(alive.sum()), 1)):
+        moving = alive & (smax >= tol)
+        n_moving = int(moving.sum())
+        if glob_ok and (dmax < tol or (n_moving <= max_moving * max(int(alive.sum()), 1)
+                                       and dmax < 20.0 * tol)):
             converged = True
             break
         if frozen:
@@ -364,7 +371,8 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
                    noise=float("nan"), residual=nan, n_iter=it, converged=converged,
                    radius_std=float("nan"), s_std=float("nan"),
                    centre_std=np.full((npart, 3), np.nan), masked=nan.copy(),
-                   diverged=diverged, at_bounds=at_bounds, n_moving=n_moving)
+                   diverged=diverged, at_bounds=at_bounds, n_moving=n_moving,
+                   moving=moving)
     # final quality pass at the converged parameters
     tab = _table_for(rad, s)
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
@@ -398,7 +406,8 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive, noise=noise,
                residual=resid, n_iter=it, converged=converged, radius_std=r_std, s_std=s_std,
                centre_std=cstd, masked=masked, diverged=diverged, at_bounds=at_bounds,
-               radius_std_model=r_model, radius_std_jackknife=r_jk, n_moving=n_moving)
+               radius_std_model=r_model, radius_std_jackknife=r_jk, n_moving=n_moving,
+               moving=moving)
 
 
 def _radius_jackknife(H, g, cen, alive, R, noise, *, min_blocks: int = 8):

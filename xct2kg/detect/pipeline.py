@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from .diameter import contact_peak, estimate_diameter
+from .diameter import autocorrelation_diameter, contact_peak, estimate_diameter
 from .fit import refine
 from .levels import (apply_level_field, field_of_view, level_field, normalise, unmodelled_mask,
                      validate_volume)
@@ -183,14 +183,14 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
         fit = refine(norm, cen, rad0, blur=blur, fit_radius=fit_radius, max_iter=max_iter,
                      tol=tol, levels=levels, levels_first=levels_first, exclude=exclude,
                      radius_bounds=radius_bounds, blur_bounds=blur_bounds,
-                     max_moving=0.002, **kw)
+                     max_moving=0.01, **kw)
         if not fit.converged and not fit.diverged and fit.alive.any():
             # still moving, not diverging: continue from where it stopped
             fit = refine(norm, fit.centres, fit.radii if fit_radius else float(fit.radii[0]),
                          blur=psf_sigma(fit.s, 0.01), fit_radius=fit_radius,
                          max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
                          levels_first=False, exclude=exclude, radius_bounds=radius_bounds,
-                         blur_bounds=blur_bounds, max_moving=0.002, **kw)
+                         blur_bounds=blur_bounds, max_moving=0.01, **kw)
             if _fit_holds(fit):
                 fallbacks.append(f"{name}: {max_iter} more iterations")
         if _fit_holds(fit):
@@ -216,9 +216,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     ----------
     volume : (nz, ny, nx) array, any integer or float dtype (a numpy memmap is fine)
     diameter : float or "auto"
-        Bead diameter, voxels; ``"auto"`` estimates it (:func:`estimate_diameter`) and fits
-        it, and refuses (:class:`InputError`) when the estimate, the fit and the contact
-        peak of g(r) disagree. A given diameter is the starting value; the common radius
+        Bead diameter, voxels; ``"auto"`` estimates it from the image autocorrelation
+        (:func:`~xct2kg.detect.diameter.autocorrelation_diameter`; the distance transform,
+        :func:`estimate_diameter`, where that finds no peak) and fits it, and refuses
+        (:class:`InputError`) when the estimate, the fit and the contact peak of g(r)
+        disagree. A given diameter is the starting value; the common radius
         is always fitted, within 0.7-1.4 times the start (0.6-1.6 for ``"auto"``).
     blur : float, optional
         PSF sigma in voxels (starting value; fitted within 0-6 voxels). Default 1.
@@ -304,7 +306,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     times["normalise"] = time.perf_counter() - t0
     if auto:
         t0 = time.perf_counter()
-        d0 = estimate_diameter(norm, outside=outside)
+        d0 = autocorrelation_diameter(norm, outside)
+        info["diameter_initial_method"] = "autocorrelation"
+        if not (math.isfinite(d0) and d0 >= 3.0):
+            d0 = estimate_diameter(norm, outside=outside)
+            info["diameter_initial_method"] = "distance transform"
         info["diameter_initial"] = d0
         times["estimate_diameter"] = time.perf_counter() - t0
         log(f"initial diameter estimate {d0:.2f} voxels")
@@ -377,7 +383,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
         fit = refine(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01), tol=tol,
                      levels=(fit.void, fit.grain), levels_first=False, exclude=outside,
-                     max_moving=0.002, **common)
+                     max_moving=0.01, **common)
         log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
     excl = outside
     # an unmodelled phase (container wall, floor): mask it out and refit
@@ -429,6 +435,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     resid = fit.residual[alive]
     med = float(np.median(resid))
     flag[resid > max(1.25, 1.25 * med)] |= FLAG_POOR_FIT
+    flag[fit.moving[alive]] |= FLAG_POOR_FIT  # still moving when the fit stopped
     flag[added] |= FLAG_ADDED
     flag[fit.masked[alive] > 0.02] |= FLAG_UNMODELLED
     # back to the input's grey units (the mean levels where they were flattened)
