@@ -69,7 +69,9 @@ def test_reconstruction_circle_is_masked():
     vol, truth = make_case(56, 12.0, 1.0, 10.0, seed=4)
     vol = _circle_outside(10000 + 30000 * vol, 0.0).astype(np.float32)
     det = D.detect(vol, "auto")
-    assert det.info["quality"]["outside_fov_fraction"] == pytest.approx(1 - np.pi / 4, abs=0.03)
+    # the mask is exactly the zero region (float data has no other exact zeros)
+    assert det.info["quality"]["outside_fov_fraction"] == pytest.approx(np.mean(vol == 0),
+                                                                        abs=1e-9)
     assert det.grain_level == pytest.approx(40000, rel=0.02)
     assert det.void_level == pytest.approx(10000, abs=0.03 * 30000)
     assert outcome(vol, "auto", 12.0) == "ok"

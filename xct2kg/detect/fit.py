@@ -65,9 +65,14 @@ class Fit:
         Global parameters that ended at a bound (``"R"``, ``"s"``).
     radius_std_model : float
         Standard error of the common radius from the normal equations alone (white noise);
-        :attr:`radius_std` is the larger of it and the block jackknife over grains.
+        :attr:`radius_std` is the larger of it and :attr:`radius_std_grains`.
+    radius_std_grains : float
+        Standard error of the common radius from the scatter of the grains' own radius
+        estimates (captures correlated noise: FBP noise is correlated within a slice).
     radius_std_jackknife : float
-        Block-jackknife standard error of the common radius (NaN when too few blocks).
+        Block-jackknife standard error over spatial blocks of ~3 d (NaN when too few
+        blocks); also captures spatially varying systematic error, measured 5-10x the
+        scatter over noise seeds on CT scans, so reported, not quoted.
     n_moving : int
         Grains whose last step exceeded the tolerance.
     moving : (N,) bool
@@ -92,6 +97,7 @@ class Fit:
     at_bounds: tuple = ()
     radius_std_model: float = float("nan")
     radius_std_jackknife: float = float("nan")
+    radius_std_grains: float = float("nan")
     n_moving: int = 0
     moving: np.ndarray = None
 
@@ -397,20 +403,23 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         s_std = math.sqrt(cg[names.index("s"), names.index("s")])
     except (np.linalg.LinAlgError, ValueError):
         r_std = s_std = float("nan")
-    r_jk = float("nan")
+    r_jk = r_gr = float("nan")
     if not fit_radius:
         r_jk = _radius_jackknife(H, g, cen, alive, float(rad[0]), noise)
+        r_gr = _radius_jackknife(H, g, cen, alive, float(rad[0]), noise, per_grain=True)
     r_model = r_std
-    if math.isfinite(r_jk):
-        r_std = max(r_std, r_jk) if math.isfinite(r_std) else r_jk
+    if math.isfinite(r_gr):
+        r_std = max(r_std, r_gr) if math.isfinite(r_std) else r_gr
     return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive, noise=noise,
                residual=resid, n_iter=it, converged=converged, radius_std=r_std, s_std=s_std,
                centre_std=cstd, masked=masked, diverged=diverged, at_bounds=at_bounds,
-               radius_std_model=r_model, radius_std_jackknife=r_jk, n_moving=n_moving,
+               radius_std_model=r_model, radius_std_jackknife=r_jk, radius_std_grains=r_gr,
+               n_moving=n_moving,
                moving=moving)
 
 
-def _radius_jackknife(H, g, cen, alive, R, noise, *, min_blocks: int = 8):
+def _radius_jackknife(H, g, cen, alive, R, noise, *, min_blocks: int = 8,
+                      per_grain: bool = False):
     """Block-jackknife standard error of the common radius (voxels).
 
     Each grain's own Gauss-Newton radius offset ``dR_i`` (its 4x4 system at the common
@@ -418,6 +427,8 @@ def _radius_jackknife(H, g, cen, alive, R, noise, *, min_blocks: int = 8):
     mean over spatial blocks of about 3 diameters (at least ``min_blocks`` blocks) is
     jackknifed block by block. Correlated noise, slowly varying levels and model error
     that the white-noise covariance misses show up in the spread between blocks.
+    ``per_grain``: the standard error of that mean from the scatter of the grain estimates
+    (no spatial blocks).
     """
     ok = alive & (np.einsum("nii->ni", H).min(axis=1) > 1e-9)
     if ok.sum() < 4 * min_blocks:
@@ -444,6 +455,11 @@ def _radius_jackknife(H, g, cen, alive, R, noise, *, min_blocks: int = 8):
         side *= 0.7
     if nb < min_blocks:
         return float("nan")
+    if per_grain:
+        # every grain its own block: the standard error of the weighted mean from the
+        # observed scatter of the grain estimates
+        m = (w * dR).sum() / w.sum()
+        return float(math.sqrt((w**2 * (dR - m) ** 2).sum()) / w.sum())
     sw = np.bincount(blk.ravel(), w, nb)
     swx = np.bincount(blk.ravel(), w * dR, nb)
     loo = (swx.sum() - swx) / (sw.sum() - sw)

@@ -270,8 +270,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         ``fallbacks`` (rungs of the fallback ladder used), ``poor_fit_fraction``,
         ``residual_over_noise`` (RMS fit residual over the RMS residual in grain cores,
         where the model is flat: 1 = no model error), ``n_moving``,
-        ``diameter_std_model`` / ``diameter_std_jackknife`` (the quoted ``diameter_std`` is
-        the larger), ``outside_fov_fraction``, ``level_spread``.
+        ``diameter_std_model`` (white noise), ``diameter_std_grains`` (from the scatter of
+        the grains' own radius estimates; the quoted ``diameter_std`` is the larger of the
+        two), ``diameter_std_jackknife`` (spatial blocks, reported only),
+        ``outside_fov_fraction``, ``level_spread``.
 
     Raises
     ------
@@ -463,6 +465,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         "poor_fit_fraction": float(np.mean((flag & FLAG_POOR_FIT) != 0)),
         "residual_over_noise": _residual_over_noise(norm, fit, excl),
         "diameter_std_model": 2.0 * fit.radius_std_model,
+        "diameter_std_grains": 2.0 * fit.radius_std_grains,
         "diameter_std_jackknife": 2.0 * fit.radius_std_jackknife,
         "at_bounds": list(fit.at_bounds),
     })
