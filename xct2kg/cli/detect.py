@@ -48,7 +48,14 @@ def summary_line(det) -> str:
             "diameter_std": round(det.diameter_std, 5), "blur": round(det.blur, 4),
             "diameter_gr": round(det.info.get("diameter_gr", float("nan")), 4),
             "seconds": round(det.info["seconds"], 2)}
-    return json.dumps(keys)
+    q = det.info.get("quality")
+    if q:
+        keys["quality"] = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in q.items()
+                           if k in ("converged", "iterations", "fallbacks",
+                                    "poor_fit_fraction", "residual_over_noise")}
+    from ..io import jsonable
+
+    return json.dumps(jsonable(keys))
 
 
 def run(args) -> int:
