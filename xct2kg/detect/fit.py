@@ -272,6 +272,9 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     converged = False
     n_moving = 0
     moving = np.zeros(npart, np.bool_)
+    prev_step = prev_glob = None
+    damp = np.ones(npart)
+    gdamp = 1.0
     it = 0
     res_ext = 2.0
     inv_step = 1.0 / _TAB_STEP
@@ -279,6 +282,10 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     gsum = None
     frozen = False  # globals converged: model kept and updated in place, active grains only
     gtol = min(0.1 * tol, 2e-4) if final else 0.1 * tol
+    if fit_radius:
+        # per-grain radii trade against the blur and the grain level (a slow drift that
+        # moves no centre): a looser tolerance on the globals
+        gtol = max(gtol, 1e-3)
     S = None
     active = alive.copy()
     adjacency = None
@@ -302,6 +309,21 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
             dglob[:] = 0.0
         if first:
             step[:] = 0.0
+        # a step that reverses the last one (a period-2 cycle: the block-Jacobi iteration
+        # can oscillate between neighbours with per-grain radii) is damped, per grain and
+        # for the globals; the damping relaxes again while the steps keep their direction
+        if prev_step is not None and prev_step.shape == step.shape:
+            rev = np.einsum("ij,ij->i", step, prev_step) < -0.25 * (
+                np.einsum("ij,ij->i", step, step) + np.einsum("ij,ij->i", prev_step, prev_step))
+            damp = np.where(rev, np.maximum(0.5 * damp, 1 / 16), np.minimum(1.0, 1.5 * damp))
+            step *= damp[:, None]
+        if prev_glob is not None and prev_glob.shape == dglob.shape and dglob.any():
+            if float(dglob @ prev_glob) < -0.25 * float(dglob @ dglob + prev_glob @ prev_glob):
+                gdamp = max(0.5 * gdamp, 1 / 16)
+            else:
+                gdamp = min(1.0, 1.5 * gdamp)
+            dglob = dglob * gdamp
+        prev_step, prev_glob = step.copy(), dglob.copy()
         old_cen = cen.copy() if frozen else None
         was_alive = alive.copy()
         cen += step[:, :3]
@@ -341,8 +363,12 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         if progress is not None:
             progress(it, dmax, int((smax[alive] > 0.1).sum()))
         glob_ok = rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol
-        moving = alive & (smax >= tol)
+        # grains whose centre lies outside the volume are not reported (their caps leave
+        # radius and centre degenerate): they do not hold up convergence
+        inside = ~((cen < -0.5) | (cen > shape_hi)).any(axis=1)
+        moving = alive & inside & (smax >= tol)
         n_moving = int(moving.sum())
+        dmax = float(smax[alive & inside].max()) if (alive & inside).any() else 0.0
         if glob_ok and (dmax < tol or (n_moving <= max_moving * max(int(alive.sum()), 1)
                                        and dmax < 20.0 * tol)):
             converged = True

@@ -140,8 +140,8 @@ class Detection:
 
 
 def _fov_distance(outside, centres):
-    """Distance (voxels) from each centre to the region outside the field of view; 0 for
-    centres in it; inf when there is none."""
+    """Signed distance (voxels) from each centre to the edge of the field of view: positive
+    inside it, negative outside; inf when there is no region outside."""
     from scipy.ndimage import binary_erosion
     from scipy.spatial import cKDTree
 
@@ -151,7 +151,10 @@ def _fov_distance(outside, centres):
     edge = np.argwhere(outside & ~binary_erosion(outside, border_value=1))
     d, _ = cKDTree(edge).query(c)
     idx = np.clip(np.rint(c).astype(np.int64), 0, np.array(outside.shape) - 1)
-    d[outside[tuple(idx.T)]] = 0.0
+    idx_in = np.all((c >= -0.5) & (c <= np.array(outside.shape) - 0.5), axis=1)
+    neg = np.zeros(len(c), bool)
+    neg[idx_in] = outside[tuple(idx[idx_in].T)]
+    d[neg] *= -1.0
     return d
 
 
@@ -332,8 +335,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     times["correlate_peaks"] = time.perf_counter() - t0
     info["threshold"] = thr
     log(f"{len(cen)} correlation peaks above {thr:.3f}")
+    # centres outside the field of view stay in the model when their grain reaches into
+    # it (as centres outside the volume faces do); they are flagged FLAG_OUTSIDE
+    reach = -max(0.0, 0.5 * d0 - 2.0)
     if outside is not None and len(cen):
-        keep = _fov_distance(outside, cen) > 0.0
+        keep = _fov_distance(outside, cen) > reach
         cen, sc = cen[keep], sc[keep]
     if len(cen) == 0:
         raise InputError("no grains found (no correlation peak above the threshold); "
@@ -371,7 +377,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                              threshold=max(thr, 0.5), mean=0.0, backend=backend)
         del model
         if len(new) and outside is not None:
-            inn = _fov_distance(outside, new) > 0.0
+            inn = _fov_distance(outside, new) > reach
             new, nsc = new[inn], nsc[inn]
         if len(new) and keep.any():
             from scipy.spatial import cKDTree
@@ -433,7 +439,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     if outside is not None:
         dfov = _fov_distance(outside, c)
         flag[dfov < r] |= FLAG_CUT
-        flag[dfov <= 0.0] |= FLAG_OUTSIDE
+        flag[dfov < 0.0] |= FLAG_OUTSIDE
     resid = fit.residual[alive]
     med = float(np.median(resid))
     flag[resid > max(1.25, 1.25 * med)] |= FLAG_POOR_FIT
