@@ -65,14 +65,16 @@ class Fit:
         Global parameters that ended at a bound (``"R"``, ``"s"``).
     radius_std_model : float
         Standard error of the common radius from the normal equations alone (white noise);
-        :attr:`radius_std` is the larger of it and :attr:`radius_std_grains`.
+        :attr:`radius_std` is the largest of it, :attr:`radius_std_grains` and
+        :attr:`radius_std_jackknife`.
     radius_std_grains : float
         Standard error of the common radius from the scatter of the grains' own radius
         estimates (captures correlated noise: FBP noise is correlated within a slice).
     radius_std_jackknife : float
         Block-jackknife standard error over spatial blocks of ~3 d (NaN when too few
-        blocks); also captures spatially varying systematic error, measured 5-10x the
-        scatter over noise seeds on CT scans, so reported, not quoted.
+        blocks); also captures spatially varying systematic error (on CT scans 3-7x the
+        scatter over noise seeds, but the only one not exceeded by the error of the
+        diameter against the truth on a cupped pour scan).
     n_moving : int
         Grains whose last step exceeded the tolerance.
     moving : (N,) bool
@@ -434,8 +436,11 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         r_jk = _radius_jackknife(H, g, cen, alive, float(rad[0]), noise)
         r_gr = _radius_jackknife(H, g, cen, alive, float(rad[0]), noise, per_grain=True)
     r_model = r_std
-    if math.isfinite(r_gr):
-        r_std = max(r_std, r_gr) if math.isfinite(r_std) else r_gr
+    # quoted: the largest of the three (the white-noise one misses correlated noise, the
+    # grain scatter misses spatially varying systematic error; measured on CT scans of a
+    # pour against the truth, only the block jackknife was not exceeded by 3x)
+    cands = [v for v in (r_std, r_gr, r_jk) if math.isfinite(v)]
+    r_std = max(cands) if cands else float("nan")
     return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive, noise=noise,
                residual=resid, n_iter=it, converged=converged, radius_std=r_std, s_std=s_std,
                centre_std=cstd, masked=masked, diverged=diverged, at_bounds=at_bounds,

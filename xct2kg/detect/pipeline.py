@@ -274,8 +274,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         ``residual_over_noise`` (RMS fit residual over the RMS residual in grain cores,
         where the model is flat: 1 = no model error), ``n_moving``,
         ``diameter_std_model`` (white noise), ``diameter_std_grains`` (from the scatter of
-        the grains' own radius estimates; the quoted ``diameter_std`` is the larger of the
-        two), ``diameter_std_jackknife`` (spatial blocks, reported only),
+        the grains' own radius estimates), ``diameter_std_jackknife`` (spatial blocks; the
+        quoted ``diameter_std`` is the largest of the three),
         ``outside_fov_fraction``, ``level_spread``.
 
     Raises
