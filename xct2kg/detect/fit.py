@@ -313,13 +313,15 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
             step[:] = 0.0
         # a step that reverses the last one (a period-2 cycle: the block-Jacobi iteration
         # can oscillate between neighbours with per-grain radii) is damped, per grain and
-        # for the globals; the damping relaxes again while the steps keep their direction
-        if prev_step is not None and prev_step.shape == step.shape:
+        # for the globals, from the 13th iteration on; the damping relaxes again while the
+        # steps keep their direction
+        late = it > 12  # fits that converge normally never reach this: unchanged
+        if late and prev_step is not None and prev_step.shape == step.shape:
             rev = np.einsum("ij,ij->i", step, prev_step) < -0.25 * (
                 np.einsum("ij,ij->i", step, step) + np.einsum("ij,ij->i", prev_step, prev_step))
             damp = np.where(rev, np.maximum(0.5 * damp, 1 / 16), np.minimum(1.0, 1.5 * damp))
             step *= damp[:, None]
-        if prev_glob is not None and prev_glob.shape == dglob.shape and dglob.any():
+        if late and prev_glob is not None and prev_glob.shape == dglob.shape and dglob.any():
             if float(dglob @ prev_glob) < -0.25 * float(dglob @ dglob + prev_glob @ prev_glob):
                 gdamp = max(0.5 * gdamp, 1 / 16)
             else:
