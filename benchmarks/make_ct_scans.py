@@ -24,6 +24,8 @@ the reconstruction circle; d in voxels):
   (psf 2.0 / 0.8 / 0.8 voxels: with the detector blur and the FBP's own blur the fitted
   Gaussian is about 2x longer in z than in-plane, see README.txt);
 - ``pour_d12``  ~6400 beads (1392 on the wall) in a 17 d tube, d = 12, as small_d12;
+- ``paper_d12``  the paper's pour (9614 beads + the wall's) in a 22 d tube, d = 12, as
+  pour_d12 (the case of the issue; slower: ~700 slices of 280 x 280);
 - ``pour_d12_aniso``  the pour_d12 phantom with small_d12_aniso's point spread;
 - ``fan_d20``  ~2200 beads in a 10 d tube, d = 20, flat-detector fan beam over 360 deg
   (rebinned to parallel for the FBP), otherwise as small_d12; ``parallel_d20`` the same
@@ -47,6 +49,7 @@ POURS = {  # name: (loose beads, tube diameter in d)
     "small": (600, 8),
     "pour": (5000, 16),
     "d20": (1500, 10),
+    "paper": (9614, 22),  # the paper's DEM pour
 }
 COMMON = ["--ct-hardening", "3.5", "--ct-gain-error", "0.003", "--ct-flux", "1000",
           "--ct-detector-blur", "0.5", "--seed", "1"]
@@ -57,11 +60,24 @@ SCANS = {
     "small_d12_aniso": ("small", 12, ["--margin", "2", *COMMON, "--ct-filter", "ramp",
                                       "--blur", "2.0", "0.8", "0.8"]),
     "pour_d12": ("pour", 12, ["--margin", "6", *COMMON, "--ct-filter", "hann"]),
+    "paper_d12": ("paper", 12, ["--margin", "6", *COMMON, "--ct-filter", "hann"]),
     "pour_d12_aniso": ("pour", 12, ["--margin", "6", *COMMON, "--ct-filter", "ramp",
                                     "--blur", "2.0", "0.8", "0.8"]),
     "parallel_d20": ("d20", 20, ["--margin", "4", *COMMON, "--ct-filter", "hann"]),
     "fan_d20": ("d20", 20, ["--margin", "4", *COMMON, "--ct-filter", "hann",
                             "--ct-geometry", "fan"]),
+}
+
+
+USE = {
+    "small_d12": "(2) the fast test scan: a small pour, every artefact",
+    "small_d12_ideal": "the small_d12 phantom without hardening, rings or noise (ramp FBP)",
+    "small_d12_aniso": "(4) small_d12 with a point spread 2x longer in z (fitted 2.05 / 1.05)",
+    "pour_d12": "(1) the DEM pour in a plastic tube at d = 12, every artefact",
+    "paper_d12": "the paper's 9614-bead pour at d = 12, every artefact",
+    "pour_d12_aniso": "(4) pour_d12 with a point spread 2x longer in z",
+    "parallel_d20": "the fan_d20 phantom in parallel beam (for comparison)",
+    "fan_d20": "(3) d = 20, fan beam over 360 deg, every artefact",
 }
 
 
@@ -187,6 +203,8 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, help="where the DEM pours go (default OUT/pours)")
     ap.add_argument("--only", nargs="+", choices=sorted(SCANS), help="scans to make")
     ap.add_argument("--measure-only", action="store_true", help="re-measure existing scans")
+    ap.add_argument("--readme-only", action="store_true",
+                    help="rewrite README.txt from scans.json")
     args = ap.parse_args(argv)
     out = args.out
     work = args.work or out / "pours"
@@ -194,7 +212,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     record_path = out / "scans.json"
     records = json.loads(record_path.read_text()) if record_path.exists() else {}
-    for name in args.only or SCANS:
+    for name in [] if args.readme_only else (args.only or SCANS):
         pour_name, vpd, extra = SCANS[name]
         packing = pour(work, pour_name)
         stack = out / f"{name}.tif"
@@ -236,9 +254,23 @@ def write_readme(out: Path, records: dict) -> None:
              "errors (radial profile rms per half plane: 180-deg scans draw half rings); noise",
              "= scan minus the same scan without photon noise; psf = Gaussian sigma (z, xy) that",
              "best fits the scan to the exact phantom. CPU times were measured on a shared",
-             "2-core machine (load 5-18).", ""]
+             "2-core machine (load 5-20).",
+             "To rescan any slab with an effect switched off (the scans are deterministic):",
+             "  sc = synthetic.scanner.Scanner.from_json(read_stack(tif).metadata['imaging'])",
+             "  plan = synthetic.render.plan_render(load_packing(packing), vpd, margin=m)",
+             "  synthetic.scanner.scan_block(plan, dataclasses.replace(sc, flux=None), seed,",
+             "                               z0, z1)",
+             ""]
+    lines.append("The pours (DEM, LAMMPS; beads 3 mm, friction 0.5, the wall beads glued):")
+    lines += [f"  python3 -m xct2kg synth dem --n {n} --friction 0.5 --container-diameter {t} "
+              f"--seed 1 --out pours/dem_{name}.csv" for name, (n, t) in POURS.items()
+              if any(r.get("packing", "").endswith(f"dem_{name}.csv") for r in records.values())]
+    lines.append("")
+    lines.append("Which scan for what:")
+    lines += [f"  {name:<16} {USE.get(name, '')}" for name in records]
+    lines.append("")
     for name, rec in records.items():
-        lines.append(f"== {name}")
+        lines.append(f"== {name}: {USE.get(name, '')}")
         lines.append(f"  files:   {', '.join(rec['files'])}")
         lines.append(f"  command: {rec['command']}")
         lines.append(f"  packing: {rec['packing']}")

@@ -46,22 +46,6 @@ def test_laguerre_polydisperse_sums_to_box_and_favours_big_beads():
     assert (lag.volume - vor.volume)[big].mean() > 0 > (lag.volume - vor.volume)[small].mean()
 
 
-def test_public_pyvoro2_agrees_with_our_core_path():
-    # We call pyvoro2's compiled core directly; check it against the public API.
-    import pyvoro2
-
-    rng = np.random.default_rng(2)
-    L = 6.0
-    pts = rng.random((300, 3)) * L
-    ours = cell_volumes(Packing(pts, 0.1, PeriodicBox((L, L, L))), diameter=0.2).volume
-    res = pyvoro2.compute(pts, domain=pyvoro2.OrthorhombicCell(bounds=((0, L),) * 3,
-                                                                periodic=(True,) * 3),
-                          return_vertices=False, return_adjacency=False, return_faces=False,
-                          output="cells")
-    theirs = np.array([c["volume"] for c in sorted(res, key=lambda c: c["id"])])
-    np.testing.assert_allclose(ours, theirs, rtol=1e-12)
-
-
 def test_poisson_voronoi_reduced_variance():
     # 3-D Poisson-Voronoi: var(V)/<V>^2 = 0.1790 (Kiang; Ferenc & Neda). N = 20,000 gives a
     # statistical error of ~0.9 % (1 sigma, from the 4th moment), so 2 % is ~2 sigma.
@@ -168,3 +152,48 @@ def test_parallel_slabs_equal_serial(reference, laguerre):
     # near-jammed packing, inside the 1e-9 that DESIGN.md asks of volumes.
     np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-9, atol=0)
     assert np.array_equal(slabs.reason, serial.reason)
+
+
+@pytest.mark.parametrize("laguerre", [False, True])
+@pytest.mark.parametrize("domain_kind", ["cylinder", "box"])
+def test_boundary_reach_equals_voro_vertex_lists(domain_kind, laguerre):
+    # The numba cell rebuild (with its early decisions and the empty-ball prefilter) must flag
+    # exactly the cells whose voro++ vertices reach the boundary (random points: large empty
+    # regions, the hard case), serial and in slabs.
+    from xct2kg._voro_adapter import tessellate
+
+    rng = np.random.default_rng(7)
+    L = 14.0
+    pts = rng.random((2600, 3)) * L
+    radii = 0.5 * rng.lognormal(0, 0.1, len(pts))
+    dom = (Cylinder((L / 2, L / 2), L / 2, 0.0, L) if domain_kind == "cylinder"
+           else Box((0.0, 0.0, 0.0), (L, L, L)))
+    keep = dom.distance_to_boundary(pts) > 0
+    pts, radii = pts[keep], radii[keep]
+    ref = tessellate(pts, radii if laguerre else None, dom.bounds(), (False,) * 3,
+                     with_vertices=True)
+    vd = dom.distance_to_boundary(ref.vertices)
+    mind = np.full(len(pts), np.inf)
+    has = ref.block_counts > 0
+    mind[ref.block_ids[has]] = np.minimum.reduceat(vd, ref.block_starts[has])
+    expect = mind <= 1e-9 * L
+    assert 0.2 < expect.mean() < 0.8
+    pk = Packing(pts, radii, dom, diameter=1.0)
+    for workers in (1, 2):
+        cells = cell_volumes(pk, laguerre=laguerre, margin=0.0, workers=workers)
+        np.testing.assert_array_equal(cells.reason == "cell_reaches_boundary", expect)
+        np.testing.assert_allclose(cells.volume, ref.volume, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("laguerre", [False, True])
+@pytest.mark.parametrize("n", [2, 5, 12, 30])
+def test_few_beads_in_a_box_tile_the_box(n, laguerre):
+    """Fewer beads than the reach kernel's neighbour count: every other bead is a neighbour,
+    the cells are complete and tile the box (found by the CLI fuzzer: it used to raise)."""
+    rng = np.random.default_rng(n)
+    pos = rng.uniform(0.0, 6.0, (n, 3))
+    radii = rng.uniform(0.25, 0.35, n) if laguerre else np.full(n, 0.3)
+    cells = cell_volumes(Packing(pos, radii, Box((0, 0, 0), (6, 6, 6)), diameter=0.6),
+                         laguerre=laguerre, margin=0.0, diameter=0.6)
+    assert cells.volume.sum() == pytest.approx(216.0, rel=1e-9)  # DESIGN.md: 1e-9
+    assert (cells.reason == "cell_reaches_boundary").sum() >= 1

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, NoGrainsError
 from .diameter import autocorrelation_diameter, contact_peak, estimate_diameter
 from .fit import refine
 from .levels import (apply_level_field, field_of_view, level_field, normalise, unmodelled_mask,
@@ -342,7 +342,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         keep = _fov_distance(outside, cen) > reach
         cen, sc = cen[keep], sc[keep]
     if len(cen) == 0:
-        raise InputError("no grains found (no correlation peak above the threshold); "
+        raise NoGrainsError("no grains found (no correlation peak above the threshold); "
                          "check the diameter")
     added = np.zeros(len(cen), bool)
     t0 = time.perf_counter()
@@ -358,7 +358,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         fit = refine(norm, cen, R0, blur=blur0, tol=max(tol, 0.2), final=False,
                      exclude=outside, fit_global=False, **common)
         if fit.diverged or not fit.alive.any():
-            raise InputError(f"no grains found: the grain fit failed from the start "
+            raise NoGrainsError(f"no grains found: the grain fit failed from the start "
                              f"({_why(fit)}); check --diameter and --blur")
     if residual_pass:
         rmed = float(np.median(fit.radii[fit.alive]))
@@ -431,6 +431,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                                  blur_bounds=b_bounds, fallbacks=fallbacks, log=log)
     times["refine"] = time.perf_counter() - t0
     alive = fit.alive
+    if not alive.any():
+        raise NoGrainsError("no grains found (no correlation peak survived the fit)")
     c = fit.centres[alive]
     r = fit.radii[alive]
     added = added[alive]
