@@ -80,6 +80,11 @@ def summary_line(det) -> str:
             "diameter_std": num(det.diameter_std, 5), "blur": num(det.blur, 4),
             "diameter_gr": num(det.info.get("diameter_gr", float("nan")), 4),
             "seconds": num(det.info["seconds"], 2)}
+    q = det.info.get("quality")
+    if q:
+        keys["quality"] = {k: (num(v, 4) if isinstance(v, float) else v) for k, v in q.items()
+                           if k in ("converged", "iterations", "fallbacks",
+                                    "poor_fit_fraction", "residual_over_noise")}
     return json.dumps(keys, allow_nan=False)
 
 

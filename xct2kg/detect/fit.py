@@ -58,6 +58,27 @@ class Fit:
         Standard errors of the centres (NaN when not final).
     masked : (N,) float64
         Fraction of each grain's near voxels left out by the mask (NaN when not final).
+    diverged : str
+        Empty when the fit stayed physical; otherwise what left its bounds (non-finite
+        values, the grey levels crossing, a global parameter pinned at a bound).
+    at_bounds : tuple of str
+        Global parameters that ended at a bound (``"R"``, ``"s"``).
+    radius_std_model : float
+        Standard error of the common radius from the normal equations alone (white noise);
+        :attr:`radius_std` is the largest of it, :attr:`radius_std_grains` and
+        :attr:`radius_std_jackknife`.
+    radius_std_grains : float
+        Standard error of the common radius from the scatter of the grains' own radius
+        estimates (captures correlated noise: FBP noise is correlated within a slice).
+    radius_std_jackknife : float
+        Block-jackknife standard error over spatial blocks of ~3 d (NaN when too few
+        blocks); also captures spatially varying systematic error (on CT scans 3-7x the
+        scatter over noise seeds, but the only one not exceeded by the error of the
+        diameter against the truth on a cupped pour scan).
+    n_moving : int
+        Grains whose last step exceeded the tolerance.
+    moving : (N,) bool
+        Those grains (the detector flags them as poor fits).
     """
 
     centres: np.ndarray
@@ -74,6 +95,13 @@ class Fit:
     s_std: float
     centre_std: np.ndarray
     masked: np.ndarray
+    diverged: str = ""
+    at_bounds: tuple = ()
+    radius_std_model: float = float("nan")
+    radius_std_jackknife: float = float("nan")
+    radius_std_grains: float = float("nan")
+    n_moving: int = 0
+    moving: np.ndarray = None
 
     def __post_init__(self):
         for name in ("centres", "radii", "alive", "residual", "centre_std", "masked"):
@@ -118,7 +146,7 @@ def _global_system(gsum, a, b, with_R, with_s):
     return H, np.array([gv[n] for n in names]), names
 
 
-def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
+def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global, fit_blur=True):
     """One Gauss-Newton step: block-diagonal grain steps (relaxed block Jacobi against the
     full-model residual) and the exact joint step of the global parameters.
 
@@ -130,7 +158,8 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
     """
     npart = H.shape[0]
     k = 4 if fit_radius else 3
-    Hg, gg, names = _global_system(gsum, a, b, fit_global and not fit_radius, fit_global)
+    Hg, gg, names = _global_system(gsum, a, b, fit_global and not fit_radius,
+                                   fit_global and fit_blur)
     A = H[:, :k, :k].copy()
     diag = np.einsum("nii->ni", A)
     ok = alive & (diag.min(axis=1) > 1e-9)
@@ -142,13 +171,16 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global):
         dglob = np.linalg.solve(Hg, gg)
     except np.linalg.LinAlgError:
         dglob = np.zeros(len(names))
+    if not np.all(np.isfinite(dglob)):
+        dglob = np.zeros(len(names))
     return np.clip(OMEGA * step, -2.0, 2.0), dglob, names
 
 
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
-           fit_global: bool = True, max_iter: int = 30, tol: float = 5e-3,
-           levels=(0.0, 1.0), levels_first: bool = True, final: bool = True,
-           exclude=None, psf=None, progress=None) -> Fit:
+           fit_global: bool = True, fit_blur: bool = True, max_iter: int = 30,
+           tol: float = 5e-3, levels=(0.0, 1.0), levels_first: bool = True,
+           final: bool = True, exclude=None, psf=None, radius_bounds=None,
+           blur_bounds=(0.0, 6.0), max_moving: float = 0.0, progress=None) -> Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -166,8 +198,11 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     fit_global : bool
         Fit the common radius (unless ``fit_radius``) and the blur; the grey levels are
         always fitted.
+    fit_blur : bool
+        With ``fit_global``: fit the blur too (False freezes it at ``blur``).
     max_iter, tol :
-        Outer iterations; stop when the largest centre step is below ``tol`` voxels and
+        Outer iterations; stop when the largest centre step is below ``tol`` voxels
+        (``max_moving``: a fraction of the grains may still move, see below) and
         the global parameters change by less than ``min(tol / 10, 2e-4)`` relative. Once the
         globals have converged they are frozen, the model is updated in place and only grains
         still moving (and their neighbours) are refitted.
@@ -185,6 +220,15 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         A point spread other than the isotropic Gaussian (anisotropic or learned; used with
         a common radius, per-grain radii fall back to the isotropic Gaussian); ``s`` is
         then its in-plane width.
+    radius_bounds : (lo, hi), optional
+        Bounds of the common radius, voxels (default ``[1, inf)``); a radius pinned at a
+        bound is reported in :attr:`Fit.at_bounds` and :attr:`Fit.diverged`.
+    blur_bounds : (lo, hi)
+        Bounds of the PSF sigma, voxels.
+    max_moving : float
+        Fraction of the grains allowed to still move by more than ``tol`` (but less than
+        ``20 tol``) at convergence (grains oscillating at an unmodelled phase or in heavy
+        noise; reported as :attr:`Fit.moving`).
     progress : callable, optional
         Called as ``progress(iteration, largest_step, n_moving)`` after each iteration.
 
@@ -206,22 +250,37 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         # chosen from the residual would bias the ones it cuts
         from scipy.spatial import cKDTree
 
-        bad = np.argwhere(wmask == 0)
-        if len(bad):
+        from scipy.ndimage import binary_erosion
+
+        ex = np.asarray(exclude, dtype=bool)
+        # distance to the excluded set = distance to its boundary for centres outside it
+        edge = np.argwhere(ex & ~binary_erosion(ex, border_value=1))
+        if len(edge):
+            c0 = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
             r0 = float(np.max(radius)) + _NSIG * model_width(blur) + 1
-            d, _ = cKDTree(bad).query(np.asarray(centres).reshape(-1, 3),
-                                      distance_upper_bound=r0)
-            clear = ~np.isfinite(d)
+            d, _ = cKDTree(edge).query(c0, distance_upper_bound=r0)
+            idx = np.clip(np.rint(c0).astype(np.int64), 0, np.array(ex.shape) - 1)
+            clear = ~np.isfinite(d) & ~ex[tuple(idx.T)]
             if clear.sum() >= 20:
                 gmask = clear
     cen = np.array(centres, dtype=np.float64).reshape(-1, 3)
     npart = cen.shape[0]
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (npart,)).copy()
     s = model_width(blur)
+    r_lo, r_hi = (1.0, math.inf) if radius_bounds is None else (float(v) for v in radius_bounds)
+    s_lo = max(0.3, model_width(blur_bounds[0]))
+    s_hi = model_width(blur_bounds[1])
+    diverged = ""
+    pinned = set()
     b, a = (float(v) for v in levels)
     alive = np.ones(npart, np.bool_)
     nslab = _nslab(n0)
     converged = False
+    n_moving = 0
+    moving = np.zeros(npart, np.bool_)
+    prev_step = prev_glob = None
+    damp = np.ones(npart)
+    gdamp = 1.0
     it = 0
     res_ext = 2.0
     inv_step = 1.0 / _TAB_STEP
@@ -229,6 +288,10 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     gsum = None
     frozen = False  # globals converged: model kept and updated in place, active grains only
     gtol = min(0.1 * tol, 2e-4) if final else 0.1 * tol
+    if fit_radius:
+        # per-grain radii trade against the blur and the grain level (a slow drift that
+        # moves no centre): a looser tolerance on the globals
+        gtol = max(gtol, 1e-3)
     S = None
     active = alive.copy()
     adjacency = None
@@ -247,11 +310,28 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         # first iteration: the grey levels only (linear least squares, exact)
         first = it == 1 and levels_first
         step, dglob, names = _joint_step(H, g, gsum, a, b, alive & active, fit_radius,
-                                         fit_global and not first)
+                                         fit_global and not first, fit_blur)
         if frozen:
             dglob[:] = 0.0
         if first:
             step[:] = 0.0
+        # a step that reverses the last one (a period-2 cycle: the block-Jacobi iteration
+        # can oscillate between neighbours with per-grain radii) is damped, per grain and
+        # for the globals, from the 13th iteration on; the damping relaxes again while the
+        # steps keep their direction
+        late = it > 12  # fits that converge normally never reach this: unchanged
+        if late and prev_step is not None and prev_step.shape == step.shape:
+            rev = np.einsum("ij,ij->i", step, prev_step) < -0.25 * (
+                np.einsum("ij,ij->i", step, step) + np.einsum("ij,ij->i", prev_step, prev_step))
+            damp = np.where(rev, np.maximum(0.5 * damp, 1 / 16), np.minimum(1.0, 1.5 * damp))
+            step *= damp[:, None]
+        if late and prev_glob is not None and prev_glob.shape == dglob.shape and dglob.any():
+            if float(dglob @ prev_glob) < -0.25 * float(dglob @ dglob + prev_glob @ prev_glob):
+                gdamp = max(0.5 * gdamp, 1 / 16)
+            else:
+                gdamp = min(1.0, 1.5 * gdamp)
+            dglob = dglob * gdamp
+        prev_step, prev_glob = step.copy(), dglob.copy()
         old_cen = cen.copy() if frozen else None
         was_alive = alive.copy()
         cen += step[:, :3]
@@ -260,14 +340,28 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         a += dglob[0]
         b += dglob[1]
         rel = 0.0
+        pinned.clear()
         for ii, nm in enumerate(names[2:], start=2):
             dv = float(np.clip(dglob[ii], -0.5, 0.5))
             if nm == "R":
+                new = float(np.clip(rad[0] + dv, r_lo, r_hi))
+                if new in (r_lo, r_hi):
+                    pinned.add("R")
+                dv = new - float(rad[0])
                 rad += dv
                 rel = max(rel, abs(dv) / max(float(rad.mean()), 1.0))
             else:
-                s = max(0.3, s + dv)
-                rel = max(rel, abs(dv) / s)
+                new = float(np.clip(s + dv, s_lo, s_hi))
+                if new in (s_lo, s_hi) and fit_blur:
+                    pinned.add("s")
+                rel = max(rel, abs(new - s) / new)
+                s = new
+        if not (math.isfinite(a) and math.isfinite(b) and np.isfinite(cen).all()):
+            diverged = "non-finite parameters"
+            break
+        if not (a - b > 0.2 and abs(a) < 4.0 and abs(b) < 4.0):
+            diverged = f"grey levels left their bounds (void {b:.3g}, grain {a:.3g})"
+            break
         # grains whose centre left the volume by more than R - 1 are invisible: drop
         lim = (rad - 1.0)[:, None]
         gone = ((cen < -0.5 - lim) | (cen > shape_hi + lim)).any(axis=1)
@@ -277,7 +371,14 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         if progress is not None:
             progress(it, dmax, int((smax[alive] > 0.1).sum()))
         glob_ok = rel < gtol and abs(dglob[0]) < gtol and abs(dglob[1]) < gtol
-        if dmax < tol and glob_ok:
+        # grains whose centre lies outside the volume are not reported (their caps leave
+        # radius and centre degenerate): they do not hold up convergence
+        inside = ~((cen < -0.5) | (cen > shape_hi)).any(axis=1)
+        moving = alive & inside & (smax >= tol)
+        n_moving = int(moving.sum())
+        dmax = float(smax[alive & inside].max()) if (alive & inside).any() else 0.0
+        if glob_ok and (dmax < tol or (n_moving <= max_moving * max(int(alive.sum()), 1)
+                                       and dmax < 20.0 * tol)):
             converged = True
             break
         if frozen:
@@ -296,12 +397,22 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
             adjacency = tree.sparse_distance_matrix(tree, reach, output_type="coo_matrix").tocsr()
             adjacency.data[:] = 1.0
     S = None
-    if not final:
+    at_bounds = tuple(sorted(pinned))
+    if at_bounds and not diverged:
+        diverged = "global parameter at its bound: " + ", ".join(
+            {"R": f"radius {rad[0]:.3g} in [{r_lo:.3g}, {r_hi:.3g}]",
+             "s": f"blur {psf_sigma(s):.3g} in [{blur_bounds[0]:.3g}, {blur_bounds[1]:.3g}]"}[k]
+            for k in at_bounds)
+    if diverged:
+        converged = False
+    if not final or diverged:
         nan = np.full(npart, np.nan)
         return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive,
                    noise=float("nan"), residual=nan, n_iter=it, converged=converged,
                    radius_std=float("nan"), s_std=float("nan"),
-                   centre_std=np.full((npart, 3), np.nan), masked=nan.copy())
+                   centre_std=np.full((npart, 3), np.nan), masked=nan.copy(),
+                   diverged=diverged, at_bounds=at_bounds, n_moving=n_moving,
+                   moving=moving)
     # final quality pass at the converged parameters
     tab = _table_for(rad, s, psf)
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
@@ -309,7 +420,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     nv = gsum[0]
     noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
     H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True,
-                         fit_radius, wmask)
+                         True, wmask)
     del S
     resid = np.sqrt(Q[:, 0] / np.maximum(Q[:, 1], 1.0)) / max(noise, 1e-12)
     masked = Q[:, 2] / np.maximum(Q[:, 1] + Q[:, 2], 1.0)
@@ -317,15 +428,76 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     cstd = np.full((npart, 3), np.nan)
     okk = alive & (np.einsum("nii->ni", H[:, :3, :3]).min(axis=1) > 1e-9)
     if okk.any():
-        cov = np.linalg.inv(H[okk, :3, :3])
+        cov = np.linalg.pinv(H[okk, :3, :3])  # pinv: a singular block gives no exception
         cstd[okk] = noise * np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
     Hg, _, names = _global_system(gsum, a, b, not fit_radius, True)
     try:
         cg = np.linalg.inv(Hg) * noise**2
         r_std = math.sqrt(cg[2, 2]) if "R" in names else float("nan")
         s_std = math.sqrt(cg[names.index("s"), names.index("s")])
-    except np.linalg.LinAlgError:
+    except (np.linalg.LinAlgError, ValueError):
         r_std = s_std = float("nan")
+    r_jk = r_gr = float("nan")
+    if not fit_radius:
+        r_jk = _radius_jackknife(H, g, cen, alive, float(rad[0]), noise)
+        r_gr = _radius_jackknife(H, g, cen, alive, float(rad[0]), noise, per_grain=True)
+    r_model = r_std
+    # quoted: the largest of the three (the white-noise one misses correlated noise, the
+    # grain scatter misses spatially varying systematic error; measured on CT scans of a
+    # pour against the truth, only the block jackknife was not exceeded by 3x)
+    cands = [v for v in (r_std, r_gr, r_jk) if math.isfinite(v)]
+    r_std = max(cands) if cands else float("nan")
     return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive, noise=noise,
                residual=resid, n_iter=it, converged=converged, radius_std=r_std, s_std=s_std,
-               centre_std=cstd, masked=masked)
+               centre_std=cstd, masked=masked, diverged=diverged, at_bounds=at_bounds,
+               radius_std_model=r_model, radius_std_jackknife=r_jk, radius_std_grains=r_gr,
+               n_moving=n_moving,
+               moving=moving)
+
+
+def _radius_jackknife(H, g, cen, alive, R, noise, *, min_blocks: int = 8,
+                      per_grain: bool = False):
+    """Block-jackknife standard error of the common radius (voxels).
+
+    Each grain's own Gauss-Newton radius offset ``dR_i`` (its 4x4 system at the common
+    fit: centre and radius) is a local estimate of ``R``; their inverse-variance weighted
+    mean over spatial blocks of about 3 diameters (at least ``min_blocks`` blocks) is
+    jackknifed block by block. Correlated noise, slowly varying levels and model error
+    that the white-noise covariance misses show up in the spread between blocks.
+    ``per_grain``: the standard error of that mean from the scatter of the grain estimates
+    (no spatial blocks).
+    """
+    ok = alive & (np.einsum("nii->ni", H).min(axis=1) > 1e-9)
+    if ok.sum() < 4 * min_blocks:
+        return float("nan")
+    Hk = H[ok] + 1e-9 * np.eye(4)
+    try:
+        step = np.linalg.solve(Hk, g[ok][..., None])[..., 0]
+        var = noise**2 * np.linalg.inv(Hk)[:, 3, 3]
+    except np.linalg.LinAlgError:
+        return float("nan")
+    dR = step[:, 3]
+    good = np.isfinite(dR) & (var > 0) & (np.abs(dR) < 0.5 * max(R, 1.0))
+    if good.sum() < 4 * min_blocks:
+        return float("nan")
+    c, dR, w = cen[ok][good], dR[good], 1.0 / var[good]
+    span = c.max(axis=0) - c.min(axis=0) + 1.0
+    side = max(6.0 * R, float(np.prod(span) / (2 * min_blocks)) ** (1 / 3))
+    while True:
+        key = np.floor((c - c.min(axis=0)) / side).astype(np.int64)
+        _, blk = np.unique(key, axis=0, return_inverse=True)
+        nb = int(blk.max()) + 1
+        if nb >= min_blocks or side <= 2.0 * R:
+            break
+        side *= 0.7
+    if nb < min_blocks:
+        return float("nan")
+    if per_grain:
+        # every grain its own block: the standard error of the weighted mean from the
+        # observed scatter of the grain estimates
+        m = (w * dR).sum() / w.sum()
+        return float(math.sqrt((w**2 * (dR - m) ** 2).sum()) / w.sum())
+    sw = np.bincount(blk.ravel(), w, nb)
+    swx = np.bincount(blk.ravel(), w * dR, nb)
+    loo = (swx.sum() - swx) / (sw.sum() - sw)
+    return float(math.sqrt((nb - 1) / nb * ((loo - loo.mean()) ** 2).sum()))
