@@ -37,7 +37,9 @@ def run(args) -> int:
                   backend=None if args.fft == "auto" else args.fft,
                   chunk_slices=args.chunk_slices, scheduler=args.scheduler,
                   margin=args.margin, laguerre=args.laguerre, n_boot=args.bootstrap,
-                  seed=args.seed, out=args.out, progress=not args.quiet)
+                  seed=args.seed, out=args.out, psf=args.psf,
+                  container=not args.no_container, voxel_size=args.voxel_size,
+                  units=args.voxel_units, progress=not args.quiet)
     from ..html_report import write_report
     write_report(args.out, command=getattr(args, "command_line", None))
     det, summary = res.detection, res.summary

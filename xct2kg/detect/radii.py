@@ -91,14 +91,14 @@ def radius_errors(norm, centres, radii, s, levels, noise, *, exclude=None) -> np
     -------
     (N,) float64; NaN where the grain has no information.
     """
-    from ._kernels import _TAB_STEP, _gn_kernel, _model_kernel, _nslab
+    from ._kernels import _TAB_STEP, _gn_kernel, _model_kernel, _nslab, _table_for
 
     img = np.ascontiguousarray(norm, dtype=np.float32)
     cen = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
     rad = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
     n0, n1, n2 = img.shape
     alive = np.ones(len(rad), np.bool_)
-    tab = np.empty((0, 4))  # exact profile (radii differ)
+    tab = _table_for(rad, float(s))  # exact profile where the radii differ
     wmask = np.zeros((0, 0, 0), np.uint8) if exclude is None else \
         np.ascontiguousarray(~np.asarray(exclude, dtype=bool)).view(np.uint8)
     S = _model_kernel(n0, n1, n2, cen, rad, float(s), alive, _nslab(n0), tab, 1.0 / _TAB_STEP)
@@ -145,14 +145,13 @@ def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter
     centres : (N, 3), radii : (N,), std : (N,) float64, n_iter : int, converged : bool
         ``std`` is :func:`radius_errors` at the result.
     """
-    from ._kernels import _TAB_STEP, _gn_kernel, _model_kernel, _nslab
+    from ._kernels import _TAB_STEP, _gn_kernel, _model_kernel, _nslab, _table_for
 
     img = np.ascontiguousarray(norm, dtype=np.float32)
     cen = np.array(centres, dtype=np.float64).reshape(-1, 3)
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(cen),)).copy()
     n0, n1, n2 = img.shape
     alive = np.ones(len(rad), np.bool_)
-    tab = np.empty((0, 4))
     wmask = np.zeros((0, 0, 0), np.uint8) if exclude is None else \
         np.ascontiguousarray(~np.asarray(exclude, dtype=bool)).view(np.uint8)
     b, a = (float(v) for v in levels)
@@ -160,6 +159,7 @@ def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
+        tab = _table_for(rad, float(s))  # exact profile where the radii differ
         S = _model_kernel(n0, n1, n2, cen, rad, float(s), alive, _nslab(n0), tab,
                           1.0 / _TAB_STEP)
         H, g, _ = _gn_kernel(img, S, cen, rad, float(s), a, b, alive, 2.0, tab,
