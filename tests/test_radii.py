@@ -159,7 +159,7 @@ def test_analyse_monodisperse_falls_back_to_voronoi(tmp_path):
 
 
 #: Laguerre k of the detected grains against the truth chain of the same packing: the issue's
-#: 3 %. Measured +1.6 / +1.7 % (N = 250, seeds 1, 2) and +1.5 % (N = 1000, the quick table):
+#: 3 %. Measured +1.6 / +1.7 % (N = 250, seeds 1, 2) and +0.3 / +0.9 % (N = 1000, seeds 1, 2):
 #: the -0.1 % common radius bias times dln k / dln d ~ -20 (free volume = V - 0.694 d^3).
 TOL_K_LAGUERRE = 0.03
 
