@@ -88,6 +88,21 @@ def test_local_cluster_identical(volume, reference, cluster):
     run_many(volume, cluster, REPEATS_FAST["distributed"], reference, "LocalCluster")
 
 
+def test_scheduler_address_identical(volume, reference, cluster):
+    """A scheduler given by its address (as `detect --scheduler tcp://HOST:PORT` passes it):
+    connected for the call, closed after, the same bits as the synchronous run."""
+    address = cluster.scheduler.address
+    assert address.startswith("tcp://")
+    run_many(volume, address, 1, reference, "address")
+
+
+def test_unreachable_scheduler_address_is_one_input_error(volume):
+    from xct2kg.errors import InputError
+
+    with pytest.raises(InputError, match="cannot reach the dask scheduler"):
+        detect_chunked(volume, 12.0, chunk_slices=CHUNK, scheduler="tcp://127.0.0.1:9")
+
+
 def test_scipy_backend_threads_identical_to_its_synchronous_run(volume):
     ref = detect_chunked(volume, 12.0, chunk_slices=CHUNK, scheduler="synchronous",
                          backend="scipy")

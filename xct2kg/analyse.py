@@ -265,9 +265,9 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                   f"{'x'.join(map(str, arr.shape))}", file=sys.stderr)
     if chunk_slices:
         source = arr
-        if scheduler == "processes" and meta.get("path") and Path(meta["path"]).is_file() \
-                and meta.get("crop_zyx") is None:
-            source = str(meta["path"])  # workers memory-map the file themselves
+        if scheduler not in ("threads", "synchronous") and meta.get("path") \
+                and Path(meta["path"]).is_file() and meta.get("crop_zyx") is None:
+            source = str(meta["path"])  # process/cluster workers memory-map the file
         det = detect_chunked(source, diameter, chunk_slices=chunk_slices, scheduler=scheduler,
                              blur=1.0 if blur is None else blur, fit_radius=fit_radius,
                              threshold=threshold, backend=backend, progress=progress,

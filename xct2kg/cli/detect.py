@@ -5,6 +5,16 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def _scheduler(value):
+    """argparse type of --scheduler: a local dask scheduler name or a scheduler address."""
+    import argparse
+
+    if value in ("threads", "processes", "synchronous") or "://" in value:
+        return value
+    raise argparse.ArgumentTypeError(
+        f"{value!r}: use threads, processes, synchronous or a scheduler address tcp://HOST:PORT")
+
+
 def add_common(p):
     """Arguments shared by ``detect`` and ``analyse``."""
     p.add_argument("stack", help="multi-page TIFF stack, a folder of 2-D TIFF slices (sorted "
@@ -38,8 +48,9 @@ def add_common(p):
     p.add_argument("--chunk-slices", type=int, metavar="N",
                    help="out-of-core: detect in z slabs of N slices (plus halos) scheduled by "
                         "dask, for stacks larger than memory (default: whole volume)")
-    p.add_argument("--scheduler", choices=("threads", "processes", "synchronous"),
-                   default="threads", help="dask scheduler for --chunk-slices (threads)")
+    p.add_argument("--scheduler", type=_scheduler, default="threads", metavar="SCHEDULER",
+                   help="dask scheduler for --chunk-slices: threads (default), processes, "
+                   "synchronous, or a dask.distributed scheduler address (tcp://host:8786)")
     p.add_argument("--quiet", action="store_true", help="no progress messages")
 
 

@@ -208,6 +208,19 @@ def _threads_are_safe() -> bool:
     return numba.threading_layer() != "workqueue"
 
 
+def _connect(address):
+    """A dask.distributed Client for a scheduler address; one clear error if unreachable."""
+    try:
+        from distributed import Client
+    except ImportError as exc:  # pragma: no cover - distributed is a dependency of dask here
+        raise InputError("a scheduler address needs dask.distributed: "
+                         "pip install 'xct2kg[distributed]'") from exc
+    try:
+        return Client(address, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise InputError(f"cannot reach the dask scheduler at {address}: {exc}") from exc
+
+
 def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: int | None = None,
                    scheduler="threads", blur: float = 1.0, fit_radius: bool = False,
                    levels=None, progress: bool = False, cache=None, resume: bool = False,
@@ -230,7 +243,9 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         Extra slices read on each side; default ``ceil(d + 4 blur + 3)``.
     scheduler : str or dask.distributed.Client
         ``"threads"`` (default: measured fastest on one machine, see the module notes),
-        ``"processes"``, ``"synchronous"``, or a Client. Every scheduler gives bit-identical
+        ``"processes"``, ``"synchronous"``, a Client, or the address of a running
+        dask.distributed scheduler (``"tcp://host:8786"``: connected for this call, closed
+        after). Every scheduler gives bit-identical
         results. ``"threads"`` falls back to ``"synchronous"`` under numba's ``workqueue``
         threading layer, which is not thread-safe.
     blur, fit_radius, levels, **detect_kwargs
@@ -293,12 +308,18 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     tasks = [dask.delayed(_detect_slab)(vol[s[2]:s[3]] if own_rows else source, *s, nz, d,
                                         kwargs, None if cache is None else str(cache))
              for s in slabs]
-    client = None if isinstance(scheduler, str) else scheduler
+    own_client = isinstance(scheduler, str) and "://" in scheduler
+    client = _connect(scheduler) if own_client else (
+        None if isinstance(scheduler, str) else scheduler)
     used = scheduler if client is None else "distributed"
     if used == "threads" and not _threads_are_safe():
         used = scheduler = "synchronous"
     if client is not None:
-        parts = client.gather(client.compute(tasks))
+        try:
+            parts = client.gather(client.compute(tasks))
+        finally:
+            if own_client:
+                client.close()
     elif progress:
         from dask.diagnostics import ProgressBar
 
