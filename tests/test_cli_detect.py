@@ -9,18 +9,16 @@ from xct2kg.cli import main
 from xct2kg.io import read_table
 from xct2kg.packing import read_packing
 
-from ._common import REFERENCE_XYZD as REF
+from ._common import reference_touching
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     """A 64^3 uint16 stack of the LS packing at d = 16, blur 1, SNR 10, with truth."""
     from synthetic.render import Imaging, plan_render, write_stack
-    from xct2kg.packing import read_xyzd
 
-    pk = read_xyzd(REF)
-    dmin = pk.min_pair_distance()
-    pk = pk.replace(radii=np.full(pk.n, 0.5 * dmin), diameter=dmin)
+    pk = reference_touching()
+    dmin = pk.diameter
     lo = np.array([1.3, 0.4, 2.2])
     plan = plan_render(pk, voxels_per_diameter=16.0, crop=(lo, lo + 64 * dmin / 16.0))
     path = tmp_path_factory.mktemp("stack") / "s.tif"

@@ -14,7 +14,7 @@ from xct2kg.html_report import write_report, write_run_report
 from xct2kg.io import write_json
 from xct2kg.packing import Box, Packing, read_xyzd, write_packing
 
-from ._common import REFERENCE_XYZD
+from ._common import REFERENCE_XYZD, reference_touching
 
 VOID = {"area", "base", "br", "col", "embed", "hr", "img", "input", "link", "meta",
         "source", "track", "wbr"}
@@ -119,9 +119,8 @@ def test_stats_writes_a_self_contained_report(bounded_packing, tmp_path):
 def test_analyse_report_has_slices_and_detection_block(tmp_path):
     from synthetic.render import Imaging, plan_render, write_stack
 
-    ref = read_xyzd(REFERENCE_XYZD)
-    d = ref.min_pair_distance()
-    ref = ref.replace(radii=np.full(ref.n, 0.5 * d), diameter=d)
+    ref = reference_touching()
+    d = ref.diameter
     lo = np.array([1.3, 0.4, 2.2])
     plan = plan_render(ref, voxels_per_diameter=14.0, crop=(lo, lo + 56 * d / 14.0))
     stack = tmp_path / "s.tif"

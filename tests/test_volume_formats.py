@@ -14,7 +14,7 @@ from xct2kg.errors import InputError
 from xct2kg.io import read_table
 from xct2kg.stack import LazyVolume, open_volume, parse_volume_path
 
-from ._common import REFERENCE_XYZD as REF
+from ._common import reference_touching
 
 VOXEL_UM = 2.5  # the physical voxel size written into every container (micrometres)
 
@@ -23,11 +23,9 @@ VOXEL_UM = 2.5  # the physical voxel size written into every container (micromet
 def volumes(tmp_path_factory):
     """One rendered 48 x 56 x 52 uint16 volume as TIFF, DXchange HDF5, Zarr and OME-Zarr."""
     from synthetic.render import Imaging, plan_render, write_stack
-    from xct2kg.packing import read_xyzd
 
-    pk = read_xyzd(REF)
-    dmin = pk.min_pair_distance()
-    pk = pk.replace(radii=np.full(pk.n, 0.5 * dmin), diameter=dmin)
+    pk = reference_touching()
+    dmin = pk.diameter
     lo = np.array([1.3, 0.4, 2.2])
     shape_xyz = np.array([52, 56, 48])
     plan = plan_render(pk, voxels_per_diameter=12.0, crop=(lo, lo + shape_xyz * dmin / 12.0))
