@@ -117,3 +117,18 @@ def test_atomic_outputs_get_the_usual_permissions(tmp_path):
         os.umask(mask)
     assert stat.S_IMODE((tmp_path / "f.txt").stat().st_mode) == 0o644
     assert stat.S_IMODE((tmp_path / "d").stat().st_mode) == 0o755
+
+
+def test_centre_on_the_boundary_within_rounding_is_inside():
+    """A centre written on a cylinder wall lands ~1e-14 outside it after rounding (seen on a
+    renderer truth table): accepted; a real excursion (1e-6 of the domain) is refused."""
+    cyl = Cylinder(center=(0.1, 0.3), radius=7.7, z_min=0.0, z_max=10.0)
+    ang = 0.7
+    on = [0.1 + 7.7 * np.cos(ang), 0.3 + 7.7 * np.sin(ang), 5.0]
+    pos = np.array([on, [0.1, 0.3, 5.0], [1.0, 1.0, 2.0]])
+    assert cyl.distance_to_boundary(pos[:1])[0] <= 1e-13  # on the wall, up to rounding
+    Packing(pos, np.full(3, 0.5), cyl, diameter=1.0).check()
+    out = pos.copy()
+    out[0, :2] += 2e-5 * np.array([np.cos(ang), np.sin(ang)])
+    with pytest.raises(InputError, match="lies outside"):
+        Packing(out, np.full(3, 0.5), cyl, diameter=1.0).check()

@@ -309,7 +309,9 @@ class Packing:
             raise InputError(f"a packing needs at least 2 beads, got {self.n}")
         if not self.periodic:
             dist = self.domain.distance_to_boundary(self.positions)
-            if np.any(dist < 0):
+            # rounding: a centre written on the boundary may land 1e-14 outside it
+            lo, hi = (np.array(b, float) for b in zip(*self.domain.bounds()))
+            if np.any(dist < -1e-9 * float(np.max(hi - lo))):
                 bad = int(np.argmin(dist))
                 raise InputError(
                     f"bead {bad} at {self.positions[bad].tolist()} lies outside the "
