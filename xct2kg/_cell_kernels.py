@@ -156,6 +156,18 @@ def _clip(nx, ny, nz, cc, fv, fc, nf, gv, gc, cut, eps):
 
 
 @njit(cache=True, error_model="numpy")
+def _farthest2(fv, fc, nf):
+    """Squared distance of the cell's farthest vertex from its centre (vertices relative)."""
+    R2 = 0.0
+    for f in range(nf):
+        for e in range(fc[f]):
+            d2 = fv[f, e, 0] ** 2 + fv[f, e, 1] ** 2 + fv[f, e, 2] ** 2
+            if d2 > R2:
+                R2 = d2
+    return R2
+
+
+@njit(cache=True, error_model="numpy")
 def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar, tol, exact):
     """Smallest boundary distance and z range of the vertices of the listed cells.
 
@@ -227,13 +239,7 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
         rhi[1] = hi[1] - yi
         rhi[2] = hi[2] - zi
         nf = _box_faces(rlo, rhi, fv, fc)
-        # farthest vertex distance (squared)
-        R2 = 0.0
-        for f in range(nf):
-            for e in range(fc[f]):
-                d2 = fv[f, e, 0] ** 2 + fv[f, e, 1] ** 2 + fv[f, e, 2] ** 2
-                if d2 > R2:
-                    R2 = d2
+        R2 = _farthest2(fv, fc, nf)
         done = False
         ok = True
         settled = False
@@ -266,12 +272,7 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
             fv, gv = gv, fv
             fc, gc = gc, fc
             nf = ng
-            R2 = 0.0
-            for f in range(nf):
-                for e in range(fc[f]):
-                    d2 = fv[f, e, 0] ** 2 + fv[f, e, 1] ** 2 + fv[f, e, 2] ** 2
-                    if d2 > R2:
-                        R2 = d2
+            R2 = _farthest2(fv, fc, nf)
             if nf == 0:
                 break
             if not exact and cdist[c] - np.sqrt(R2) > tol:
