@@ -2,7 +2,7 @@
 resume, and demand the result of an uninterrupted run, bit for bit; no output file appears
 before a run completes.
 
-The kill point is drawn from a seeded generator (printed, so a failure can be replayed) once
+The kill point is drawn from a seeded generator (and printed) once
 the run has written its first checkpoint, plus a random extra delay, so the kill can land
 anywhere: during a step, while a checkpoint is written, or between checkpoints.
 """
@@ -70,7 +70,9 @@ def run(argv):
 
 # ----------------------------------------------------------------------------- LS
 
-LS_ARGS = ["--n", 300, "--growth-rate", 0.05, "--seed", 3, "--pressure", 1e10,
+# N = 2000 to p = 1e10: ~1e6 events, > 1 s of simulation after the first checkpoint even on
+# an idle machine, so a kill within 0.5 s of it lands mid-run (N = 300 often finished first)
+LS_ARGS = ["--n", 2000, "--growth-rate", 0.05, "--seed", 3, "--pressure", 1e10,
            "--no-progress", "--checkpoint-interval", 0.02]
 
 
@@ -80,7 +82,7 @@ def test_ls_kill_and_resume_equals_uninterrupted(tmp_path):
     out = tmp_path / "run" / "p.csv"
     out.parent.mkdir()
     ckpt = out.with_suffix(".ckpt.npz")
-    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    rng = np.random.default_rng(14)  # explicit seed: the kill delays replay
     killed = 0
     for _ in range(2):  # two kills, each at a random point after the first checkpoint
         if not kill_during(cli("synth", "ls", *LS_ARGS, "--resume", "--out", out), ckpt, rng,
@@ -117,7 +119,7 @@ def test_dem_kill_and_resume_equals_uninterrupted(tmp_path):
     out = tmp_path / "run" / "p.csv"
     out.parent.mkdir()
     state = out.parent / "p.dem" / "state.json"
-    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    rng = np.random.default_rng(15)  # explicit seed: the kill delays replay
     killed = kill_during(cli("synth", "dem", *DEM_ARGS, "--out", out), state, rng,
                          max_delay=4.0)
     if killed and not out.exists():
@@ -154,7 +156,7 @@ def test_chunked_detect_kill_and_resume_equals_uninterrupted(tmp_path):
     out = tmp_path / "run" / "c.csv"
     slabs = out.with_name("c.csv.slabs")
     first = slabs / "slab-000000-000024.npz"
-    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    rng = np.random.default_rng(16)  # explicit seed: the kill delays replay
     killed = kill_during(cli(*args, "--out", out), first, rng, max_delay=1.5)
     done = sorted(p.name for p in slabs.glob("slab-*.npz"))
     if killed and out.exists():  # killed after the table was written: it must be whole
