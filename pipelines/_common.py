@@ -18,6 +18,8 @@ def ls_packing(cache: Path, n: int, growth_rate: float, seed: int,
                polydispersity: float = 0.0) -> Packing:
     """A jammed LS packing (pressure 1e12), generated once and cached.
 
+    The run checkpoints to ``<entry>.ckpt.npz`` and resumes from it when restarted.
+
     Lengths in units of the true (mean) diameter, periodic box.
     """
     from synthetic.ls import lubachevsky_stillinger
@@ -25,9 +27,15 @@ def ls_packing(cache: Path, n: int, growth_rate: float, seed: int,
     path = Path(cache) / "ls" / f"ls_n{n}_g{growth_rate:g}_cv{polydispersity:g}_s{seed}.csv"
     if path.exists():
         return read_packing(path)
+    # a checkpoint beside the cache entry, so a long run (the slow growth rates of --full)
+    # killed or stopped resumes where it was instead of starting again
+    ckpt = path.with_suffix(".ckpt.npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
     res = lubachevsky_stillinger(n, growth_rate, seed, polydispersity=polydispersity,
-                                 pressure=1e12, progress=False)
+                                 pressure=1e12, progress=False, checkpoint=ckpt,
+                                 resume=ckpt.exists())
     write_packing(res.packing, path)
+    ckpt.unlink(missing_ok=True)
     return res.packing
 
 
