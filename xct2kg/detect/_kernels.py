@@ -315,6 +315,9 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
     ext2 = ext * ext
     inner = R - (ext - R)
     inner2 = inner * inner if inner > 0.0 else -1.0
+    aniso = tab.shape[0] > 1
+    iso = tab.shape[0] == 1 and tab.shape[1] > 0
+    m = tab.shape[1]
     k0, k1 = _span(cz, ext, n0)
     if k0 < z0:
         k0 = z0
@@ -331,12 +334,30 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
                 continue
             h = math.sqrt(ext2 - d2)
             i0, i1 = _span(cx, h, n2)
+            if iso:
+                # isotropic table: the same sums from a branch-free row loop (~25 % faster)
+                for i in range(i0, i1 + 1):
+                    r2 = d2 + (i - cx) * (i - cx)
+                    x = math.sqrt(r2) * inv_step
+                    q = min(int(x), m - 2)  # r < ext <= the table's end
+                    f = x - q
+                    g = 1.0 - f
+                    core = r2 < inner2
+                    pv = 1.0 if core else g * tab[0, q, 0] + f * tab[0, q + 1, 0]
+                    if deriv:
+                        S[k, j, i] += pv
+                        JR[k - z0, j, i] += 0.0 if core else g * tab[0, q, 2] + f * tab[0, q + 1, 2]
+                        Js[k - z0, j, i] += 0.0 if core else g * tab[0, q, 3] + f * tab[0, q + 1, 3]
+                    else:
+                        S[k, j, i] += w * pv
+                continue
             for i in range(i0, i1 + 1):
                 r2 = d2 + (i - cx) * (i - cx)
                 if r2 < inner2:
                     S[k, j, i] += w
                     continue
-                wz = dz2 / r2 if r2 > 1e-12 else 0.0
+                # the direction w only for a direction-dependent table (nw > 1)
+                wz = dz2 / r2 if r2 > 1e-12 and aniso else 0.0
                 if deriv:
                     p, dr, dR, ds, dw = _lookup(tab, inv_step, math.sqrt(r2), wz, R, s)
                     S[k, j, i] += p
@@ -435,7 +456,15 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
     Q = np.zeros((npart, 3))
     use_mask = wmask.shape[0] == n0
     D = a - b
-    for p in prange(npart):
+    # grains in z order: neighbouring windows share cache lines (each grain's sums are its
+    # own, so the order changes no result); ~25 % faster than the detection order
+    order = np.argsort(cen[:, 0])
+    # isotropic table, centre columns only, no residuals (every iteration of a common-radius
+    # fit): a branch-free row loop without the direction terms (dP/dw = 0)
+    fast = tab.shape[0] == 1 and tab.shape[1] > 0 and not want_res and not with_r
+    m = tab.shape[1]
+    for q in prange(npart):
+        p = order[q]
         if not alive[p]:
             continue
         cz = cen[p, 0]
@@ -467,6 +496,33 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
                     continue
                 h = math.sqrt(ext2 - d2)
                 i0, i1 = _span(cx, h, n2)
+                if fast:
+                    for i in range(i0, i1 + 1):
+                        dx = i - cx
+                        r2 = d2 + dx * dx
+                        wv = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
+                        if use_mask:
+                            wv *= wmask[k, j, i]
+                        e = float(img[k, j, i]) - b - D * float(S[k, j, i])
+                        r = math.sqrt(r2)
+                        x = r * inv_step
+                        kk = min(int(x), m - 2)  # r < R + 3 s: inside the table
+                        f = x - kk
+                        dr = (1.0 - f) * tab[0, kk, 1] + f * tab[0, kk + 1, 1]
+                        fr = -D * dr / max(r, 1e-6) * wv
+                        jz = fr * dz
+                        jy = fr * dy
+                        jx = fr * dx
+                        h00 += jz * jz
+                        h01 += jz * jy
+                        h02 += jz * jx
+                        h11 += jy * jy
+                        h12 += jy * jx
+                        h22 += jx * jx
+                        g0 += jz * e
+                        g1 += jy * e
+                        g2 += jx * e
+                    continue
                 for i in range(i0, i1 + 1):
                     dx = i - cx
                     r2 = d2 + dx * dx
@@ -610,6 +666,43 @@ def _divide_visible(score, fz, fy, fx, fmin):
                     score[k, j, i] = 0.0
                 elif f < 0.999:
                     score[k, j, i] /= f
+
+
+
+@njit(cache=True, parallel=True)
+def _local_max_mask(score, h, floor):
+    """True where ``score > floor`` and no value in the cube of half-width ``h`` around the
+    voxel (clipped to the array) is larger: ``score == maximum_filter(score, 2 h + 1,
+    mode="constant", cval=-inf)``. The 26 nearest neighbours are checked first (most
+    voxels above the floor fail there), then the cube."""
+    n0, n1, n2 = score.shape
+    out = np.zeros((n0, n1, n2), np.bool_)
+    for k in prange(n0):
+        for j in range(n1):
+            for i in range(n2):
+                v = score[k, j, i]
+                if not v > floor:
+                    continue
+                ok = True
+                for kk in range(max(k - 1, 0), min(k + 2, n0)):
+                    for jj in range(max(j - 1, 0), min(j + 2, n1)):
+                        for ii in range(max(i - 1, 0), min(i + 2, n2)):
+                            if score[kk, jj, ii] > v:
+                                ok = False
+                if not ok:
+                    continue
+                for kk in range(max(k - h, 0), min(k + h + 1, n0)):
+                    for jj in range(max(j - h, 0), min(j + h + 1, n1)):
+                        for ii in range(max(i - h, 0), min(i + h + 1, n2)):
+                            if score[kk, jj, ii] > v:
+                                ok = False
+                                break
+                        if not ok:
+                            break
+                    if not ok:
+                        break
+                out[k, j, i] = ok
+    return out
 
 
 

@@ -428,8 +428,10 @@ def apply_level_field(norm, field, outside=None):
     tb = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["void"])
     ta = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["grain"])
     for z in range(nz):
-        bz = np.tensordot(Wz[z], tb, axes=1)
-        az = np.tensordot(Wz[z], ta, axes=1)
+        # linear interpolation: at most two blocks weigh in (a dense dot costs ~10x more)
+        nzw = np.flatnonzero(Wz[z])
+        bz = sum(Wz[z, j] * tb[j] for j in nzw)
+        az = sum(Wz[z, j] * ta[j] for j in nzw)
         inv = (1.0 / np.maximum(az - bz, 1e-3)).astype(np.float32)
         norm[z] -= bz.astype(np.float32)
         norm[z] *= inv

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import _apply_template, _divide_visible
+from ._kernels import _apply_template, _divide_visible, _local_max_mask
 from .model import model_width, sphere_profile
 
 __all__ = ["Template", "template_score", "find_peaks", "locate", "visible_fraction_axes",
@@ -152,11 +152,10 @@ def template_score(norm, diameter, *, blur: float = 1.0, backend=None, threads=N
 def _local_maxima(score, size, floor):
     """Indices and values of the local maxima (cube ``size``) of ``score`` above ``floor``,
     with parabolic sub-voxel positions (index units of ``score``)."""
-    from scipy.ndimage import maximum_filter
-
-    mx = maximum_filter(score, size=size, mode="constant", cval=-np.inf)
-    cand = np.argwhere((score == mx) & (score > floor))
-    del mx
+    # the maxima of a cube of odd side ``size``, as maximum_filter(mode="constant",
+    # cval=-inf) finds them, from a kernel that checks only the voxels above the floor
+    cand = np.argwhere(_local_max_mask(np.ascontiguousarray(score, dtype=np.float32),
+                                       size // 2, np.float32(floor)))
     vals = score[tuple(cand.T)].astype(np.float64)
     pos = cand.astype(np.float64)
     n = np.array(score.shape)

@@ -143,9 +143,11 @@ class Detection:
 
 
 
-def _fov_distance(outside, centres):
+def _fov_distance(outside, centres, bound=np.inf):
     """Signed distance (voxels) from each centre to the edge of the field of view: positive
-    inside it, negative outside; inf when there is no region outside."""
+    inside it, negative outside; inf when there is no region outside. Distances beyond
+    ``bound`` come back as +-inf (a bounded nearest-edge query: the unbounded one of centres
+    far from the edge costs ~100x more)."""
     from scipy.ndimage import binary_erosion
     from scipy.spatial import cKDTree
 
@@ -153,7 +155,7 @@ def _fov_distance(outside, centres):
     if outside is None or not outside.any() or not len(c):
         return np.full(len(c), np.inf)
     edge = np.argwhere(outside & ~binary_erosion(outside, border_value=1))
-    d, _ = cKDTree(edge).query(c)
+    d, _ = cKDTree(edge).query(c, distance_upper_bound=bound)
     idx = np.clip(np.rint(c).astype(np.int64), 0, np.array(outside.shape) - 1)
     idx_in = np.all((c >= -0.5) & (c <= np.array(outside.shape) - 0.5), axis=1)
     neg = np.zeros(len(c), bool)
@@ -350,7 +352,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # it (as centres outside the volume faces do); they are flagged FLAG_OUTSIDE
     reach = -max(0.0, 0.5 * d0 - 2.0)
     if outside is not None and len(cen):
-        keep = _fov_distance(outside, cen) > reach
+        keep = _fov_distance(outside, cen, 1.0 - reach) > reach
         cen, sc = cen[keep], sc[keep]
     if len(cen) == 0:
         raise NoGrainsError("no grains found (no correlation peak above the threshold); "
@@ -388,7 +390,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                              threshold=max(thr, 0.5), mean=0.0, backend=backend)
         del model
         if len(new) and outside is not None:
-            inn = _fov_distance(outside, new) > reach
+            inn = _fov_distance(outside, new, 1.0 - reach) > reach
             new, nsc = new[inn], nsc[inn]
         if len(new) and keep.any():
             from scipy.spatial import cKDTree
@@ -471,7 +473,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     sc = sc[alive]
     flag = face_flags(c, r, norm.shape)
     if outside is not None:
-        dfov = _fov_distance(outside, c)
+        dfov = _fov_distance(outside, c, float(r.max()) + 1.0)
         flag[dfov < r] |= FLAG_CUT
         flag[dfov < 0.0] |= FLAG_OUTSIDE
     resid = fit.residual[alive]
