@@ -180,7 +180,8 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
            fit_global: bool = True, fit_blur: bool = True, max_iter: int = 30,
            tol: float = 5e-3, levels=(0.0, 1.0), levels_first: bool = True,
            final: bool = True, exclude=None, psf=None, radius_bounds=None,
-           blur_bounds=(0.0, 6.0), max_moving: float = 0.0, progress=None) -> Fit:
+           blur_bounds=(0.0, 6.0), max_moving: float = 0.0, progress=None,
+           quality: bool = True) -> Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -213,6 +214,9 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         the histogram; off when they come from a previous fit).
     final : bool
         Compute the noise, per-grain residuals and standard errors (one more pass).
+    quality : bool
+        With ``final``: False skips that pass (the tolerances of ``final`` are kept; the
+        noise, residuals and standard errors are NaN), for a fit only refitted from.
     exclude : (nz, ny, nx) bool, optional
         True for voxels to leave out of the fit (an unmodelled phase such as a container:
         :func:`~xct2kg.detect.levels.unmodelled_mask`).
@@ -405,7 +409,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
             for k in at_bounds)
     if diverged:
         converged = False
-    if not final or diverged:
+    if not (final and quality) or diverged:
         nan = np.full(npart, np.nan)
         return Fit(centres=cen, radii=rad, s=s, void=b, grain=a, alive=alive,
                    noise=float("nan"), residual=nan, n_iter=it, converged=converged,

@@ -402,9 +402,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         sc = np.r_[sc[keep], nsc]
         added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
+        # only refitted from (the final fit below reports): no quality pass
         fit = refine(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01), tol=tol,
                      levels=(fit.void, fit.grain), levels_first=False, exclude=outside,
-                     max_moving=0.01, **common)
+                     max_moving=0.01, quality=False, **common)
         log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
     excl = outside
     # an unmodelled phase (container wall, floor): mask it out and refit
