@@ -18,6 +18,18 @@ the same run:
 
 Run: ``python benchmarks/bench_detect.py [--size 192] [--diameter 20] [--blur 1] [--snr 10]``.
 Set ``XCT2KG_THREADS`` / ``NUMBA_NUM_THREADS`` to pin the thread count.
+
+``--scan NAME.tif`` benchmarks a rendered CT scan instead (``NAME.truth.csv`` next to it, as
+``benchmarks/make_ct_scans.py`` writes them; ``--diameter`` its voxels per bead), through
+:func:`xct2kg.analyse.detect_stack` (the container search included). ``--stages`` (issue 15)
+times every stage of the detector -- field of view, normalise, correlation (FFT, template,
+peaks), each fit (its model + global sums and per-grain normal-equation kernels), the
+residual pass, level drift, the unmodelled mask, FOV distances, the container, optionally
+``--labels`` (watershed) -- in CPU seconds (``time.process_time``: all threads of the
+process, so a shared machine inflates it less than wall time) and prints per stage the
+CPU-s, CPU-s per Mvoxel, Mvoxel per CPU-s (on 2 idle cores the wall-clock throughput of a
+well-threaded stage is about twice that) and the ratio to a reference measured in the same
+run: one forward + inverse real FFT of the volume (float32, CPU-s).
 """
 
 from __future__ import annotations
@@ -71,6 +83,123 @@ def score(det, truth, shape, d):
     return out
 
 
+def load_scan(path):
+    """A rendered CT scan and its truth: (volume, truth centres z, y, x in voxels)."""
+    import tifffile
+
+    vol = tifffile.imread(path)
+    truth = Path(path).with_suffix("").as_posix() + ".truth.csv"
+    tr = np.genfromtxt(truth, delimiter=",", names=True)
+    return vol, np.c_[tr["z"], tr["y"], tr["x"]]
+
+
+#: (module, attribute, stage label) of the detector's stages, timed by wrapping them
+STAGES = [
+    ("xct2kg.detect.pipeline", "field_of_view", "field of view"),
+    ("xct2kg.detect.pipeline", "normalise", "normalise"),
+    ("xct2kg.detect.pipeline", "autocorrelation_diameter", "diameter auto"),
+    ("xct2kg.detect.pipeline", "estimate_diameter", "diameter auto"),
+    ("xct2kg.detect.pipeline", "locate", "correlate+peaks"),
+    ("xct2kg.fft", "rfftn", "  FFT"),
+    ("xct2kg.fft", "irfftn", "  FFT"),
+    ("xct2kg.detect.locate", "_local_maxima", "  peaks (local maxima)"),
+    ("xct2kg.detect.pipeline", "refine", "fit"),
+    ("xct2kg.detect.fit", "_model_sums_kernel", "  model + global sums"),
+    ("xct2kg.detect.fit", "_gn_kernel", "  grain normal equations"),
+    ("xct2kg.detect.pipeline", "render_model", "model images"),
+    ("xct2kg.detect.pipeline", "unmodelled_mask", "unmodelled mask"),
+    ("xct2kg.detect.pipeline", "level_field", "level drift"),
+    ("xct2kg.detect.pipeline", "apply_level_field", "level drift"),
+    ("xct2kg.detect.pipeline", "_fov_distance", "FOV distances"),
+    ("xct2kg.detect.pipeline", "_residual_over_noise", "quality"),
+    ("xct2kg.detect.container", "find_container", "container"),
+    ("xct2kg.detect.labels", "watershed_labels", "watershed labels"),
+]
+#: calls of these stages after the first are the residual pass (correlation) and the
+#: refits (fit): labelled by call number
+_CALLS = {"correlate+peaks": ("correlate+peaks", "residual pass"),
+          "fit": ("fit: coarse", "fit: refit", "fit: final")}
+
+
+class StageTimer:
+    """Wrap the detector's stage functions (:data:`STAGES`) and sum their CPU and wall
+    time per stage (inclusive: a stage's sub-stages, indented, are part of it)."""
+
+    def __init__(self):
+        self.cpu, self.wall, self.calls, self._saved = {}, {}, {}, []
+
+    def _wrap(self, f, label):
+        import functools
+
+        @functools.wraps(f)
+        def timed(*a, **k):
+            n = self.calls.get(label, 0)
+            self.calls[label] = n + 1
+            names = _CALLS.get(label)
+            key = names[min(n, len(names) - 1)] if names else label
+            c0, t0 = time.process_time(), time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                self.cpu[key] = self.cpu.get(key, 0.0) + time.process_time() - c0
+                self.wall[key] = self.wall.get(key, 0.0) + time.perf_counter() - t0
+        return timed
+
+    def __enter__(self):
+        import importlib
+
+        for mod, name, label in STAGES:
+            m = importlib.import_module(mod)
+            if hasattr(m, name):
+                self._saved.append((m, name, getattr(m, name)))
+                setattr(m, name, self._wrap(getattr(m, name), label))
+        return self
+
+    def __exit__(self, *exc):
+        for m, name, f in reversed(self._saved):
+            setattr(m, name, f)
+
+
+def fft_reference_cpu(shape, repeat=3):
+    """CPU seconds of one forward + inverse real FFT of a float32 volume (best of
+    ``repeat``, default backend): the in-run reference of the stage table."""
+    from xct2kg import fft
+
+    a = np.random.default_rng(0).random(fft.fast_shape(shape), dtype=np.float32)
+    fft.irfftn(fft.rfftn(a), a.shape)  # plan / warm
+    best = float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        fft.irfftn(fft.rfftn(a), a.shape)
+        best = min(best, time.process_time() - c0)
+    return best
+
+
+def stage_table(timer, nvox, cpu_total, wall_total, ref_cpu):
+    """Rows (stage, CPU-s, CPU-s/Mvoxel, Mvoxel/CPU-s, wall-s, ratio to the FFT reference)
+    and their text rendering."""
+    mv = nvox / 1e6
+    rows = []
+    order = [lab for _, _, lab in STAGES]
+    keys = sorted(timer.cpu, key=lambda k: min(
+        [i for i, lab in enumerate(order) if lab == k or k in _CALLS.get(lab, ())] or [99]))
+    for k in keys + ["TOTAL"]:
+        c = cpu_total if k == "TOTAL" else timer.cpu[k]
+        w = wall_total if k == "TOTAL" else timer.wall[k]
+        rows.append({"stage": k, "cpu_s": c, "cpu_s_per_mvoxel": c / mv,
+                     "mvoxel_per_cpu_s": mv / c if c > 0 else float("inf"), "wall_s": w,
+                     "ratio_to_fft": c / ref_cpu})
+    lines = [f"{'stage':28s} {'CPU-s':>8s} {'CPU-s/Mvox':>10s} {'Mvox/CPU-s':>10s} "
+             f"{'wall-s':>8s} {'x FFT':>7s}"]
+    for r in rows:
+        lines.append(f"{r['stage']:28s} {r['cpu_s']:8.2f} {r['cpu_s_per_mvoxel']:10.3f} "
+                     f"{r['mvoxel_per_cpu_s']:10.2f} {r['wall_s']:8.2f} {r['ratio_to_fft']:7.2f}")
+    top = sum(r["cpu_s"] for r in rows[:-1] if not r["stage"].startswith(" "))
+    lines.append(f"reference: one forward + inverse rFFT of the volume = {ref_cpu:.3f} CPU-s; "
+                 f"untimed rest = {cpu_total - top:.2f} CPU-s")
+    return rows, "\n".join(lines)
+
+
 class _PeakRSS:
     """Sample the process RSS every 5 ms (ru_maxrss cannot be reset)."""
 
@@ -101,6 +230,14 @@ class _PeakRSS:
         self.peak = max(self.peak, self.rss())
 
 
+class _Nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=192)
@@ -108,24 +245,46 @@ def main(argv=None):
     ap.add_argument("--blur", type=float, default=1.0)
     ap.add_argument("--snr", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scan", help="a rendered CT scan NAME.tif (NAME.truth.csv next to it) "
+                    "instead of the LS cube; --diameter is its voxels per bead")
+    ap.add_argument("--stages", action="store_true",
+                    help="per-stage CPU time table (Mvoxel/CPU-s, ratio to one FFT)")
+    ap.add_argument("--labels", action="store_true", help="with --stages: time the "
+                    "watershed labels too")
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args(argv)
 
     from xct2kg import fft
+    from xct2kg.analyse import detect_stack
     from xct2kg.detect import cramer_rao_rms, detect
 
     t0 = time.perf_counter()
-    vol, truth = make_case(args.size, args.diameter, args.blur, args.snr, args.seed)
+    if args.scan:
+        vol, truth = load_scan(args.scan)
+        small = np.ascontiguousarray(vol[:64, :96, :96])
+    else:
+        vol, truth = make_case(args.size, args.diameter, args.blur, args.snr, args.seed)
+        small, _ = make_case(64, args.diameter, args.blur, args.snr, args.seed)
     t_render = time.perf_counter() - t0
     # warm-up: numba compilation (cached on disk after the first run) and FFT plans
-    small, _ = make_case(64, args.diameter, args.blur, args.snr, args.seed)
     detect(small, args.diameter, blur=args.blur)
     backend = fft.default_backend()
     fft_times = fft.measure_backends(vol.shape)
-    with _PeakRSS() as mem:
+    ref_cpu = fft_reference_cpu(vol.shape) if args.stages else None
+    timer = StageTimer() if args.stages else None
+    with _PeakRSS() as mem, (timer or _Nothing()):
         t0 = time.perf_counter()
         c0 = time.process_time()
-        det = detect(vol, args.diameter, blur=args.blur)
+        if args.scan:
+            det, _ = detect_stack(vol, args.diameter, blur=args.blur)
+        else:
+            det = detect(vol, args.diameter, blur=args.blur)
+        if args.labels:
+            from xct2kg.detect import normalise, watershed_labels
+
+            norm, _, _ = normalise(vol, levels=(det.void_level, det.grain_level))
+            watershed_labels(norm, det.centres, det.diameter)
+            del norm
         t_det = time.perf_counter() - t0
         cpu_det = time.process_time() - c0
     res = {
@@ -144,9 +303,18 @@ def main(argv=None):
         "cramer_rao_rms_d": cramer_rao_rms(args.diameter, args.blur, args.snr),
     }
     res.update(score(det, truth, vol.shape, args.diameter))
-    if res["rms_ge_d"]:
+    if res["rms_ge_d"] and not args.scan:
         res["ratio_rms_to_cramer_rao"] = res["rms_ge_d"] / res["cramer_rao_rms_d"]
+    res["mvoxel"] = vol.size / 1e6
+    res["cpu_s_per_mvoxel"] = cpu_det / res["mvoxel"]
+    res["mvoxel_per_s"] = res["mvoxel"] / t_det
+    table = None
+    if timer is not None:
+        res["fft_reference_cpu_s"] = ref_cpu
+        res["stages"], table = stage_table(timer, vol.size, cpu_det, t_det, ref_cpu)
     print(json.dumps(res, indent=1))
+    if table:
+        print(table)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
     return 0

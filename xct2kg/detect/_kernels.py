@@ -437,6 +437,64 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmas
     return S, acc.sum(axis=0)
 
 
+@njit(cache=True, fastmath={"reassoc", "contract", "nsz"})
+def _gn_row(img, S, wmask, k, j, d2, cx, dz, dy, i0, i1, tab, inv_step, b, D, inner2, outer2,
+            use_mask):
+    """Centre sums (H 3x3 upper, g) of one row i0..i1 of a grain's shell: the isotropic
+    fast path of :func:`_gn_kernel`. Branch-free and without a conditional load, so it
+    compiles to SIMD (gathers from the table); voxels outside the shell or masked weigh 0."""
+    m = tab.shape[1]
+    h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+    if use_mask:
+        for i in range(i0, i1 + 1):
+            dx = i - cx
+            r2 = d2 + dx * dx
+            wv = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
+            wv *= wmask[k, j, i]
+            e = float(img[k, j, i]) - b - D * float(S[k, j, i])
+            r = math.sqrt(r2)
+            x = r * inv_step
+            q = min(int(x), m - 2)  # r < R + 3 s: inside the table
+            f = x - q
+            fr = -D * ((1.0 - f) * tab[0, q, 1] + f * tab[0, q + 1, 1]) / max(r, 1e-6) * wv
+            jz = fr * dz
+            jy = fr * dy
+            jx = fr * dx
+            h00 += jz * jz
+            h01 += jz * jy
+            h02 += jz * jx
+            h11 += jy * jy
+            h12 += jy * jx
+            h22 += jx * jx
+            g0 += jz * e
+            g1 += jy * e
+            g2 += jx * e
+    else:
+        for i in range(i0, i1 + 1):
+            dx = i - cx
+            r2 = d2 + dx * dx
+            wv = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
+            e = float(img[k, j, i]) - b - D * float(S[k, j, i])
+            r = math.sqrt(r2)
+            x = r * inv_step
+            q = min(int(x), m - 2)
+            f = x - q
+            fr = -D * ((1.0 - f) * tab[0, q, 1] + f * tab[0, q + 1, 1]) / max(r, 1e-6) * wv
+            jz = fr * dz
+            jy = fr * dy
+            jx = fr * dx
+            h00 += jz * jz
+            h01 += jz * jy
+            h02 += jz * jx
+            h11 += jy * jy
+            h12 += jy * jx
+            h22 += jx * jx
+            g0 += jz * e
+            g1 += jy * e
+            g2 += jx * e
+    return h00, h01, h02, h11, h12, h22, g0, g1, g2
+
+
 @njit(cache=True, parallel=True, fastmath={"reassoc", "contract", "nsz"})
 def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_res,
                with_r, wmask):
@@ -467,7 +525,6 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
     # isotropic table, centre columns only, no residuals (every iteration of a common-radius
     # fit): a branch-free row loop without the direction terms (dP/dw = 0)
     fast = tab.shape[0] == 1 and tab.shape[1] > 0 and not want_res and not with_r
-    m = tab.shape[1]
     for q in prange(npart):
         p = order[q]
         if not alive[p]:
@@ -502,31 +559,17 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
                 h = math.sqrt(ext2 - d2)
                 i0, i1 = _span(cx, h, n2)
                 if fast:
-                    for i in range(i0, i1 + 1):
-                        dx = i - cx
-                        r2 = d2 + dx * dx
-                        wv = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
-                        if use_mask:
-                            wv *= wmask[k, j, i]
-                        e = float(img[k, j, i]) - b - D * float(S[k, j, i])
-                        r = math.sqrt(r2)
-                        x = r * inv_step
-                        kk = min(int(x), m - 2)  # r < R + 3 s: inside the table
-                        f = x - kk
-                        dr = (1.0 - f) * tab[0, kk, 1] + f * tab[0, kk + 1, 1]
-                        fr = -D * dr / max(r, 1e-6) * wv
-                        jz = fr * dz
-                        jy = fr * dy
-                        jx = fr * dx
-                        h00 += jz * jz
-                        h01 += jz * jy
-                        h02 += jz * jx
-                        h11 += jy * jy
-                        h12 += jy * jx
-                        h22 += jx * jx
-                        g0 += jz * e
-                        g1 += jy * e
-                        g2 += jx * e
+                    t = _gn_row(img, S, wmask, k, j, d2, cx, dz, dy, i0, i1, tab, inv_step,
+                                b, D, inner2, outer2, use_mask)
+                    h00 += t[0]
+                    h01 += t[1]
+                    h02 += t[2]
+                    h11 += t[3]
+                    h12 += t[4]
+                    h22 += t[5]
+                    g0 += t[6]
+                    g1 += t[7]
+                    g2 += t[8]
                     continue
                 for i in range(i0, i1 + 1):
                     dx = i - cx
