@@ -127,6 +127,7 @@ class StageTimer:
 
     def __init__(self):
         self.cpu, self.wall, self.calls, self._saved = {}, {}, {}, []
+        self._depth = 0  # top-level stages running (one inside another counts as a sub-stage)
 
     def _wrap(self, f, label):
         import functools
@@ -137,10 +138,15 @@ class StageTimer:
             self.calls[label] = n + 1
             names = _CALLS.get(label)
             key = names[min(n, len(names) - 1)] if names else label
+            top = not label.startswith(" ")
+            if top and self._depth:
+                key = "  " + key + " (in a stage)"
+            self._depth += top
             c0, t0 = time.process_time(), time.perf_counter()
             try:
                 return f(*a, **k)
             finally:
+                self._depth -= top
                 self.cpu[key] = self.cpu.get(key, 0.0) + time.process_time() - c0
                 self.wall[key] = self.wall.get(key, 0.0) + time.perf_counter() - t0
         return timed
@@ -183,6 +189,8 @@ def stage_table(timer, nvox, cpu_total, wall_total, ref_cpu):
     order = [lab for _, _, lab in STAGES]
     keys = sorted(timer.cpu, key=lambda k: min(
         [i for i, lab in enumerate(order) if lab == k or k in _CALLS.get(lab, ())] or [99]))
+    keys = [k for k in keys if not k.endswith("(in a stage)")] + \
+        [k for k in keys if k.endswith("(in a stage)")]
     for k in keys + ["TOTAL"]:
         c = cpu_total if k == "TOTAL" else timer.cpu[k]
         w = wall_total if k == "TOTAL" else timer.wall[k]
