@@ -94,10 +94,17 @@ def _acf_profile(vol, outside, step, sl):
     if w.sum() < 64:
         return None, None
     v = (v - float((v * w).sum() / w.sum())) * w
-    shape = [2 * n for n in v.shape]
+    # zero padding to >= 2n makes the correlation linear; fast FFT lengths (2n of a scan
+    # is often a multiple of a large prime, e.g. 2 x 228 = 24 x 19: several times slower)
+    from .. import fft
+
+    shape = list(fft.fast_shape([2 * n for n in v.shape]))
     ax = (0, 1, 2)
-    c = sfft.irfftn(np.abs(sfft.rfftn(v, shape, axes=ax)) ** 2, shape, axes=ax)
-    cw = sfft.irfftn(np.abs(sfft.rfftn(w, shape, axes=ax)) ** 2, shape, axes=ax)
+    nt = fft.default_threads()
+    c = sfft.irfftn(np.abs(sfft.rfftn(v, shape, axes=ax, workers=nt)) ** 2, shape, axes=ax,
+                    workers=nt)
+    cw = sfft.irfftn(np.abs(sfft.rfftn(w, shape, axes=ax, workers=nt)) ** 2, shape, axes=ax,
+                     workers=nt)
     lag = [np.minimum(np.arange(s), s - np.arange(s)).astype(np.float32) for s in shape]
     r = np.sqrt(lag[0][:, None, None] ** 2 + lag[1][None, :, None] ** 2
                 + lag[2][None, None, :] ** 2)
