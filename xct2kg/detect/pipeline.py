@@ -20,6 +20,7 @@ from .levels import (apply_level_field, field_of_view, level_field, normalise, u
                      validate_volume)
 from .locate import locate, suppress_close
 from .model import psf_sigma, render_model
+from .noise import centre_std_inflation, neighbour_coupling
 from .radii import per_grain_radii
 
 __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FLAG_OUTSIDE",
@@ -216,7 +217,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
-           progress: bool = False) -> Detection:
+           correlated_noise: bool = True, progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -273,6 +274,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         refits with an anisotropic Gaussian where it differs from 1; ``anisotropic`` always
         does; ``learned`` refits with the tabulated edge profile learned from the data (FBP
         overshoot, filter blur). ``info["psf"]`` describes the result.
+    correlated_noise : bool
+        Scale the white-noise centre errors by the effect of the residual's measured
+        autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
+        artefacts are correlated); False quotes the white-noise errors.
     progress : bool
         Print stages to stderr.
 
@@ -286,7 +291,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         ``diameter_std_model`` (white noise), ``diameter_std_grains`` (from the scatter of
         the grains' own radius estimates), ``diameter_std_jackknife`` (spatial blocks; the
         quoted ``diameter_std`` is the largest of the three),
-        ``outside_fov_fraction``, ``level_spread``.
+        ``outside_fov_fraction``, ``level_spread``, ``centre_std`` (the per-axis factors
+        applied to the white-noise centre errors, with ``correlated_noise``).
 
     Raises
     ------
@@ -440,6 +446,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                                  fit_radius=fit_radius, max_iter=max_iter, tol=tol,
                                  levels=lev, exclude=excl, radius_bounds=r_bounds,
                                  blur_bounds=b_bounds, fallbacks=fallbacks, log=log)
+    psf_used = None
     if psf != "gaussian" and not per_grain:
         from .psf import fit_point_spread
 
@@ -452,16 +459,29 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                           radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01)
 
         gauss = fit
-        fit, _, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl, log=log)
+        fit, psf_used, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl,
+                                                log=log)
         if _fit_holds(fit):
             info.update(pinfo)
-        else:  # keep the Gaussian fit that held, and say so
+        else:
+            psf_used = None  # keep the Gaussian fit that held, and say so
             log(f"point-spread refit ({psf}) failed: {_why(fit)}; Gaussian fit kept")
             fallbacks.append(f"psf {psf} failed ({_why(fit)}): Gaussian kept")
             fit = gauss
     if per_grain:
         fit, radius_std, info["radii"] = per_grain_radii(norm, fit, exclude=excl)
     times["refine"] = time.perf_counter() - t0
+    cstd = fit.centre_std
+    if fit.alive.any():
+        # the fit's errors treat each grain alone: the overlap with the neighbours' models
+        cstd = cstd * neighbour_coupling(fit.centres, float(np.median(fit.radii[fit.alive])),
+                                         fit.s)
+    if correlated_noise and fit.alive.any():
+        # the white-noise centre errors times what the residual's correlation does to them
+        t0 = time.perf_counter()
+        quality["centre_std"] = centre_std_inflation(norm, fit, excl, psf=psf_used)
+        cstd = cstd * np.asarray(quality["centre_std"]["factor"])
+        times["centre_std"] = time.perf_counter() - t0
     alive = fit.alive
     if not alive.any():
         raise NoGrainsError("no grains found (no correlation peak survived the fit)")
@@ -520,7 +540,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # levels in the input's units (the mean over the volume when they were flattened)
     return Detection(
         centres=c, radii=r, score=sc, residual=resid, flag=flag,
-        centre_std=fit.centre_std[alive], diameter=diameter_fit, diameter_std=diameter_std,
+        centre_std=cstd[alive], diameter=diameter_fit, diameter_std=diameter_std,
         blur=blur_fit, void_level=void + fit.void * scale, grain_level=void + fit.grain * scale,
         noise=fit.noise * scale, shape=tuple(int(v) for v in norm.shape), info=info,
         radius_std=radius_std[alive] if per_grain else None)

@@ -1,0 +1,269 @@
+"""Honest centre errors: the fit residual's autocorrelation and what it does to a centre.
+
+:func:`~.fit.refine` quotes ``noise^2 (J^T J)^-1`` per grain, the covariance for white noise.
+The residual of a reconstructed scan is not white: filtered back projection and detector
+blur correlate the noise over a few voxels, and streaks, rings and the mismatch between the
+model's point spread and the scanner's leave structure over a bead's size. For a residual
+field ``e`` with autocovariance ``C(D)`` the covariance of a least-squares centre is the
+sandwich ``H^-1 (J^T C J) H^-1``; for one grain and one axis this is the white-noise variance
+times
+
+``f^2 = sum_D rho(D) A_J(D) / A_J(0)``,
+
+with ``rho = C / C(0)`` the residual's autocorrelation (measured here from the data, in the
+field of view, outside the masked voxels and away from the faces, after the grains' mean
+edge profile as the data show it is taken out: an edge mismatch every grain shares moves no
+centre) and ``A_J`` the autocorrelation of the centre derivative ``dP/dc`` of the model
+ball. The sum runs over lags within :data:`CORR_RANGE` model widths (the range of the
+reconstruction's noise correlation; longer-range structure of a CT residual is locked to the
+packing and the stationary sandwich over-counts it). The detector multiplies its quoted
+centre errors by ``f`` per axis (:func:`centre_std_inflation`); ``f = 1`` for white noise.
+:func:`neighbour_coupling` adds what the one-grain-at-a-time covariance leaves out: the
+overlap of neighbouring grains' models (a few per cent). Lengths are voxels, arrays
+``(z, y, x)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .model import render_model, sphere_profile
+
+__all__ = ["residual_autocorrelation", "derivative_autocorrelation", "centre_std_inflation",
+           "neighbour_coupling", "MAX_CORR_VOXELS", "CORR_RANGE"]
+
+#: the autocorrelation is measured on at most this many voxels (a central z slab)
+MAX_CORR_VOXELS = 2 ** 24
+#: range of the residual's correlation that counts as noise, in model widths ``s``: the
+#: reconstruction's noise is correlated over the width of its point spread (FBP filter,
+#: detector blur, PSF). The residual of a CT scan is also correlated over a bead's size
+#: (streaks and contacts locked to the packing), which the sandwich over-counts: with every
+#: lag up to 2R + 3s the quoted errors came out 1.6x the measured ones on the d = 20 scans,
+#: 1.3x on small_d12; with 3 s, 0.8-1.1x on the CT scans (see tests/test_ct_detection.py)
+CORR_RANGE = 3.0
+
+
+def residual_autocorrelation(resid, use, max_lag: int) -> np.ndarray:
+    """Autocorrelation ``rho(D)`` of a residual field over the voxels ``use``, lags
+    ``|D_k| <= max_lag`` per axis.
+
+    Parameters
+    ----------
+    resid : (nz, ny, nx) float array
+        Residual (data minus model); values outside ``use`` are ignored.
+    use : (nz, ny, nx) bool array or None
+        Voxels that take part (None: all).
+    max_lag : int
+        Largest lag per axis, voxels.
+
+    Returns
+    -------
+    (2 L + 1,) * 3 float64
+        ``rho`` with ``rho[L, L, L] = 1`` (the mean over the pairs of voxels both in ``use``
+        at each lag, over the variance); NaN where no pair exists.
+    """
+    from scipy import fft as sfft
+
+    L = int(max_lag)
+    m = np.ones(resid.shape, np.float32) if use is None else np.asarray(use, np.float32)
+    e = np.where(m > 0, np.asarray(resid, np.float32), np.float32(0.0))
+    e -= np.float32(e.sum(dtype=np.float64) / max(float(m.sum(dtype=np.float64)), 1.0)) * m
+    shape = [sfft.next_fast_len(n + L, real=(k == 2)) for k, n in enumerate(e.shape)]
+
+    def acorr(a):
+        f = sfft.rfftn(a, s=shape, workers=-1)
+        f *= np.conj(f)
+        out = sfft.irfftn(f, s=shape, workers=-1)
+        idx = [np.r_[np.arange(n - L, n), np.arange(0, L + 1)] for n in shape]
+        return out[np.ix_(*idx)].astype(np.float64)
+
+    num = acorr(e)
+    den = acorr(m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cov = np.where(den > 0.5, num / den, np.nan)
+    return cov / cov[L, L, L]
+
+
+def derivative_autocorrelation(radius: float, s: float, max_lag: int) -> np.ndarray:
+    """Autocorrelation ``A_k(D)`` of the centre derivatives ``dP/dc_k`` (k = z, y, x) of the
+    model ball (:func:`~.model.sphere_profile`, radius ``radius``, width ``s``, voxels), lags
+    ``|D_k| <= max_lag``; shape ``(3, 2 L + 1, 2 L + 1, 2 L + 1)``."""
+    from scipy import fft as sfft
+
+    L = int(max_lag)
+    h = int(math.ceil(radius + 5.0 * s)) + 1
+    ax = np.arange(-h, h + 1, dtype=np.float64) + 0.27  # off-grid centre
+    z, y, x = np.meshgrid(ax, ax - 0.11, ax + 0.19, indexing="ij")
+    r = np.sqrt(x * x + y * y + z * z)
+    eps = 1e-4
+    dp = (sphere_profile(r + eps, radius, s) - sphere_profile(r - eps, radius, s)) / (2 * eps)
+    n = sfft.next_fast_len(2 * h + 1 + L)
+    idx = np.r_[np.arange(n - L, n), np.arange(0, L + 1)]
+    out = np.empty((3, 2 * L + 1, 2 * L + 1, 2 * L + 1))
+    for k, comp in enumerate((z, y, x)):
+        f = sfft.rfftn(dp * comp / r, s=(n, n, n))
+        f *= np.conj(f)
+        out[k] = sfft.irfftn(f, s=(n, n, n))[np.ix_(idx, idx, idx)]
+    return out
+
+
+def centre_std_inflation(norm, fit, exclude=None, *, psf=None,
+                         max_voxels: int = MAX_CORR_VOXELS) -> dict:
+    """Per-axis factors ``f_z, f_y, f_x`` by which correlated residuals enlarge the
+    white-noise centre errors of ``fit`` (module docstring).
+
+    Parameters
+    ----------
+    norm : (nz, ny, nx) float32
+        The volume ``fit`` was fitted to.
+    fit : :class:`~.fit.Fit`
+    exclude : (nz, ny, nx) bool, optional
+        Voxels left out of the fit (outside the field of view, unmodelled phases).
+    psf : :class:`~.psf.PointSpread`, optional
+        The fit's point spread, when not the isotropic Gaussian.
+    max_voxels : int
+        The residual is taken on a central z slab of at most this many voxels.
+
+    Returns
+    -------
+    dict
+        ``factor`` (3 floats, z, y, x; at least 0.5), ``max_lag`` (voxels),
+        ``rho_nearest`` (the autocorrelation at lag 1 along z, y, x) and ``n_voxels``.
+    """
+    alive = fit.alive
+    nz, ny, nx = norm.shape
+    nzs = max(1, min(nz, int(max_voxels // max(ny * nx, 1))))
+    z0 = (nz - nzs) // 2
+    z1 = z0 + nzs
+    R = float(np.median(fit.radii[alive]))
+    # the lags over which the residual counts as correlated noise: the range of the point
+    # spread, CORR_RANGE model widths (per axis: longer along z for an anisotropic one)
+    ratio = 1.0 if psf is None else float(psf.ratio)
+    reach = CORR_RANGE * float(fit.s) * np.array([ratio, 1.0, 1.0])
+    L = max(1, int(math.ceil(min(float(reach.max()), 0.25 * min(nzs, ny, nx)))))
+    sel = alive & (fit.centres[:, 0] > z0 - R - 6 * fit.s) & (fit.centres[:, 0] < z1 + R +
+                                                               6 * fit.s)
+    cen = fit.centres[sel] - np.array([z0, 0.0, 0.0])
+    # the grains' mean edge profile as the data show it: a mismatch of the model's edge
+    # that every grain shares is symmetric about each centre and moves none, so it must
+    # not count as correlated noise
+    from .psf import PointSpread, _clean, learn_profile
+
+    base = psf if psf is not None else PointSpread()
+    if base.is_learned:
+        mean_psf = base
+    else:
+        learned = learn_profile(norm, fit, psf=base, exclude=exclude)
+        mean_psf = _clean(learned, base.ratio)
+    model = render_model((nzs, ny, nx), cen, fit.radii[sel], fit.s,
+                         levels=(fit.void, fit.grain), psf=mean_psf)
+    np.subtract(norm[z0:z1], model, out=model)
+    # voxels near the faces: cut grains, and grains beyond the faces nobody fitted
+    edge = int(math.ceil(R + 3.0 * fit.s))
+    face = np.ones((nzs, ny, nx), bool)
+    zlo = edge if z0 == 0 else 0
+    zhi = nzs - edge if z1 == nz else nzs
+    face[max(zlo, 0):max(zhi, 0), edge:ny - edge, edge:nx - edge] = False
+    use = ~face if exclude is None else ~(face | np.asarray(exclude[z0:z1], bool))
+    rho = residual_autocorrelation(model, use, L)
+    del model
+    A = derivative_autocorrelation(R, fit.s, L)
+    g = np.arange(-L, L + 1, dtype=np.float64)
+    ok = np.isfinite(rho) & ((g[:, None, None] / reach[0]) ** 2 + (g[None, :, None] / reach[1])
+                             ** 2 + (g[None, None, :] / reach[2]) ** 2 <= 1.0)
+    f2 = [float((rho[ok] * A[k][ok]).sum() / A[k][L, L, L]) for k in range(3)]
+    fac = [max(0.5, math.sqrt(max(v, 0.0))) for v in f2]
+    return {"factor": fac, "max_lag": L,
+            "rho_nearest": [float(rho[L + 1, L, L]), float(rho[L, L + 1, L]),
+                            float(rho[L, L, L + 1])],
+            "n_voxels": int(use.sum())}
+
+
+def _coupling_functions(radius: float, s: float, rho_max: float):
+    """Radial parts of the gradient cross-correlation ``G(D) = sum_x grad P(x) grad P(x - D)^T``
+    of the model ball (radius, width ``s``, voxels): ``G = -(Q'' n n^T + Q'/rho (1 - n n^T))``
+    with ``Q`` the ball's autocorrelation, by Hankel transforms. Returns ``(rho, a, b)`` with
+    ``G(D) = a(rho) n n^T + b(rho) (1 - n n^T)`` tabulated on ``rho`` in ``[0, rho_max]``."""
+    r_max = radius + 7.0 * s
+    dr = min(0.05, s / 10.0)
+    r = np.arange(0.5 * dr, r_max, dr)
+    P = sphere_profile(r, radius, s)
+    dk = math.pi / (4.0 * (rho_max + r_max))
+    k = np.arange(0.5 * dk, 7.0 / s, dk)
+    kr = np.outer(k, r)
+    Ph = 4.0 * math.pi * (np.sinc(kr / math.pi) * (P * r * r)).sum(axis=1) * dr
+    F = Ph * Ph * k ** 4 * dk / (2.0 * math.pi ** 2)
+    rho = np.linspace(0.0, rho_max, 512)
+    x = np.outer(rho, k)
+    xs = np.where(x > 1e-6, x, 1.0)
+    j0 = np.sinc(x / math.pi)
+    j1_over_x = np.where(x > 1e-3, (np.sin(xs) / xs - np.cos(xs)) / (xs * xs), 1.0 / 3.0)
+    qp_over_rho = -(j1_over_x * F).sum(axis=1)
+    qpp = ((-j0 + 2.0 * j1_over_x) * F).sum(axis=1)
+    return rho, -qpp, -qp_over_rho
+
+
+def neighbour_coupling(centres, radius: float, s: float, *, chunk: int = 512) -> np.ndarray:
+    """Per-grain, per-axis factors (>= 1 in general) by which the overlap of neighbouring
+    grains' models enlarges the centre errors over the block-diagonal (one grain at a time)
+    ones that :func:`~.fit.refine` quotes.
+
+    The centres' normal matrix has off-diagonal blocks ``(a - b)^2 G(c_j - c_i)`` between
+    grains whose blurred edges overlap (:func:`_coupling_functions`); the variance of a
+    centre is the diagonal of the inverse, taken here from each grain's local system with its
+    neighbours (Schur complement; the neighbours' own outer neighbours are left out), over
+    the isolated grain's ``G(0)^-1``. Lengths in voxels; ``centres`` ``(N, 3)`` z, y, x.
+    """
+    from scipy.spatial import cKDTree
+
+    c = np.asarray(centres, np.float64).reshape(-1, 3)
+    n = len(c)
+    out = np.ones((n, 3))
+    cut = 2.0 * radius + 4.0 * s
+    if n < 2:
+        return out
+    rho_t, a_t, b_t = _coupling_functions(radius, s, cut)
+    g0 = float(a_t[0])
+    if not g0 > 0:
+        return out
+
+    def block(d):
+        # G(d) for separation vectors d (..., 3)
+        rr = np.linalg.norm(d, axis=-1)
+        nn = d / np.maximum(rr, 1e-12)[..., None]
+        a = np.interp(rr, rho_t, a_t) / g0
+        b = np.interp(rr, rho_t, b_t) / g0
+        outer = nn[..., :, None] * nn[..., None, :]
+        return a[..., None, None] * outer + b[..., None, None] * (np.eye(3) - outer)
+
+    tree = cKDTree(c)
+    nb = tree.query_ball_point(c, cut)
+    nbs = [np.array([j for j in lst if j != i], np.int64) for i, lst in enumerate(nb)]
+    m = max((len(v) for v in nbs), default=0)
+    if m == 0:
+        return out
+    for i0 in range(0, n, chunk):
+        idx = np.arange(i0, min(n, i0 + chunk))
+        k = len(idx)
+        J = np.full((k, m), -1, np.int64)
+        for row, i in enumerate(idx):
+            J[row, :len(nbs[i])] = nbs[i]
+        valid = J >= 0
+        pj = np.where(valid[..., None], c[np.maximum(J, 0)], np.nan)
+        Cin = block(pj - c[idx][:, None, :])                       # (k, m, 3, 3)
+        Cin[~valid] = 0.0
+        Mnn = block(pj[:, None, :, :] - pj[:, :, None, :])           # (k, m, m, 3, 3)
+        pair = valid[:, :, None] & valid[:, None, :]
+        Mnn[~pair] = 0.0
+        eye = np.eye(3)
+        diag = np.arange(m)
+        Mnn[:, diag, diag] = eye
+        M = Mnn.transpose(0, 1, 3, 2, 4).reshape(k, 3 * m, 3 * m)
+        B = Cin.transpose(0, 1, 2, 3).reshape(k, 3 * m, 3)
+        X = np.linalg.solve(M, B)
+        schur = eye - np.einsum("kai,kaj->kij", B, X)
+        cov = np.linalg.inv(schur)
+        out[idx] = np.sqrt(np.clip(np.einsum("kii->ki", cov), 1.0, None))
+    return out
