@@ -114,3 +114,69 @@ def test_quoted_centre_errors_on_a_ct_scan():
     assert len(err) >= 40
     assert abs(ratio - 1.0) < TOL_STD
     assert _rms(err) / _rms(white) > WHITE_TOO_SMALL
+
+
+# ----------------------------------------------------------------- d = 20, fan beam
+
+#: centre RMS on a fan-beam scan at d = 20 (hardening, rings, Poisson, Hann): 2x the
+#: 0.0029 d measured on the 2195-bead fan_d20 scan (benchmarks/make_ct_scans.py); the
+#: issue's 0.0015 d is not reached on scans with beam hardening (the floor is the hardening
+#: streaks: 0.0054 d -> 0.0032 d at d = 12 with a monochromatic beam)
+TOL_FAN_RMS = 0.006
+#: fitted diameter: fan_d20 +0.02 %, parallel_d20 +0.06 %; 0.3 % for a 3-bead-high tube
+TOL_FAN_DIAMETER = 0.003
+#: quoted centre errors of beads touching a wall or floor: within 60 %
+TOL_STD_WALL = 0.60
+
+
+def _fan_scan_d20():
+    """Random non-overlapping beads (d = 20 voxels) in a tube with a floor, fan beam over
+    360 deg with beam hardening, gain errors (rings), Poisson photons, detector blur and a
+    Hann filter."""
+    from synthetic import render as R
+    from synthetic import scanner as S
+    from xct2kg.packing import Cylinder, Packing
+
+    rng = np.random.default_rng(7)
+    Rt, H = 2.6, 3.4
+    pts = []
+    for _ in range(20000):
+        p = np.r_[rng.uniform(-Rt + 0.5, Rt - 0.5, 2), rng.uniform(0.5, H - 0.5)]
+        if np.hypot(p[0], p[1]) > Rt - 0.5:
+            continue
+        if all(np.sum((p - q) ** 2) >= 1.0 for q in pts):
+            pts.append(p)
+    pk = Packing(np.array(pts), 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H), units="mm",
+                 diameter=1.0)
+    plan = R.plan_render(pk, 20, wall_thickness=0.2, margin=0.6)
+    sc = S.Scanner(S.Beam.two_energy(0.01, 3.5), geometry="fan", flux=1e3, gain_error=0.003,
+                   detector_blur=0.5, filter="hann")
+    vol = S.scan(plan, sc, seed=11)
+    return vol, np.asarray(plan.truth_xyz)[:, ::-1]
+
+
+@pytest.mark.slow
+def test_fan_beam_d20_scan():
+    d = 20.0
+    vol, truth = _fan_scan_d20()
+    det = detect(vol, "auto")
+    q = det.info["quality"]
+    assert q["converged"] and not q["at_bounds"], q
+    c = det.centres[det.inside]
+    dist, idx = cKDTree(c).query(truth)
+    face = np.minimum(truth + 0.5, np.array(vol.shape) - 0.5 - truth).min(axis=1)
+    need = face >= 0.5 * d
+    assert (dist[need] < 0.25 * d).all()  # every bead at least half inside is found
+    back, _ = cKDTree(truth).query(c)
+    assert (back < 0.25 * d).all()  # no false grains
+    err, qs = _errors(det, truth, d, 0.5)
+    rms = _rms(err) / d
+    print(f"\nfan d=20: {len(truth)} beads, {len(c)} found, RMS {rms:.5f} d, diameter "
+          f"{det.diameter:.4f} +- {det.diameter_std:.4f}, measured / quoted centre errors "
+          f"{_rms(err) / _rms(qs):.3f}")
+    assert rms < TOL_FAN_RMS
+    assert det.diameter == pytest.approx(d, rel=TOL_FAN_DIAMETER)
+    # in this 5-bead-wide tube 31 of the 36 beads touch the wall or the floor
+    # (FLAG_UNMODELLED), whose error the quoted one lacks (measured 1.43x); on the
+    # 2195-bead fan_d20 scan measured / quoted is 1.02
+    assert abs(_rms(err) / _rms(qs) - 1.0) < TOL_STD_WALL

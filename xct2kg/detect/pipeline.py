@@ -406,10 +406,20 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         sc = np.r_[sc[keep], nsc]
         added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
-        fit = refine(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01), tol=tol,
-                     levels=(fit.void, fit.grain), levels_first=False, exclude=outside,
+        prev = fit
+        fit = refine(norm, cen, rad0, blur=psf_sigma(prev.s, 0.01), tol=tol,
+                     levels=(prev.void, prev.grain), levels_first=False, exclude=outside,
                      max_moving=0.01, **common)
         log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
+        if fit.diverged or not fit.alive.any():
+            # the globals ran off (radius, blur and grain level trade against each other
+            # under a point spread the model lacks, e.g. long in z): the fallback ladder
+            # below must start from the last values that held, not from these
+            fallbacks.append("refit with frozen radius and blur")
+            fit = refine(norm, cen, rad0, blur=psf_sigma(prev.s, 0.01), tol=tol,
+                         levels=(prev.void, prev.grain), levels_first=False,
+                         exclude=outside, max_moving=0.01, fit_global=False, **common)
+            log(f"refit (globals frozen): {fit.n_iter} iterations")
     excl = outside
     # an unmodelled phase (container wall, floor): mask it out and refit
     bad = unmodelled_mask(norm, fit, outside=outside) if mask_unmodelled and not \
@@ -450,13 +460,19 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     if psf != "gaussian" and not per_grain:
         from .psf import fit_point_spread
 
+        # the refits keep what the fallback ladder froze: a blur that ran off with the
+        # isotropic model (radius, blur and grain level trade under a z-long point spread)
+        # runs off again with the anisotropic one while its ratio is still being learned
+        frozen_blur = any(f_.startswith("freeze blur") for f_ in fallbacks)
+
         def _refit(f, p):
             # every grain of the fit, in order (a dropped one drops again): the per-grain
             # arrays stay aligned
             return refine(norm, f.centres, float(np.median(f.radii[f.alive])),
                           blur=psf_sigma(f.s, 0.01), max_iter=max_iter, tol=tol,
                           levels=(f.void, f.grain), levels_first=False, exclude=excl, psf=p,
-                          radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01)
+                          radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
+                          fit_blur=not frozen_blur)
 
         gauss = fit
         fit, psf_used, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl,
