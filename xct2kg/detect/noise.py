@@ -239,17 +239,22 @@ def neighbour_coupling(centres, radius: float, s: float, *, chunk: int = 512) ->
         return a[..., None, None] * outer + b[..., None, None] * (np.eye(3) - outer)
 
     tree = cKDTree(c)
-    nb = tree.query_ball_point(c, cut)
-    nbs = [np.array([j for j in lst if j != i], np.int64) for i, lst in enumerate(nb)]
-    m = max((len(v) for v in nbs), default=0)
+    kq = min(n, 16)
+    while True:  # neighbour lists (N, m) padded with -1, grown until every list fits
+        dist, nbr = tree.query(c, k=kq, distance_upper_bound=cut)
+        if kq >= n or not np.isfinite(dist[:, -1]).any():
+            break
+        kq = min(n, 2 * kq)
+    dist, nbr = dist.reshape(n, -1)[:, 1:], nbr.reshape(n, -1)[:, 1:]  # the grain itself
+    nbr = np.where(np.isfinite(dist), nbr, -1)
+    m = int(np.isfinite(dist).sum(axis=1).max()) if dist.size else 0
     if m == 0:
         return out
+    nbr = nbr[:, :m]
     for i0 in range(0, n, chunk):
         idx = np.arange(i0, min(n, i0 + chunk))
         k = len(idx)
-        J = np.full((k, m), -1, np.int64)
-        for row, i in enumerate(idx):
-            J[row, :len(nbs[i])] = nbs[i]
+        J = nbr[idx]
         valid = J >= 0
         pj = np.where(valid[..., None], c[np.maximum(J, 0)], np.nan)
         Cin = block(pj - c[idx][:, None, :])                       # (k, m, 3, 3)

@@ -490,8 +490,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     cstd = fit.centre_std
     if fit.alive.any():
         # the fit's errors treat each grain alone: the overlap with the neighbours' models
-        cstd = cstd * neighbour_coupling(fit.centres, float(np.median(fit.radii[fit.alive])),
-                                         fit.s)
+        coupling = np.ones_like(cstd)
+        coupling[fit.alive] = neighbour_coupling(fit.centres[fit.alive],
+                                                 float(np.median(fit.radii[fit.alive])), fit.s)
+        cstd = cstd * coupling
     if correlated_noise and fit.alive.any():
         # the white-noise centre errors times what the residual's correlation does to them
         t0 = time.perf_counter()
