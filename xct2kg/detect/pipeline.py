@@ -20,6 +20,7 @@ from .levels import (apply_level_field, field_of_view, level_field, normalise, u
                      validate_volume)
 from .locate import locate, suppress_close
 from .model import psf_sigma, render_model
+from .noise import centre_std_inflation, neighbour_coupling
 from .radii import per_grain_radii
 
 __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FLAG_OUTSIDE",
@@ -218,7 +219,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
-           progress: bool = False) -> Detection:
+           correlated_noise: bool = True, progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -275,6 +276,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         refits with an anisotropic Gaussian where it differs from 1; ``anisotropic`` always
         does; ``learned`` refits with the tabulated edge profile learned from the data (FBP
         overshoot, filter blur). ``info["psf"]`` describes the result.
+    correlated_noise : bool
+        Scale the white-noise centre errors by the effect of the residual's measured
+        autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
+        artefacts are correlated); False quotes the white-noise errors.
     progress : bool
         Print stages to stderr.
 
@@ -288,7 +293,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         ``diameter_std_model`` (white noise), ``diameter_std_grains`` (from the scatter of
         the grains' own radius estimates), ``diameter_std_jackknife`` (spatial blocks; the
         quoted ``diameter_std`` is the largest of the three),
-        ``outside_fov_fraction``, ``level_spread``.
+        ``outside_fov_fraction``, ``level_spread``, ``centre_std`` (the per-axis factors
+        applied to the white-noise centre errors, with ``correlated_noise``).
 
     Raises
     ------
@@ -402,11 +408,22 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         sc = np.r_[sc[keep], nsc]
         added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
+        prev = fit
         # only refitted from (the final fit below reports): no quality pass
-        fit = refine(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01), tol=tol,
-                     levels=(fit.void, fit.grain), levels_first=False, exclude=outside,
+        fit = refine(norm, cen, rad0, blur=psf_sigma(prev.s, 0.01), tol=tol,
+                     levels=(prev.void, prev.grain), levels_first=False, exclude=outside,
                      max_moving=0.01, quality=False, **common)
         log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
+        if fit.diverged or not fit.alive.any():
+            # the globals ran off (radius, blur and grain level trade against each other
+            # under a point spread the model lacks, e.g. long in z): the fallback ladder
+            # below must start from the last values that held, not from these
+            fallbacks.append("refit with frozen radius and blur")
+            fit = refine(norm, cen, rad0, blur=psf_sigma(prev.s, 0.01), tol=tol,
+                         levels=(prev.void, prev.grain), levels_first=False,
+                         exclude=outside, max_moving=0.01, fit_global=False, quality=False,
+                         **common)
+            log(f"refit (globals frozen): {fit.n_iter} iterations")
     excl = outside
     # an unmodelled phase (container wall, floor): mask it out and refit
     bad = unmodelled_mask(norm, fit, outside=outside) if mask_unmodelled and not \
@@ -443,8 +460,14 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                                  fit_radius=fit_radius, max_iter=max_iter, tol=tol,
                                  levels=lev, exclude=excl, radius_bounds=r_bounds,
                                  blur_bounds=b_bounds, fallbacks=fallbacks, log=log)
+    psf_used = None
     if psf != "gaussian" and not per_grain:
         from .psf import fit_point_spread
+
+        # the refits keep what the fallback ladder froze: a blur that ran off with the
+        # isotropic model (radius, blur and grain level trade under a z-long point spread)
+        # runs off again with the anisotropic one while its ratio is still being learned
+        frozen_blur = any(f_.startswith("freeze blur") for f_ in fallbacks)
 
         def _refit(f, p):
             # every grain of the fit, in order (a dropped one drops again): the per-grain
@@ -452,19 +475,35 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             return refine(norm, f.centres, float(np.median(f.radii[f.alive])),
                           blur=psf_sigma(f.s, 0.01), max_iter=max_iter, tol=tol,
                           levels=(f.void, f.grain), levels_first=False, exclude=excl, psf=p,
-                          radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01)
+                          radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
+                          fit_blur=not frozen_blur)
 
         gauss = fit
-        fit, _, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl, log=log)
+        fit, psf_used, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl,
+                                                log=log)
         if _fit_holds(fit):
             info.update(pinfo)
-        else:  # keep the Gaussian fit that held, and say so
+        else:
+            psf_used = None  # keep the Gaussian fit that held, and say so
             log(f"point-spread refit ({psf}) failed: {_why(fit)}; Gaussian fit kept")
             fallbacks.append(f"psf {psf} failed ({_why(fit)}): Gaussian kept")
             fit = gauss
     if per_grain:
         fit, radius_std, info["radii"] = per_grain_radii(norm, fit, exclude=excl)
     times["refine"] = time.perf_counter() - t0
+    cstd = fit.centre_std
+    if fit.alive.any():
+        # the fit's errors treat each grain alone: the overlap with the neighbours' models
+        coupling = np.ones_like(cstd)
+        coupling[fit.alive] = neighbour_coupling(fit.centres[fit.alive],
+                                                 float(np.median(fit.radii[fit.alive])), fit.s)
+        cstd = cstd * coupling
+    if correlated_noise and fit.alive.any():
+        # the white-noise centre errors times what the residual's correlation does to them
+        t0 = time.perf_counter()
+        quality["centre_std"] = centre_std_inflation(norm, fit, excl, psf=psf_used)
+        cstd = cstd * np.asarray(quality["centre_std"]["factor"])
+        times["centre_std"] = time.perf_counter() - t0
     alive = fit.alive
     if not alive.any():
         raise NoGrainsError("no grains found (no correlation peak survived the fit)")
@@ -523,7 +562,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # levels in the input's units (the mean over the volume when they were flattened)
     return Detection(
         centres=c, radii=r, score=sc, residual=resid, flag=flag,
-        centre_std=fit.centre_std[alive], diameter=diameter_fit, diameter_std=diameter_std,
+        centre_std=cstd[alive], diameter=diameter_fit, diameter_std=diameter_std,
         blur=blur_fit, void_level=void + fit.void * scale, grain_level=void + fit.grain * scale,
         noise=fit.noise * scale, shape=tuple(int(v) for v in norm.shape), info=info,
         radius_std=radius_std[alive] if per_grain else None)
