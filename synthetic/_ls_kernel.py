@@ -6,7 +6,8 @@ r.m.s. speed is ``v_rms``.
 
 Scheme
 ------
-Each sphere holds exactly one scheduled event (a collision, a cell transfer or a *check*); a
+Each sphere holds exactly one scheduled event (a collision, a neighbour-list update or a
+*check*); a
 4-ary min-heap over the N spheres orders them, its (key, sphere) pairs interleaved in one
 float64 array so that a sift reads one cache line per level (the heap's random access is
 what grows the cost per collision with N). Index arrays are int32 (half the memory traffic).
@@ -19,12 +20,27 @@ trajectory, and a pair's collision is missed only if one of the two has an earli
 which it re-predicts. Events per cycle are counted as in that code (the collision and the
 partner's check are two events), which matters for the jamming densities at fast growth.
 
+Collisions are predicted only against a per-sphere neighbour list (the bounding
+neighbourhoods of Donev, Torquato & Stillinger, J. Comput. Phys. 202, 2005): at its last
+list update sphere ``i`` got a ball of radius ``R_i = r_i (1 + skin)`` centred on it, and
+its list holds every ``j`` whose ball overlaps that ball; two spheres that stay inside their
+balls can touch only if the balls overlap. When ``i`` would leave its ball (it moves, and its
+radius grows, so the skin shrinks) it gets a *list update* event: a new ball and a new list
+from the cell grid, which holds the ball centres (cell side ``w >= 2 max R``), and ``i`` is
+added to / removed from the lists of the others (lists are symmetric). Near jamming a list
+holds the ~12-15 touching neighbours instead of the ~35 spheres of 27 cells, and list
+updates are rare. The relative skin is set at each cycle start from the packing fraction
+(:func:`_skin`: large when dilute, where spheres fly far between collisions and lists are
+short anyway). List updates count as one event each (the transfers of the cell scheme).
+
 Radii grow in proportion to themselves, ``r_i(t) = r_i (1 + kg t)`` (``kg = gr_i / r_i``, the
-same for all spheres), with ``t`` measured from the last synchronisation (cycle start, or a
-cell-grid rebuild). Cells have side ``w = L / nc`` larger than the largest diameter; when the
-largest diameter reaches ``w`` all spheres are synchronised and the grid is rebuilt with fewer
-cells (as in the Skoge-Donev code). At every (re)build the sphere records are copied in cell
-order into one 64-byte row each, for memory locality, and copied back afterwards.
+same for all spheres), with ``t`` measured from the start of the cycle (all spheres are
+synchronised there). When the largest radius reaches ``w / (2 (1 + skin / 2))`` the grid of
+ball centres is rebuilt in place with fewer cells: balls, lists and the calendar stay valid,
+so nothing is re-predicted (the Skoge-Donev code synchronises and re-predicts all spheres
+there: at N = 10^5 those set-up predictions were a third of all in the dilute phase). At
+the start of each cycle the sphere records are copied in cell (Morton) order into one
+64-byte row each, for memory locality, and copied back at its end.
 
 Collision rule for growing spheres: with ``u`` the separating normal speed and
 ``a = gr_i + gr_j`` the growth speed of the contact distance, the pair leaves with
@@ -56,6 +72,8 @@ ST_COLLISIONS = 4   # collision budget spent
 ST_BOX = 5          # the largest sphere reached the box side: cannot grow further
 
 # counters layout (int64 array)
+# (C_TRANSFER counts neighbour-list updates; the name is kept from the cell-transfer scheme,
+# the layout is that of the checkpoints)
 C_EVENTS, C_COLL, C_TRANSFER, C_CHECK, C_CYCLES, C_REBUILD = 0, 1, 2, 3, 4, 5
 N_COUNTERS = 6
 
@@ -217,13 +235,149 @@ P_X, P_Y, P_Z, P_VX, P_VY, P_VZ, P_TL, P_R = 0, 1, 2, 3, 4, 5, 6, 7
 N_P = 8
 
 
+# ----------------------------------------------------------------------------- neighbour lists
+# Bounding neighbourhoods (Donev, Torquato & Stillinger 2005): sphere i stays inside a ball
+# ``B_i`` (centre, radius R_i) until its next *neighbour-list update*; its list holds every j
+# whose ball overlaps B_i (only those can touch i), each entry ``32 j + s`` with ``s`` the
+# periodic image code (``SHIFT[s]``, in box sides). Lists are symmetric. The cell grid (side
+# ``w >= 2 max R``) holds the ball centres and is used only to rebuild lists.
+NL_SKIN_MIN = 0.3    # relative skin near jamming (R_i = r_i (1 + skin), capped at w / 2)
+NL_SKIN_MAX = 1.5
+NL_FILL = 1.5        # skin from 8 phi (1 + skin)^3 = 8 NL_FILL: ~12 spheres per list
+NL_CAP0 = 32         # initial list capacity (grown on demand)
+
+
 @njit(cache=True, error_model="numpy")
-def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey, hpos):
+def _skin(phi):
+    """Relative skin for packing fraction ``phi``: ``(NL_FILL / phi)^(1/3) - 1``, clipped to
+    [NL_SKIN_MIN, NL_SKIN_MAX] (the expected list length, ~ 8 phi (1 + skin)^3, stays ~12)."""
+    s = (NL_FILL / phi) ** (1.0 / 3.0) - 1.0
+    if s < NL_SKIN_MIN:
+        s = NL_SKIN_MIN
+    elif s > NL_SKIN_MAX:
+        s = NL_SKIN_MAX
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _shift_table(L):
+    sh = np.empty((27, 3))
+    for s in range(27):
+        sh[s, 0] = (s % 3 - 1) * L
+        sh[s, 1] = ((s // 3) % 3 - 1) * L
+        sh[s, 2] = (s // 9 - 1) * L
+    return sh
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _exit_time(ex, ey, ez, vx, vy, vz, c0, a):
+    """Earliest ``tau >= 0`` with ``|e + v tau| = c0 - a tau`` (leaving the bounding ball);
+    a lower bound when the radius grows faster than the sphere moves."""
+    C = ex * ex + ey * ey + ez * ez - c0 * c0
+    if c0 <= 0.0 or C >= 0.0:
+        return 0.0
+    vv = vx * vx + vy * vy + vz * vz
+    A = vv - a * a
+    B = ex * vx + ey * vy + ez * vz + c0 * a
+    if A > 0.0:
+        D = B * B - A * C
+        if B >= 0.0:
+            return -C / (B + np.sqrt(D))
+        return (-B + np.sqrt(D)) / A
+    return (c0 - np.sqrt(ex * ex + ey * ey + ez * ez)) / (np.sqrt(vv) + a)
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_push(nb, nbn, i, e):
+    """Append entry ``e`` to the list of ``i``; returns ``nb`` (reallocated when full)."""
+    m = nb.shape[1]
+    if nbn[i] >= m:
+        nb2 = np.empty((nb.shape[0], 2 * m), np.int32)
+        nb2[:, :m] = nb
+        nb = nb2
+    nb[i, nbn[i]] = e
+    nbn[i] += 1
+    return nb
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_scan(i, only_greater, Bd, L, w, nc, cellc, head, nxt, nb, nbn):
+    """Add every ``j`` (``j > i`` if ``only_greater``) whose ball overlaps ``i``'s to both
+    lists, once per periodic image. Returns ``nb``."""
+    bx = Bd[i, 0]
+    by = Bd[i, 1]
+    bz = Bd[i, 2]
+    Ri = Bd[i, 3]
+    for oz in range(-1, 2):
+        cz = cellc[i, 2] + oz
+        kz = 1
+        if cz < 0:
+            cz += nc
+            kz = 0
+        elif cz >= nc:
+            cz -= nc
+            kz = 2
+        for oy in range(-1, 2):
+            cy = cellc[i, 1] + oy
+            ky = 1
+            if cy < 0:
+                cy += nc
+                ky = 0
+            elif cy >= nc:
+                cy -= nc
+                ky = 2
+            base = (cz * nc + cy) * nc
+            for ox in range(-1, 2):
+                cx = cellc[i, 0] + ox
+                kx = 1
+                if cx < 0:
+                    cx += nc
+                    kx = 0
+                elif cx >= nc:
+                    cx -= nc
+                    kx = 2
+                s = kx + 3 * ky + 9 * kz
+                sx = (kx - 1) * L
+                sy = (ky - 1) * L
+                sz = (kz - 1) * L
+                j = head[base + cx]
+                while j >= 0:
+                    if j != i and (j > i or not only_greater):
+                        dx = Bd[j, 0] + sx - bx
+                        dy = Bd[j, 1] + sy - by
+                        dz = Bd[j, 2] + sz - bz
+                        R = Ri + Bd[j, 3]
+                        if dx * dx + dy * dy + dz * dz < R * R:
+                            nb = _nl_push(nb, nbn, i, 32 * j + s)
+                            nb = _nl_push(nb, nbn, j, 32 * i + 26 - s)
+                    j = nxt[j]
+    return nb
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_drop(i, nb, nbn):
+    """Remove ``i`` from the lists of its neighbours and empty its own list."""
+    for m in range(nbn[i]):
+        j = nb[i, m] >> 5
+        q = 0
+        while q < nbn[j]:
+            if (nb[j, q] >> 5) == i:
+                nbn[j] -= 1
+                nb[j, q] = nb[j, nbn[j]]
+            else:
+                q += 1
+    nbn[i] = 0
+
+
+@njit(cache=True, error_model="numpy")
+def _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos):
     """Schedule the earliest event of sphere ``i`` at or after time ``t`` (Skoge-Donev).
 
-    ``P`` rows hold position at local time ``tl``, velocity, ``tl`` and the radius at the
-    segment start ``r0``; radii grow as ``r0 (1 + kg t)``. A collision partner ``j`` is taken
-    only if the collision comes before ``j``'s own scheduled event; the event is then made
+    Only the spheres of ``i``'s neighbour list are examined; without a collision before it,
+    the event is the list update (code -2) at which ``i`` leaves its bounding ball. ``P``
+    rows hold position at local time ``tl``, velocity, ``tl`` and the radius at the segment
+    start ``r0``; radii grow as ``r0 (1 + kg t)``. A collision partner ``j`` is taken only
+    if the collision comes before ``j``'s own scheduled event; the event is then made
     symmetric (``j`` gets it too) and ``j``'s former partner, if any, is left with a *check*
     at its old time. Writes ``ev_t[i]``, ``ev_p[i]``; the caller repositions ``i`` in the
     heap.
@@ -235,87 +389,30 @@ def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey, 
     xi = P[i, P_X] + vxi * dti
     yi = P[i, P_Y] + vyi * dti
     zi = P[i, P_Z] + vzi * dti
-    # cell crossing (transfer): code -2 - (2 axis + (1 if rightwards))
-    tt_best = INF
-    tp = -1
-    for ax in range(3):
-        if ax == 0:
-            v = vxi
-            xa = xi
-        elif ax == 1:
-            v = vyi
-            xa = yi
-        else:
-            v = vzi
-            xa = zi
-        if v > 0.0:
-            tt = ((cellc[i, ax] + 1) * w - xa) / v
-            if tt < tt_best:
-                tt_best = tt
-                tp = -2 - (2 * ax + 1)
-        elif v < 0.0:
-            tt = (cellc[i, ax] * w - xa) / v
-            if tt < tt_best:
-                tt_best = tt
-                tp = -2 - 2 * ax
-    if tt_best < 0.0:
-        tt_best = 0.0
-    t_tr = t + tt_best
-    best = t_tr                 # a collision after the transfer is of no use now
-    bp = -1
     ri0 = P[i, P_R]
     g = 1.0 + kg * t
-    cx0 = cellc[i, 0]
-    cy0 = cellc[i, 1]
-    cz0 = cellc[i, 2]
-    for oz in range(-1, 2):
-        cz = cz0 + oz
-        sz = 0.0
-        if cz < 0:
-            cz += nc
-            sz = -L
-        elif cz >= nc:
-            cz -= nc
-            sz = L
-        for oy in range(-1, 2):
-            cy = cy0 + oy
-            sy = 0.0
-            if cy < 0:
-                cy += nc
-                sy = -L
-            elif cy >= nc:
-                cy -= nc
-                sy = L
-            base = (cz * nc + cy) * nc
-            for ox in range(-1, 2):
-                cx = cx0 + ox
-                sx = 0.0
-                if cx < 0:
-                    cx += nc
-                    sx = -L
-                elif cx >= nc:
-                    cx -= nc
-                    sx = L
-                j = head[base + cx]
-                while j >= 0:
-                    if j != i:
-                        dtj = t - P[j, P_TL]
-                        vxj = P[j, P_VX]
-                        vyj = P[j, P_VY]
-                        vzj = P[j, P_VZ]
-                        dvx = vxj - vxi
-                        dvy = vyj - vyi
-                        dvz = vzj - vzi
-                        dx = P[j, P_X] + vxj * dtj + sx - xi
-                        dy = P[j, P_Y] + vyj * dtj + sy - yi
-                        dz = P[j, P_Z] + vzj * dtj + sz - zi
-                        s0 = ri0 + P[j, P_R]
-                        tc = t + _pair_time(dx, dy, dz, dvx, dvy, dvz, s0 * g, s0 * kg,
-                                            best - t)
-                        if tc < best and tc < ev_t[j]:
-                            best = tc
-                            bp = j
-                    j = nxt[j]
+    tau = _exit_time(xi - Bd[i, 0], yi - Bd[i, 1], zi - Bd[i, 2], vxi, vyi, vzi,
+                     Bd[i, 3] - ri0 * g, ri0 * kg)
+    best = t + tau
+    t_nl = best
+    bp = -1
+    for m in range(nbn[i]):
+        e = nb[i, m]
+        j = e >> 5
+        s = e & 31
+        dtj = t - P[j, P_TL]
+        vxj = P[j, P_VX]
+        vyj = P[j, P_VY]
+        vzj = P[j, P_VZ]
+        dx = P[j, P_X] + vxj * dtj + sh[s, 0] - xi
+        dy = P[j, P_Y] + vyj * dtj + sh[s, 1] - yi
+        dz = P[j, P_Z] + vzj * dtj + sh[s, 2] - zi
+        s0 = ri0 + P[j, P_R]
+        tc = t + _pair_time(dx, dy, dz, vxj - vxi, vyj - vyi, vzj - vzi, s0 * g, s0 * kg,
+                            best - t)
+        if tc < best and tc < ev_t[j]:
+            best = tc
+            bp = j
     if bp >= 0:
         k = ev_p[bp]
         if k >= 0 and k != i:
@@ -326,8 +423,34 @@ def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey, 
         ev_t[i] = best
         ev_p[i] = bp
     else:
-        ev_t[i] = t_tr
-        ev_p[i] = tp
+        ev_t[i] = t_nl
+        ev_p[i] = -2
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_set_ball(i, t, P, Bd, kg, L, w, nc, cellc, skin):
+    """Bring ``i`` to time ``t``, fold it into the box, centre its ball there (radius
+    ``r (1 + skin)``, at most ``w / 2``) and compute its cell."""
+    dti = t - P[i, P_TL]
+    for a in range(3):
+        x = P[i, a] + P[i, 3 + a] * dti
+        if x < 0.0:
+            x += L
+        elif x >= L:
+            x -= L
+        P[i, a] = x
+        Bd[i, a] = x
+        ci = int(x / w)
+        if ci < 0:
+            ci = 0
+        elif ci >= nc:
+            ci = nc - 1
+        cellc[i, a] = ci
+    P[i, P_TL] = t
+    R = P[i, P_R] * (1.0 + kg * t) * (1.0 + skin)
+    if R > 0.5 * w:
+        R = 0.5 * w
+    Bd[i, 3] = R
 
 
 @njit(cache=True, error_model="numpy")
@@ -369,13 +492,22 @@ def _growth_k(rad, gr):
 
 
 @njit(cache=True, error_model="numpy")
-def _grid(rad, kg, L):
-    """Cells per side and the time until the largest diameter outgrows a cell."""
+def _grid(rad, kg, L, skin):
+    """Cells per side (side ``w >= 2 rmax (1 + skin)``), the side, the time until the
+    largest ball of skin ``skin / 2`` outgrows a cell (until the largest diameter does,
+    when a single cell is left) and ``rmax``."""
     rmax = 0.0
     for i in range(rad.shape[0]):
         if rad[i] > rmax:
             rmax = rad[i]
-    nc = int(L / (2.0 * rmax))
+    nc, w, tlim = _grid_r(rmax, kg, L, skin)
+    return nc, w, tlim, rmax
+
+
+@njit(cache=True, error_model="numpy")
+def _grid_r(rmax, kg, L, skin):
+    """:func:`_grid` for the largest radius ``rmax`` (relative growth rate ``kg``)."""
+    nc = int(L / (2.0 * rmax * (1.0 + skin)))
     if nc < 1:
         nc = 1
     # a margin so that a rebuild right at the outgrow time makes progress
@@ -383,10 +515,12 @@ def _grid(rad, kg, L):
         nc -= 1
     w = L / nc
     if kg > 0.0:
-        tlim = (0.5 * w - rmax) / (kg * rmax)
+        tlim = (0.5 * w / (1.0 + 0.5 * skin) - rmax) / (kg * rmax)
+        if tlim <= 0.0:
+            tlim = (0.5 * w - rmax) / (kg * rmax)
     else:
         tlim = INF
-    return nc, w, tlim, rmax
+    return nc, w, tlim
 
 
 @njit(cache=True, error_model="numpy")
@@ -405,9 +539,11 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     """Run ``n_target`` events (one cycle). Spheres are synchronised on entry and exit.
 
     Events are counted as in the Skoge-Donev code: a collision is two events (the collision
-    and the partner's check), a cell transfer one, a check one. The ``N`` checks that set up
-    the calendar after a (re)build are not counted. At each (re)build the spheres are copied
-    into ``P`` in cell order (memory locality) and copied back at the end of the segment.
+    and the partner's check), a neighbour-list update one, a check one. The ``N`` checks that
+    set up the calendar at the start of a segment are not counted. At the start of a segment
+    the spheres are copied into ``P`` in cell order (memory locality) and copied back at its
+    end; a segment ends with the cycle, at ``phi_target``, or when the cell grid cannot be
+    coarsened in place (one cell left).
 
     Returns (status, dt, virial, ncoll) where status is ST_CHUNK normally, ST_PHI if the
     packing fraction target was hit (then the cycle is cut there) or ST_BOX.
@@ -423,6 +559,10 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     heap = np.empty(0, np.int32)             # unused (see the heap section)
     hpos = np.empty(n, np.int32)
     hkey = np.empty(2 * n + 8)
+    Bd = np.empty((n, 4))
+    nb = np.empty((n, NL_CAP0), np.int32)
+    nbn = np.zeros(n, np.int32)
+    sh = _shift_table(L)
     status = ST_CHUNK
     done = 0
     dt_total = 0.0
@@ -433,7 +573,8 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     if t_phi == 0.0:
         return ST_PHI, 0.0, 0.0, 0
     while done < n_target:
-        nc, w, tlim, rmax = _grid(rad, kg, L)
+        skin = _skin(_phi(rad, L))
+        nc, w, tlim, rmax = _grid(rad, kg, L, skin)
         if nc == 1 and 2.0 * rmax >= L:
             status = ST_BOX
             break
@@ -456,7 +597,12 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
             P[k, P_TL] = 0.0
             P[k, P_R] = rad[i]
         head = np.empty(nc * nc * nc, np.int32)
-        _build_cells(P, nc, w, cellc, head, nxt, prv)
+        for i in range(n):
+            _nl_set_ball(i, 0.0, P, Bd, kg, L, w, nc, cellc, skin)
+        _build_cells(Bd, nc, w, cellc, head, nxt, prv)
+        nbn[:] = 0
+        for i in range(n):
+            nb = _nl_scan(i, True, Bd, L, w, nc, cellc, head, nxt, nb, nbn)
         counters[C_REBUILD] += 1
         t = 0.0
         ev_t[:] = 0.0
@@ -469,6 +615,20 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
             i = int(hkey[7])
             te = ev_t[i]
             if te > t_stop:
+                if t_stop == tlim and tlim < t_phi:
+                    # the largest ball would outgrow a cell: a coarser grid of the ball
+                    # centres, in place (balls, lists and the calendar stay valid)
+                    g = 1.0 + kg * tlim
+                    nc2, w2, tl2 = _grid_r(rmax * g, kg / g, L, skin)
+                    if nc2 < nc:
+                        nc = nc2
+                        w = w2
+                        tlim = tlim + tl2
+                        head = np.empty(nc * nc * nc, np.int32)
+                        _build_cells(Bd, nc, w, cellc, head, nxt, prv)
+                        counters[C_REBUILD] += 1
+                        t_stop = tlim if tlim < t_phi else t_phi
+                        continue
                 hit_limit = True
                 break
             t = te
@@ -512,42 +672,24 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                 ncoll += 1
                 counters[C_COLL] += 1
                 # j still holds the event at time t, so i cannot pick j again here
-                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey,
-                           hpos)
+                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos)
                 _update(heap, hkey, hpos, ev_t, i)
                 ev_p[j] = -1             # j: check at time t (comes up next)
             else:
                 if p == -1:
                     counters[C_CHECK] += 1
                 else:
-                    # transfer to the neighbouring cell along axis ax
-                    code = -2 - p
-                    ax = code >> 1
-                    right = code & 1
-                    dti = t - P[i, P_TL]
-                    for b in range(3):
-                        P[i, b] += P[i, 3 + b] * dti
-                    P[i, P_TL] = t
+                    # neighbour-list update: i left its bounding ball
+                    _nl_drop(i, nb, nbn)
                     c_old = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
-                    ci = cellc[i, ax]
-                    if right == 1:
-                        ci += 1
-                        if ci >= nc:
-                            ci = 0
-                            P[i, ax] -= L
-                    else:
-                        ci -= 1
-                        if ci < 0:
-                            ci = nc - 1
-                            P[i, ax] += L
-                    cellc[i, ax] = ci
-                    if nc > 1:
+                    _nl_set_ball(i, t, P, Bd, kg, L, w, nc, cellc, skin)
+                    c_new = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
+                    if c_new != c_old:
                         _cell_remove(i, c_old, head, nxt, prv)
-                        c_new = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
                         _cell_insert(i, c_new, head, nxt, prv)
+                    nb = _nl_scan(i, False, Bd, L, w, nc, cellc, head, nxt, nb, nbn)
                     counters[C_TRANSFER] += 1
-                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey,
-                           hpos)
+                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos)
                 _update(heap, hkey, hpos, ev_t, i)
         if hit_limit:
             t = t_stop

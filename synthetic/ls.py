@@ -185,7 +185,8 @@ class LSSimulation:
     box : float
         Box side ``L`` (default 1, the Skoge-Donev convention that ``G`` refers to).
     events_per_cycle : int
-        Events (collisions, cell transfers and stale-event checks) per sphere per cycle.
+        Events (collisions, neighbour-list updates and stale-event checks) per sphere per
+        cycle.
     rescale : bool
         Rescale velocities to ``v_rms`` after every cycle (the LS thermostat). With
         ``rescale=False`` and ``growth_rate=0`` the dynamics is exactly energy conserving.
