@@ -7,10 +7,11 @@ r.m.s. speed is ``v_rms``.
 Scheme
 ------
 Each sphere holds exactly one scheduled event (a collision, a neighbour-list update or a
-*check*); a
-4-ary min-heap over the N spheres orders them, its (key, sphere) pairs interleaved in one
-float64 array so that a sift reads one cache line per level (the heap's random access is
-what grows the cost per collision with N). Index arrays are int32 (half the memory traffic).
+*check*); a two-level queue orders them (blocks of 16 spheres, a 4-ary heap of the block
+minima that stays in the core's cache), and while an event is processed the records of the
+spheres whose events come next are prefetched (at N = 10^5 the sphere records are in L3,
+whose latency, not the arithmetic, set the cost per collision). Index arrays are int32 (half
+the memory traffic).
 Scheduling follows the Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is
 accepted only if their collision comes before ``j``'s own event; the collision is then given
 to both (``j``'s former partner ``k`` keeps its time but becomes a check), so collisions are
@@ -59,7 +60,10 @@ temperature at the start and end of the cycle (unit masses).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 INF = np.inf
 
@@ -82,16 +86,46 @@ L_PHI, L_P, L_DT, L_VIRIAL, L_KT, L_NCOLL, L_TIME = 0, 1, 2, 3, 4, 5, 6
 N_LOG = 7
 
 
-# ----------------------------------------------------------------------------- heap
-# 4-ary min-heap: slot k holds (event time, sphere index) at hkey[2 (k + 3)], hkey[2 (k + 3) + 1]
-# (the index stored as a float, exact below 2^53); the offset of 3 slots puts the four
-# children 4k+1 .. 4k+4 of a slot in one aligned 64-byte block. ``hpos`` is the slot of each
-# sphere. ``ev_t`` is the authority; a sift places ``ev_t[i]`` of the moving sphere. (The
-# ``heap`` argument is unused, kept so the call sites read as before.)
+# ----------------------------------------------------------------------------- prefetch
+@intrinsic
+def _prefetch(typingctx, arr, i):
+    """Hint the CPU to fetch the cache line of ``arr[i]`` (1-D) or ``arr[i, 0]`` (2-D)."""
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        idx = [context.cast(builder, args[1], sig.args[1], types.intp)]
+        idx += [context.get_constant(types.intp, 0)] * (aryty.ndim - 1)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, idx)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+    return types.void(arr, i), codegen
+
+
+# ----------------------------------------------------------------------------- event queue
+# Two levels: the spheres (in the cell order of the segment) are grouped in blocks of QB
+# consecutive indices; ``barg[b]`` is the sphere with the earliest event of block ``b`` and
+# ``bkey[b]`` its time, and a 4-ary min-heap orders the N / QB blocks by ``bkey``. Its
+# (key, block) pairs are interleaved at hkey[2 (k + 3)], hkey[2 (k + 3) + 1] (the index stored
+# as a float, exact below 2^53); the offset of 3 slots puts the four children 4k+1 .. 4k+4 of
+# a slot in one aligned 64-byte block; ``hpos`` is the slot of each block. The heap is QB
+# times smaller than a heap of spheres, so it stays in the core's cache up to N ~ 10^6 (the
+# deep levels of a heap of spheres are L3 misses at N = 10^5; a sift is a chain of them),
+# and a new event that is not the earliest of its block costs no heap operation at all; a
+# block minimum is rescanned over QB contiguous times (two cache lines). Measured from a
+# p = 10^3 state at N = 10^5 (CPU time, loaded machine): 4.2-5.0 -> 3.7-4.2 us per
+# collision against the 4-ary heap of spheres; no change at N = 10^4.
+QSHIFT = 4
+QB = 1 << QSHIFT
+
+
 @njit(cache=True, error_model="numpy")
-def _sift_up(heap, hkey, hpos, ev_t, k):
+def _sift_up(hkey, hpos, key, k):
     i = int(hkey[2 * k + 7])
-    ti = ev_t[i]
+    ti = key[i]
     while k > 0:
         parent = (k - 1) >> 2
         pk = hkey[2 * parent + 6]
@@ -108,10 +142,10 @@ def _sift_up(heap, hkey, hpos, ev_t, k):
 
 
 @njit(cache=True, error_model="numpy")
-def _sift_down(heap, hkey, hpos, ev_t, k):
+def _sift_down(hkey, hpos, key, k):
     n = hpos.shape[0]
     i = int(hkey[2 * k + 7])
-    ti = ev_t[i]
+    ti = key[i]
     while True:
         c = 4 * k + 1
         if c >= n:
@@ -136,24 +170,76 @@ def _sift_down(heap, hkey, hpos, ev_t, k):
     hpos[i] = k
 
 
-@njit(cache=True, error_model="numpy")
-def _update(heap, hkey, hpos, ev_t, i):
-    k = hpos[i]
-    if k > 0 and hkey[2 * ((k - 1) >> 2) + 6] > ev_t[i]:
-        _sift_up(heap, hkey, hpos, ev_t, k)
-    else:
-        _sift_down(heap, hkey, hpos, ev_t, k)
+@njit(cache=True, inline="always", error_model="numpy")
+def _block_argmin(ev_t, b):
+    lo = b << QSHIFT
+    hi = lo + QB
+    if hi > ev_t.shape[0]:
+        hi = ev_t.shape[0]
+    m = lo
+    tm = ev_t[lo]
+    for q in range(lo + 1, hi):
+        if ev_t[q] < tm:
+            tm = ev_t[q]
+            m = q
+    return m
 
 
 @njit(cache=True, error_model="numpy")
-def _heapify(heap, hkey, hpos, ev_t):
-    n = hpos.shape[0]
-    for k in range(n):
-        hkey[2 * k + 6] = ev_t[k]
-        hkey[2 * k + 7] = k
-        hpos[k] = k
-    for k in range((n - 2) // 4, -1, -1):
-        _sift_down(heap, hkey, hpos, ev_t, k)
+def _q_set(i, ev_t, barg, bkey, hkey, hpos):
+    """``ev_t[i]`` has changed: restore the minimum of ``i``'s block and the block's slot."""
+    b = i >> QSHIFT
+    t = ev_t[i]
+    if t < bkey[b]:
+        barg[b] = i
+        bkey[b] = t
+        _sift_up(hkey, hpos, bkey, hpos[b])
+    elif barg[b] == i:
+        m = _block_argmin(ev_t, b)
+        barg[b] = m
+        if ev_t[m] != bkey[b]:      # later than before (i was the minimum)
+            bkey[b] = ev_t[m]
+            _sift_down(hkey, hpos, bkey, hpos[b])
+
+
+@njit(cache=True, error_model="numpy")
+def _q_init(ev_t, barg, bkey, hkey, hpos):
+    """Build the queue from ``ev_t``; the earliest sphere is then ``barg[int(hkey[7])]``."""
+    nb = hpos.shape[0]
+    for b in range(nb):
+        m = _block_argmin(ev_t, b)
+        barg[b] = m
+        bkey[b] = ev_t[m]
+        hkey[2 * b + 6] = bkey[b]
+        hkey[2 * b + 7] = b
+        hpos[b] = b
+    for k in range((nb - 2) // 4, -1, -1):
+        _sift_down(hkey, hpos, bkey, k)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _prefetch_next(P, Bd, nb, ev_t, ev_p, barg, hkey, nblk):
+    """Start fetching the records of the spheres whose events come next.
+
+    They are among the earliest spheres of the root's 4 child blocks (and their partners,
+    whose checks follow a collision). At N = 10^5 the records (~250 bytes per sphere) are
+    in L3, ~170 ns per dependent miss on the 2-core machine; the event loop is one long
+    chain of such misses without this (same process, from a p = 10^3 state at N = 10^5:
+    2.26 -> 1.84 us per collision; N = 10^4: 1.41 -> 1.34 us). Prefetching the
+    next 16 blocks too was slower on an idle machine (2.0 us).
+    """
+    for q in range(1, 5 if nblk > 4 else nblk):
+        c = barg[int(hkey[2 * q + 7])]
+        _prefetch(P, c)
+        _prefetch(nb, c)
+        _prefetch(Bd, c)
+        _prefetch(ev_t, c & -QB)
+        c = ev_p[c]
+        if c >= 0:
+            _prefetch(P, c)
+            _prefetch(nb, c)
+            _prefetch(Bd, c)
+            _prefetch(ev_t, c & -QB)
 
 
 # ----------------------------------------------------------------------------- cells
@@ -370,7 +456,7 @@ def _nl_drop(i, nb, nbn):
 
 
 @njit(cache=True, error_model="numpy")
-def _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos):
+def _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, barg, bkey, hkey, hpos):
     """Schedule the earliest event of sphere ``i`` at or after time ``t`` (Skoge-Donev).
 
     Only the spheres of ``i``'s neighbour list are examined; without a collision before it,
@@ -379,8 +465,8 @@ def _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos):
     start ``r0``; radii grow as ``r0 (1 + kg t)``. A collision partner ``j`` is taken only
     if the collision comes before ``j``'s own scheduled event; the event is then made
     symmetric (``j`` gets it too) and ``j``'s former partner, if any, is left with a *check*
-    at its old time. Writes ``ev_t[i]``, ``ev_p[i]``; the caller repositions ``i`` in the
-    heap.
+    at its old time. Writes ``ev_t[i]``, ``ev_p[i]``; the caller updates the queue for ``i``
+    (:func:`_q_set`).
     """
     dti = t - P[i, P_TL]
     vxi = P[i, P_VX]
@@ -419,7 +505,7 @@ def _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos):
             ev_p[k] = -1            # k's collision with bp is off: k re-checks at that time
         ev_t[bp] = best
         ev_p[bp] = i
-        _sift_up(heap, hkey, hpos, ev_t, hpos[bp])
+        _q_set(bp, ev_t, barg, bkey, hkey, hpos)
         ev_t[i] = best
         ev_p[i] = bp
     else:
@@ -556,9 +642,11 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     prv = np.empty(n, np.int32)
     ev_t = np.empty(n)
     ev_p = np.empty(n, np.int32)
-    heap = np.empty(0, np.int32)             # unused (see the heap section)
-    hpos = np.empty(n, np.int32)
-    hkey = np.empty(2 * n + 8)
+    nblk = (n + QB - 1) >> QSHIFT
+    barg = np.empty(nblk, np.int32)
+    bkey = np.empty(nblk)
+    hpos = np.empty(nblk, np.int32)
+    hkey = np.empty(2 * nblk + 8)
     Bd = np.empty((n, 4))
     nb = np.empty((n, NL_CAP0), np.int32)
     nbn = np.zeros(n, np.int32)
@@ -607,13 +695,14 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
         t = 0.0
         ev_t[:] = 0.0
         ev_p[:] = -1
-        _heapify(heap, hkey, hpos, ev_t)
+        _q_init(ev_t, barg, bkey, hkey, hpos)
         setup = n                    # the N set-up checks are not counted
         t_stop = tlim if tlim < t_phi else t_phi
         hit_limit = False
         while done < n_target:
-            i = int(hkey[7])
+            i = barg[int(hkey[7])]
             te = ev_t[i]
+            _prefetch_next(P, Bd, nb, ev_t, ev_p, barg, hkey, nblk)
             if te > t_stop:
                 if t_stop == tlim and tlim < t_phi:
                     # the largest ball would outgrow a cell: a coarser grid of the ball
@@ -672,8 +761,8 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                 ncoll += 1
                 counters[C_COLL] += 1
                 # j still holds the event at time t, so i cannot pick j again here
-                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos)
-                _update(heap, hkey, hpos, ev_t, i)
+                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, barg, bkey, hkey, hpos)
+                _q_set(i, ev_t, barg, bkey, hkey, hpos)
                 ev_p[j] = -1             # j: check at time t (comes up next)
             else:
                 if p == -1:
@@ -689,8 +778,8 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                         _cell_insert(i, c_new, head, nxt, prv)
                     nb = _nl_scan(i, False, Bd, L, w, nc, cellc, head, nxt, nb, nbn)
                     counters[C_TRANSFER] += 1
-                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, heap, hkey, hpos)
-                _update(heap, hkey, hpos, ev_t, i)
+                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, barg, bkey, hkey, hpos)
+                _q_set(i, ev_t, barg, bkey, hkey, hpos)
         if hit_limit:
             t = t_stop
         # synchronise to t, fold the growth, copy back in the caller's order

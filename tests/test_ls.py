@@ -99,6 +99,28 @@ def test_polydisperse_no_overlap_and_size_ratios_kept():
     assert 2 * pk.radii.mean() == pytest.approx(1.0, rel=1e-12)
 
 
+# ----------------------------------------------------------------------------- event queue
+@pytest.mark.parametrize("n", [1, 5, 16, 37, 1000])
+def test_event_queue_top_is_the_earliest_event(n):
+    # the two-level queue against a brute-force argmin, over random later/earlier/equal
+    # times (ties resolve to the lowest index of a block; the minimum time is exact)
+    from synthetic import _ls_kernel as K
+    rng = np.random.default_rng(n)
+    ev_t = rng.random(n).round(2)             # coarse times: many ties
+    nblk = (n + K.QB - 1) // K.QB
+    barg = np.empty(nblk, np.int32)
+    bkey = np.empty(nblk)
+    hpos = np.empty(nblk, np.int32)
+    hkey = np.empty(2 * nblk + 8)
+    K._q_init(ev_t, barg, bkey, hkey, hpos)
+    for _ in range(3000):
+        top = barg[int(hkey[7])]
+        assert ev_t[top] == ev_t.min()
+        i = top if rng.random() < 0.5 else int(rng.integers(n))
+        ev_t[i] = ev_t.min() + rng.choice([-0.1, 0.0, 0.3]) * rng.random()
+        K._q_set(i, ev_t, barg, bkey, hkey, hpos)
+
+
 # ----------------------------------------------------------------------------- conservation
 def test_energy_and_momentum_conserved_without_growth():
     pos, rad, vel = random_start(500, seed=2, phi_init=0.3)
