@@ -6,10 +6,12 @@ r.m.s. speed is ``v_rms``.
 
 Scheme
 ------
-Each sphere holds exactly one scheduled event (a collision, a cell transfer or a *check*); a
-4-ary min-heap over the N spheres orders them, its (key, sphere) pairs interleaved in one
-float64 array so that a sift reads one cache line per level (the heap's random access is
-what grows the cost per collision with N). Index arrays are int32 (half the memory traffic).
+Each sphere holds exactly one scheduled event (a collision, a neighbour-list update or a
+*check*); a two-level queue orders them (blocks of 16 spheres, a 4-ary heap of the block
+minima that stays in the core's cache), and while an event is processed the records of the
+spheres whose events come next are prefetched (at N = 10^5 the sphere records are in L3,
+whose latency, not the arithmetic, set the cost per collision). Index arrays are int32 (half
+the memory traffic).
 Scheduling follows the Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is
 accepted only if their collision comes before ``j``'s own event; the collision is then given
 to both (``j``'s former partner ``k`` keeps its time but becomes a check), so collisions are
@@ -19,12 +21,27 @@ trajectory, and a pair's collision is missed only if one of the two has an earli
 which it re-predicts. Events per cycle are counted as in that code (the collision and the
 partner's check are two events), which matters for the jamming densities at fast growth.
 
+Collisions are predicted only against a per-sphere neighbour list (the bounding
+neighbourhoods of Donev, Torquato & Stillinger, J. Comput. Phys. 202, 2005): at its last
+list update sphere ``i`` got a ball of radius ``R_i = r_i (1 + skin)`` centred on it, and
+its list holds every ``j`` whose ball overlaps that ball; two spheres that stay inside their
+balls can touch only if the balls overlap. When ``i`` would leave its ball (it moves, and its
+radius grows, so the skin shrinks) it gets a *list update* event: a new ball and a new list
+from the cell grid, which holds the ball centres (cell side ``w >= 2 max R``), and ``i`` is
+added to / removed from the lists of the others (lists are symmetric). Near jamming a list
+holds the ~12-15 touching neighbours instead of the ~35 spheres of 27 cells, and list
+updates are rare. The relative skin is set at each cycle start from the packing fraction
+(:func:`_skin`: large when dilute, where spheres fly far between collisions and lists are
+short anyway). List updates count as one event each (the transfers of the cell scheme).
+
 Radii grow in proportion to themselves, ``r_i(t) = r_i (1 + kg t)`` (``kg = gr_i / r_i``, the
-same for all spheres), with ``t`` measured from the last synchronisation (cycle start, or a
-cell-grid rebuild). Cells have side ``w = L / nc`` larger than the largest diameter; when the
-largest diameter reaches ``w`` all spheres are synchronised and the grid is rebuilt with fewer
-cells (as in the Skoge-Donev code). At every (re)build the sphere records are copied in cell
-order into one 64-byte row each, for memory locality, and copied back afterwards.
+same for all spheres), with ``t`` measured from the start of the cycle (all spheres are
+synchronised there). When the largest radius reaches ``w / (2 (1 + skin / 2))`` the grid of
+ball centres is rebuilt in place with fewer cells: balls, lists and the calendar stay valid,
+so nothing is re-predicted (the Skoge-Donev code synchronises and re-predicts all spheres
+there: at N = 10^5 those set-up predictions were a third of all in the dilute phase). At
+the start of each cycle the sphere records are copied in cell (Morton) order into one
+64-byte row each, for memory locality, and copied back at its end.
 
 Collision rule for growing spheres: with ``u`` the separating normal speed and
 ``a = gr_i + gr_j`` the growth speed of the contact distance, the pair leaves with
@@ -43,7 +60,10 @@ temperature at the start and end of the cycle (unit masses).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 INF = np.inf
 
@@ -56,6 +76,8 @@ ST_COLLISIONS = 4   # collision budget spent
 ST_BOX = 5          # the largest sphere reached the box side: cannot grow further
 
 # counters layout (int64 array)
+# (C_TRANSFER counts neighbour-list updates; the name is kept from the cell-transfer scheme,
+# the layout is that of the checkpoints)
 C_EVENTS, C_COLL, C_TRANSFER, C_CHECK, C_CYCLES, C_REBUILD = 0, 1, 2, 3, 4, 5
 N_COUNTERS = 6
 
@@ -64,16 +86,46 @@ L_PHI, L_P, L_DT, L_VIRIAL, L_KT, L_NCOLL, L_TIME = 0, 1, 2, 3, 4, 5, 6
 N_LOG = 7
 
 
-# ----------------------------------------------------------------------------- heap
-# 4-ary min-heap: slot k holds (event time, sphere index) at hkey[2 (k + 3)], hkey[2 (k + 3) + 1]
-# (the index stored as a float, exact below 2^53); the offset of 3 slots puts the four
-# children 4k+1 .. 4k+4 of a slot in one aligned 64-byte block. ``hpos`` is the slot of each
-# sphere. ``ev_t`` is the authority; a sift places ``ev_t[i]`` of the moving sphere. (The
-# ``heap`` argument is unused, kept so the call sites read as before.)
+# ----------------------------------------------------------------------------- prefetch
+@intrinsic
+def _prefetch(typingctx, arr, i):
+    """Hint the CPU to fetch the cache line of ``arr[i]`` (1-D) or ``arr[i, 0]`` (2-D)."""
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        idx = [context.cast(builder, args[1], sig.args[1], types.intp)]
+        idx += [context.get_constant(types.intp, 0)] * (aryty.ndim - 1)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, idx)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+    return types.void(arr, i), codegen
+
+
+# ----------------------------------------------------------------------------- event queue
+# Two levels: the spheres (in the cell order of the segment) are grouped in blocks of QB
+# consecutive indices; ``barg[b]`` is the sphere with the earliest event of block ``b`` and
+# ``bkey[b]`` its time, and a 4-ary min-heap orders the N / QB blocks by ``bkey``. Its
+# (key, block) pairs are interleaved at hkey[2 (k + 3)], hkey[2 (k + 3) + 1] (the index stored
+# as a float, exact below 2^53); the offset of 3 slots puts the four children 4k+1 .. 4k+4 of
+# a slot in one aligned 64-byte block; ``hpos`` is the slot of each block. The heap is QB
+# times smaller than a heap of spheres, so it stays in the core's cache up to N ~ 10^6 (the
+# deep levels of a heap of spheres are L3 misses at N = 10^5; a sift is a chain of them),
+# and a new event that is not the earliest of its block costs no heap operation at all; a
+# block minimum is rescanned over QB contiguous times (two cache lines). Measured from a
+# p = 10^3 state at N = 10^5 (CPU time, loaded machine): 4.2-5.0 -> 3.7-4.2 us per
+# collision against the 4-ary heap of spheres; no change at N = 10^4.
+QSHIFT = 4
+QB = 1 << QSHIFT
+
+
 @njit(cache=True, error_model="numpy")
-def _sift_up(heap, hkey, hpos, ev_t, k):
+def _sift_up(hkey, hpos, key, k):
     i = int(hkey[2 * k + 7])
-    ti = ev_t[i]
+    ti = key[i]
     while k > 0:
         parent = (k - 1) >> 2
         pk = hkey[2 * parent + 6]
@@ -90,10 +142,10 @@ def _sift_up(heap, hkey, hpos, ev_t, k):
 
 
 @njit(cache=True, error_model="numpy")
-def _sift_down(heap, hkey, hpos, ev_t, k):
+def _sift_down(hkey, hpos, key, k):
     n = hpos.shape[0]
     i = int(hkey[2 * k + 7])
-    ti = ev_t[i]
+    ti = key[i]
     while True:
         c = 4 * k + 1
         if c >= n:
@@ -118,24 +170,76 @@ def _sift_down(heap, hkey, hpos, ev_t, k):
     hpos[i] = k
 
 
-@njit(cache=True, error_model="numpy")
-def _update(heap, hkey, hpos, ev_t, i):
-    k = hpos[i]
-    if k > 0 and hkey[2 * ((k - 1) >> 2) + 6] > ev_t[i]:
-        _sift_up(heap, hkey, hpos, ev_t, k)
-    else:
-        _sift_down(heap, hkey, hpos, ev_t, k)
+@njit(cache=True, inline="always", error_model="numpy")
+def _block_argmin(ev_t, b):
+    lo = b << QSHIFT
+    hi = lo + QB
+    if hi > ev_t.shape[0]:
+        hi = ev_t.shape[0]
+    m = lo
+    tm = ev_t[lo]
+    for q in range(lo + 1, hi):
+        if ev_t[q] < tm:
+            tm = ev_t[q]
+            m = q
+    return m
 
 
 @njit(cache=True, error_model="numpy")
-def _heapify(heap, hkey, hpos, ev_t):
-    n = hpos.shape[0]
-    for k in range(n):
-        hkey[2 * k + 6] = ev_t[k]
-        hkey[2 * k + 7] = k
-        hpos[k] = k
-    for k in range((n - 2) // 4, -1, -1):
-        _sift_down(heap, hkey, hpos, ev_t, k)
+def _q_set(i, ev_t, barg, bkey, hkey, hpos):
+    """``ev_t[i]`` has changed: restore the minimum of ``i``'s block and the block's slot."""
+    b = i >> QSHIFT
+    t = ev_t[i]
+    if t < bkey[b]:
+        barg[b] = i
+        bkey[b] = t
+        _sift_up(hkey, hpos, bkey, hpos[b])
+    elif barg[b] == i:
+        m = _block_argmin(ev_t, b)
+        barg[b] = m
+        if ev_t[m] != bkey[b]:      # later than before (i was the minimum)
+            bkey[b] = ev_t[m]
+            _sift_down(hkey, hpos, bkey, hpos[b])
+
+
+@njit(cache=True, error_model="numpy")
+def _q_init(ev_t, barg, bkey, hkey, hpos):
+    """Build the queue from ``ev_t``; the earliest sphere is then ``barg[int(hkey[7])]``."""
+    nb = hpos.shape[0]
+    for b in range(nb):
+        m = _block_argmin(ev_t, b)
+        barg[b] = m
+        bkey[b] = ev_t[m]
+        hkey[2 * b + 6] = bkey[b]
+        hkey[2 * b + 7] = b
+        hpos[b] = b
+    for k in range((nb - 2) // 4, -1, -1):
+        _sift_down(hkey, hpos, bkey, k)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _prefetch_next(P, Bd, nb, ev_t, ev_p, barg, hkey, nblk):
+    """Start fetching the records of the spheres whose events come next.
+
+    They are among the earliest spheres of the root's 4 child blocks (and their partners,
+    whose checks follow a collision). At N = 10^5 the records (~250 bytes per sphere) are
+    in L3, ~170 ns per dependent miss on the 2-core machine; the event loop is one long
+    chain of such misses without this (same process, from a p = 10^3 state at N = 10^5:
+    2.26 -> 1.84 us per collision; N = 10^4: 1.41 -> 1.34 us). Prefetching the
+    next 16 blocks too was slower on an idle machine (2.0 us).
+    """
+    for q in range(1, 5 if nblk > 4 else nblk):
+        c = barg[int(hkey[2 * q + 7])]
+        _prefetch(P, c)
+        _prefetch(nb, c)
+        _prefetch(Bd, c)
+        _prefetch(ev_t, c & -QB)
+        c = ev_p[c]
+        if c >= 0:
+            _prefetch(P, c)
+            _prefetch(nb, c)
+            _prefetch(Bd, c)
+            _prefetch(ev_t, c & -QB)
 
 
 # ----------------------------------------------------------------------------- cells
@@ -217,16 +321,152 @@ P_X, P_Y, P_Z, P_VX, P_VY, P_VZ, P_TL, P_R = 0, 1, 2, 3, 4, 5, 6, 7
 N_P = 8
 
 
+# ----------------------------------------------------------------------------- neighbour lists
+# Bounding neighbourhoods (Donev, Torquato & Stillinger 2005): sphere i stays inside a ball
+# ``B_i`` (centre, radius R_i) until its next *neighbour-list update*; its list holds every j
+# whose ball overlaps B_i (only those can touch i), each entry ``32 j + s`` with ``s`` the
+# periodic image code (``SHIFT[s]``, in box sides). Lists are symmetric. The cell grid (side
+# ``w >= 2 max R``) holds the ball centres and is used only to rebuild lists.
+NL_SKIN_MIN = 0.3    # relative skin near jamming (R_i = r_i (1 + skin), capped at w / 2)
+NL_SKIN_MAX = 1.5
+NL_FILL = 1.5        # skin from 8 phi (1 + skin)^3 = 8 NL_FILL: ~12 spheres per list
+NL_CAP0 = 32         # initial list capacity (grown on demand)
+
+
 @njit(cache=True, error_model="numpy")
-def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey, hpos):
+def _skin(phi):
+    """Relative skin for packing fraction ``phi``: ``(NL_FILL / phi)^(1/3) - 1``, clipped to
+    [NL_SKIN_MIN, NL_SKIN_MAX] (the expected list length, ~ 8 phi (1 + skin)^3, stays ~12)."""
+    s = (NL_FILL / phi) ** (1.0 / 3.0) - 1.0
+    if s < NL_SKIN_MIN:
+        s = NL_SKIN_MIN
+    elif s > NL_SKIN_MAX:
+        s = NL_SKIN_MAX
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _shift_table(L):
+    sh = np.empty((27, 3))
+    for s in range(27):
+        sh[s, 0] = (s % 3 - 1) * L
+        sh[s, 1] = ((s // 3) % 3 - 1) * L
+        sh[s, 2] = (s // 9 - 1) * L
+    return sh
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _exit_time(ex, ey, ez, vx, vy, vz, c0, a):
+    """Earliest ``tau >= 0`` with ``|e + v tau| = c0 - a tau`` (leaving the bounding ball);
+    a lower bound when the radius grows faster than the sphere moves."""
+    C = ex * ex + ey * ey + ez * ez - c0 * c0
+    if c0 <= 0.0 or C >= 0.0:
+        return 0.0
+    vv = vx * vx + vy * vy + vz * vz
+    A = vv - a * a
+    B = ex * vx + ey * vy + ez * vz + c0 * a
+    if A > 0.0:
+        D = B * B - A * C
+        if B >= 0.0:
+            return -C / (B + np.sqrt(D))
+        return (-B + np.sqrt(D)) / A
+    return (c0 - np.sqrt(ex * ex + ey * ey + ez * ez)) / (np.sqrt(vv) + a)
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_push(nb, nbn, i, e):
+    """Append entry ``e`` to the list of ``i``; returns ``nb`` (reallocated when full)."""
+    m = nb.shape[1]
+    if nbn[i] >= m:
+        nb2 = np.empty((nb.shape[0], 2 * m), np.int32)
+        nb2[:, :m] = nb
+        nb = nb2
+    nb[i, nbn[i]] = e
+    nbn[i] += 1
+    return nb
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_scan(i, only_greater, Bd, L, w, nc, cellc, head, nxt, nb, nbn):
+    """Add every ``j`` (``j > i`` if ``only_greater``) whose ball overlaps ``i``'s to both
+    lists, once per periodic image. Returns ``nb``."""
+    bx = Bd[i, 0]
+    by = Bd[i, 1]
+    bz = Bd[i, 2]
+    Ri = Bd[i, 3]
+    for oz in range(-1, 2):
+        cz = cellc[i, 2] + oz
+        kz = 1
+        if cz < 0:
+            cz += nc
+            kz = 0
+        elif cz >= nc:
+            cz -= nc
+            kz = 2
+        for oy in range(-1, 2):
+            cy = cellc[i, 1] + oy
+            ky = 1
+            if cy < 0:
+                cy += nc
+                ky = 0
+            elif cy >= nc:
+                cy -= nc
+                ky = 2
+            base = (cz * nc + cy) * nc
+            for ox in range(-1, 2):
+                cx = cellc[i, 0] + ox
+                kx = 1
+                if cx < 0:
+                    cx += nc
+                    kx = 0
+                elif cx >= nc:
+                    cx -= nc
+                    kx = 2
+                s = kx + 3 * ky + 9 * kz
+                sx = (kx - 1) * L
+                sy = (ky - 1) * L
+                sz = (kz - 1) * L
+                j = head[base + cx]
+                while j >= 0:
+                    if j != i and (j > i or not only_greater):
+                        dx = Bd[j, 0] + sx - bx
+                        dy = Bd[j, 1] + sy - by
+                        dz = Bd[j, 2] + sz - bz
+                        R = Ri + Bd[j, 3]
+                        if dx * dx + dy * dy + dz * dz < R * R:
+                            nb = _nl_push(nb, nbn, i, 32 * j + s)
+                            nb = _nl_push(nb, nbn, j, 32 * i + 26 - s)
+                    j = nxt[j]
+    return nb
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_drop(i, nb, nbn):
+    """Remove ``i`` from the lists of its neighbours and empty its own list."""
+    for m in range(nbn[i]):
+        j = nb[i, m] >> 5
+        q = 0
+        while q < nbn[j]:
+            if (nb[j, q] >> 5) == i:
+                nbn[j] -= 1
+                nb[j, q] = nb[j, nbn[j]]
+            else:
+                q += 1
+    nbn[i] = 0
+
+
+@njit(cache=True, error_model="numpy")
+def _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, barg, bkey, hkey, hpos):
     """Schedule the earliest event of sphere ``i`` at or after time ``t`` (Skoge-Donev).
 
-    ``P`` rows hold position at local time ``tl``, velocity, ``tl`` and the radius at the
-    segment start ``r0``; radii grow as ``r0 (1 + kg t)``. A collision partner ``j`` is taken
-    only if the collision comes before ``j``'s own scheduled event; the event is then made
+    Only the spheres of ``i``'s neighbour list are examined; without a collision before it,
+    the event is the list update (code -2) at which ``i`` leaves its bounding ball. ``P``
+    rows hold position at local time ``tl``, velocity, ``tl`` and the radius at the segment
+    start ``r0``; radii grow as ``r0 (1 + kg t)``. A collision partner ``j`` is taken only
+    if the collision comes before ``j``'s own scheduled event; the event is then made
     symmetric (``j`` gets it too) and ``j``'s former partner, if any, is left with a *check*
-    at its old time. Writes ``ev_t[i]``, ``ev_p[i]``; the caller repositions ``i`` in the
-    heap.
+    at its old time. Writes ``ev_t[i]``, ``ev_p[i]``; the caller updates the queue for ``i``
+    (:func:`_q_set`).
     """
     dti = t - P[i, P_TL]
     vxi = P[i, P_VX]
@@ -235,99 +475,68 @@ def _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey, 
     xi = P[i, P_X] + vxi * dti
     yi = P[i, P_Y] + vyi * dti
     zi = P[i, P_Z] + vzi * dti
-    # cell crossing (transfer): code -2 - (2 axis + (1 if rightwards))
-    tt_best = INF
-    tp = -1
-    for ax in range(3):
-        if ax == 0:
-            v = vxi
-            xa = xi
-        elif ax == 1:
-            v = vyi
-            xa = yi
-        else:
-            v = vzi
-            xa = zi
-        if v > 0.0:
-            tt = ((cellc[i, ax] + 1) * w - xa) / v
-            if tt < tt_best:
-                tt_best = tt
-                tp = -2 - (2 * ax + 1)
-        elif v < 0.0:
-            tt = (cellc[i, ax] * w - xa) / v
-            if tt < tt_best:
-                tt_best = tt
-                tp = -2 - 2 * ax
-    if tt_best < 0.0:
-        tt_best = 0.0
-    t_tr = t + tt_best
-    best = t_tr                 # a collision after the transfer is of no use now
-    bp = -1
     ri0 = P[i, P_R]
     g = 1.0 + kg * t
-    cx0 = cellc[i, 0]
-    cy0 = cellc[i, 1]
-    cz0 = cellc[i, 2]
-    for oz in range(-1, 2):
-        cz = cz0 + oz
-        sz = 0.0
-        if cz < 0:
-            cz += nc
-            sz = -L
-        elif cz >= nc:
-            cz -= nc
-            sz = L
-        for oy in range(-1, 2):
-            cy = cy0 + oy
-            sy = 0.0
-            if cy < 0:
-                cy += nc
-                sy = -L
-            elif cy >= nc:
-                cy -= nc
-                sy = L
-            base = (cz * nc + cy) * nc
-            for ox in range(-1, 2):
-                cx = cx0 + ox
-                sx = 0.0
-                if cx < 0:
-                    cx += nc
-                    sx = -L
-                elif cx >= nc:
-                    cx -= nc
-                    sx = L
-                j = head[base + cx]
-                while j >= 0:
-                    if j != i:
-                        dtj = t - P[j, P_TL]
-                        vxj = P[j, P_VX]
-                        vyj = P[j, P_VY]
-                        vzj = P[j, P_VZ]
-                        dvx = vxj - vxi
-                        dvy = vyj - vyi
-                        dvz = vzj - vzi
-                        dx = P[j, P_X] + vxj * dtj + sx - xi
-                        dy = P[j, P_Y] + vyj * dtj + sy - yi
-                        dz = P[j, P_Z] + vzj * dtj + sz - zi
-                        s0 = ri0 + P[j, P_R]
-                        tc = t + _pair_time(dx, dy, dz, dvx, dvy, dvz, s0 * g, s0 * kg,
-                                            best - t)
-                        if tc < best and tc < ev_t[j]:
-                            best = tc
-                            bp = j
-                    j = nxt[j]
+    tau = _exit_time(xi - Bd[i, 0], yi - Bd[i, 1], zi - Bd[i, 2], vxi, vyi, vzi,
+                     Bd[i, 3] - ri0 * g, ri0 * kg)
+    best = t + tau
+    t_nl = best
+    bp = -1
+    for m in range(nbn[i]):
+        e = nb[i, m]
+        j = e >> 5
+        s = e & 31
+        dtj = t - P[j, P_TL]
+        vxj = P[j, P_VX]
+        vyj = P[j, P_VY]
+        vzj = P[j, P_VZ]
+        dx = P[j, P_X] + vxj * dtj + sh[s, 0] - xi
+        dy = P[j, P_Y] + vyj * dtj + sh[s, 1] - yi
+        dz = P[j, P_Z] + vzj * dtj + sh[s, 2] - zi
+        s0 = ri0 + P[j, P_R]
+        tc = t + _pair_time(dx, dy, dz, vxj - vxi, vyj - vyi, vzj - vzi, s0 * g, s0 * kg,
+                            best - t)
+        if tc < best and tc < ev_t[j]:
+            best = tc
+            bp = j
     if bp >= 0:
         k = ev_p[bp]
         if k >= 0 and k != i:
             ev_p[k] = -1            # k's collision with bp is off: k re-checks at that time
         ev_t[bp] = best
         ev_p[bp] = i
-        _sift_up(heap, hkey, hpos, ev_t, hpos[bp])
+        _q_set(bp, ev_t, barg, bkey, hkey, hpos)
         ev_t[i] = best
         ev_p[i] = bp
     else:
-        ev_t[i] = t_tr
-        ev_p[i] = tp
+        ev_t[i] = t_nl
+        ev_p[i] = -2
+
+
+@njit(cache=True, error_model="numpy")
+def _nl_set_ball(i, t, P, Bd, kg, L, w, nc, cellc, skin):
+    """Bring ``i`` to time ``t``, fold it into the box, centre its ball there (radius
+    ``r (1 + skin)``, at most ``w / 2``) and compute its cell."""
+    dti = t - P[i, P_TL]
+    for a in range(3):
+        x = P[i, a] + P[i, 3 + a] * dti
+        if x < 0.0:
+            x += L
+        elif x >= L:
+            x -= L
+        P[i, a] = x
+        Bd[i, a] = x
+        ci = int(x / w)
+        if ci < 0:
+            ci = 0
+        elif ci >= nc:
+            ci = nc - 1
+        cellc[i, a] = ci
+    P[i, P_TL] = t
+    R = P[i, P_R] * (1.0 + kg * t) * (1.0 + skin)
+    if R > 0.5 * w:
+        R = 0.5 * w
+    Bd[i, 3] = R
 
 
 @njit(cache=True, error_model="numpy")
@@ -369,13 +578,22 @@ def _growth_k(rad, gr):
 
 
 @njit(cache=True, error_model="numpy")
-def _grid(rad, kg, L):
-    """Cells per side and the time until the largest diameter outgrows a cell."""
+def _grid(rad, kg, L, skin):
+    """Cells per side (side ``w >= 2 rmax (1 + skin)``), the side, the time until the
+    largest ball of skin ``skin / 2`` outgrows a cell (until the largest diameter does,
+    when a single cell is left) and ``rmax``."""
     rmax = 0.0
     for i in range(rad.shape[0]):
         if rad[i] > rmax:
             rmax = rad[i]
-    nc = int(L / (2.0 * rmax))
+    nc, w, tlim = _grid_r(rmax, kg, L, skin)
+    return nc, w, tlim, rmax
+
+
+@njit(cache=True, error_model="numpy")
+def _grid_r(rmax, kg, L, skin):
+    """:func:`_grid` for the largest radius ``rmax`` (relative growth rate ``kg``)."""
+    nc = int(L / (2.0 * rmax * (1.0 + skin)))
     if nc < 1:
         nc = 1
     # a margin so that a rebuild right at the outgrow time makes progress
@@ -383,10 +601,12 @@ def _grid(rad, kg, L):
         nc -= 1
     w = L / nc
     if kg > 0.0:
-        tlim = (0.5 * w - rmax) / (kg * rmax)
+        tlim = (0.5 * w / (1.0 + 0.5 * skin) - rmax) / (kg * rmax)
+        if tlim <= 0.0:
+            tlim = (0.5 * w - rmax) / (kg * rmax)
     else:
         tlim = INF
-    return nc, w, tlim, rmax
+    return nc, w, tlim
 
 
 @njit(cache=True, error_model="numpy")
@@ -405,9 +625,11 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     """Run ``n_target`` events (one cycle). Spheres are synchronised on entry and exit.
 
     Events are counted as in the Skoge-Donev code: a collision is two events (the collision
-    and the partner's check), a cell transfer one, a check one. The ``N`` checks that set up
-    the calendar after a (re)build are not counted. At each (re)build the spheres are copied
-    into ``P`` in cell order (memory locality) and copied back at the end of the segment.
+    and the partner's check), a neighbour-list update one, a check one. The ``N`` checks that
+    set up the calendar at the start of a segment are not counted. At the start of a segment
+    the spheres are copied into ``P`` in cell order (memory locality) and copied back at its
+    end; a segment ends with the cycle, at ``phi_target``, or when the cell grid cannot be
+    coarsened in place (one cell left).
 
     Returns (status, dt, virial, ncoll) where status is ST_CHUNK normally, ST_PHI if the
     packing fraction target was hit (then the cycle is cut there) or ST_BOX.
@@ -420,9 +642,15 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     prv = np.empty(n, np.int32)
     ev_t = np.empty(n)
     ev_p = np.empty(n, np.int32)
-    heap = np.empty(0, np.int32)             # unused (see the heap section)
-    hpos = np.empty(n, np.int32)
-    hkey = np.empty(2 * n + 8)
+    nblk = (n + QB - 1) >> QSHIFT
+    barg = np.empty(nblk, np.int32)
+    bkey = np.empty(nblk)
+    hpos = np.empty(nblk, np.int32)
+    hkey = np.empty(2 * nblk + 8)
+    Bd = np.empty((n, 4))
+    nb = np.empty((n, NL_CAP0), np.int32)
+    nbn = np.zeros(n, np.int32)
+    sh = _shift_table(L)
     status = ST_CHUNK
     done = 0
     dt_total = 0.0
@@ -433,7 +661,8 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
     if t_phi == 0.0:
         return ST_PHI, 0.0, 0.0, 0
     while done < n_target:
-        nc, w, tlim, rmax = _grid(rad, kg, L)
+        skin = _skin(_phi(rad, L))
+        nc, w, tlim, rmax = _grid(rad, kg, L, skin)
         if nc == 1 and 2.0 * rmax >= L:
             status = ST_BOX
             break
@@ -456,19 +685,39 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
             P[k, P_TL] = 0.0
             P[k, P_R] = rad[i]
         head = np.empty(nc * nc * nc, np.int32)
-        _build_cells(P, nc, w, cellc, head, nxt, prv)
+        for i in range(n):
+            _nl_set_ball(i, 0.0, P, Bd, kg, L, w, nc, cellc, skin)
+        _build_cells(Bd, nc, w, cellc, head, nxt, prv)
+        nbn[:] = 0
+        for i in range(n):
+            nb = _nl_scan(i, True, Bd, L, w, nc, cellc, head, nxt, nb, nbn)
         counters[C_REBUILD] += 1
         t = 0.0
         ev_t[:] = 0.0
         ev_p[:] = -1
-        _heapify(heap, hkey, hpos, ev_t)
+        _q_init(ev_t, barg, bkey, hkey, hpos)
         setup = n                    # the N set-up checks are not counted
         t_stop = tlim if tlim < t_phi else t_phi
         hit_limit = False
         while done < n_target:
-            i = int(hkey[7])
+            i = barg[int(hkey[7])]
             te = ev_t[i]
+            _prefetch_next(P, Bd, nb, ev_t, ev_p, barg, hkey, nblk)
             if te > t_stop:
+                if t_stop == tlim and tlim < t_phi:
+                    # the largest ball would outgrow a cell: a coarser grid of the ball
+                    # centres, in place (balls, lists and the calendar stay valid)
+                    g = 1.0 + kg * tlim
+                    nc2, w2, tl2 = _grid_r(rmax * g, kg / g, L, skin)
+                    if nc2 < nc:
+                        nc = nc2
+                        w = w2
+                        tlim = tlim + tl2
+                        head = np.empty(nc * nc * nc, np.int32)
+                        _build_cells(Bd, nc, w, cellc, head, nxt, prv)
+                        counters[C_REBUILD] += 1
+                        t_stop = tlim if tlim < t_phi else t_phi
+                        continue
                 hit_limit = True
                 break
             t = te
@@ -512,43 +761,25 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
                 ncoll += 1
                 counters[C_COLL] += 1
                 # j still holds the event at time t, so i cannot pick j again here
-                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey,
-                           hpos)
-                _update(heap, hkey, hpos, ev_t, i)
+                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, barg, bkey, hkey, hpos)
+                _q_set(i, ev_t, barg, bkey, hkey, hpos)
                 ev_p[j] = -1             # j: check at time t (comes up next)
             else:
                 if p == -1:
                     counters[C_CHECK] += 1
                 else:
-                    # transfer to the neighbouring cell along axis ax
-                    code = -2 - p
-                    ax = code >> 1
-                    right = code & 1
-                    dti = t - P[i, P_TL]
-                    for b in range(3):
-                        P[i, b] += P[i, 3 + b] * dti
-                    P[i, P_TL] = t
+                    # neighbour-list update: i left its bounding ball
+                    _nl_drop(i, nb, nbn)
                     c_old = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
-                    ci = cellc[i, ax]
-                    if right == 1:
-                        ci += 1
-                        if ci >= nc:
-                            ci = 0
-                            P[i, ax] -= L
-                    else:
-                        ci -= 1
-                        if ci < 0:
-                            ci = nc - 1
-                            P[i, ax] += L
-                    cellc[i, ax] = ci
-                    if nc > 1:
+                    _nl_set_ball(i, t, P, Bd, kg, L, w, nc, cellc, skin)
+                    c_new = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
+                    if c_new != c_old:
                         _cell_remove(i, c_old, head, nxt, prv)
-                        c_new = (cellc[i, 2] * nc + cellc[i, 1]) * nc + cellc[i, 0]
                         _cell_insert(i, c_new, head, nxt, prv)
+                    nb = _nl_scan(i, False, Bd, L, w, nc, cellc, head, nxt, nb, nbn)
                     counters[C_TRANSFER] += 1
-                _find_next(i, t, P, kg, L, w, nc, cellc, head, nxt, ev_t, ev_p, heap, hkey,
-                           hpos)
-                _update(heap, hkey, hpos, ev_t, i)
+                _find_next(i, t, P, Bd, kg, nb, nbn, sh, ev_t, ev_p, barg, bkey, hkey, hpos)
+                _q_set(i, ev_t, barg, bkey, hkey, hpos)
         if hit_limit:
             t = t_stop
         # synchronise to t, fold the growth, copy back in the caller's order
