@@ -1,5 +1,7 @@
 """Chunked (dask, z slabs with halos) detection against the whole-volume detection."""
 
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -87,3 +89,51 @@ def test_cli_detect_chunked_matches_whole(volume, tmp_path):
     assert 0 < c.metadata["diameter_rel_uncertainty"] < 1e-2
     assert main(["detect", str(path), "--diameter", "12", "--chunk-slices", "0",
                  "--out", str(tmp_path / "x.csv"), "--quiet"]) == 2
+
+
+def test_memory_limit_picks_tiles_and_workers():
+    # one slab over the limit -> the largest tile whose estimate fits; fewer workers when
+    # the limit holds only one task; tiles cover every voxel of the cross-section once
+    from xct2kg.detect.chunked import DETECT_BYTES_PER_VOXEL, plan_tasks
+
+    shape, d, halo = (300, 1100, 1100), 20.0, 27
+    slabs, plan, tile, per_task, workers, _ = plan_tasks(shape, d, 80, halo, None, 4 << 30)
+    read_z = max(s[3] - s[2] for s in slabs)
+    assert DETECT_BYTES_PER_VOXEL * read_z * 1100 ** 2 > 4 << 30
+    assert tile is not None and per_task <= 4 << 30
+    assert DETECT_BYTES_PER_VOXEL * read_z * (tile + 1 + 2 * halo) ** 2 > 4 << 30
+    ys = sorted({c[1] for c, _ in plan})
+    assert [v for a, b in ys for v in range(a, b)] == list(range(1100))
+    assert len(plan) == len(slabs) * len(ys) ** 2
+    assert workers == max(1, min(os.cpu_count(), int((4 << 30) // per_task)))
+    # a small volume: whole slabs, every CPU
+    slabs, plan, tile, per_task, workers, _ = plan_tasks((100, 80, 80), 12.0, 24, 19, None,
+                                                         4 << 30)
+    assert tile is None and len(plan) == len(slabs) and workers == os.cpu_count()
+
+
+def test_tiles_agree_with_whole_volume(volume, capsys):
+    # y-x tiles (the task memory no longer grows with the cross-section): the grains and
+    # their centres must agree with the whole-volume detection as the z slabs do (same
+    # bounds as above), and every task reports one progress line.
+    volume, truth = volume
+    whole = detect(volume, 12.0, blur=1.0)
+    tiled = detect_chunked(volume, 12.0, chunk_slices=38, tile=38, memory_limit=None,
+                           scheduler="threads", progress=True)
+    assert tiled.info["tile"] == 38 and tiled.info["halo"] == 25  # ceil(1.5 d + 4 blur + 3)
+    n_tasks = len(tiled.info["slabs"])
+    assert n_tasks == 2 * 2 * 2
+    err = capsys.readouterr().err
+    assert err.count("detect: slab ") == n_tasks and f"slab {n_tasks}/{n_tasks}" in err
+    a = whole.centres[(whole.flag & FLAG_OUTSIDE) == 0]
+    b = tiled.centres[(tiled.flag & FLAG_OUTSIDE) == 0]
+    assert len(a) == len(b)  # each grain owned by exactly one tile
+    dist, _ = cKDTree(a).query(b)
+    cut = (tiled.flag[(tiled.flag & FLAG_OUTSIDE) == 0] & FLAG_CUT) != 0
+    print(f"\n{len(b)} grains, {n_tasks} tiles: tiled - whole max {dist.max():.2e} voxel, "
+          f"RMS {np.sqrt(np.mean(dist**2)):.2e}")
+    assert np.sqrt(np.mean(dist**2)) < 0.01
+    assert dist[~cut].max() < 0.03 and dist[cut].max() < 0.1
+    err_whole = np.sqrt(np.mean(cKDTree(truth).query(a)[0] ** 2))
+    err_tiled = np.sqrt(np.mean(cKDTree(truth).query(b)[0] ** 2))
+    assert err_tiled < 1.05 * err_whole

@@ -167,7 +167,7 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
                  container: bool = True, psf: str = "gaussian", voxel_size=None,
                  units: str | None = None, progress: bool = False, cache=None,
-                 resume: bool = False):
+                 resume: bool = False, tile: int | None = None, memory_gib: float = 4.0):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -207,6 +207,10 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
     cache, resume :
         For ``chunk_slices``: the per-slab cache folder and whether to reuse its finished
         slabs (:func:`xct2kg.detect.detect_chunked`).
+    tile, memory_gib :
+        For ``chunk_slices``: y-x tiles of each slab, and the memory (GiB) the detection
+        tasks may use together (:func:`xct2kg.detect.detect_chunked`'s ``tile`` and
+        ``memory_limit``).
 
     Returns
     -------
@@ -236,6 +240,10 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
             diameter = "auto"
     if chunk_slices is not None and chunk_slices < 1:
         raise InputError(f"--chunk-slices must be >= 1, got {chunk_slices}")
+    if tile is not None and tile < 1:
+        raise InputError(f"--tile must be >= 1, got {tile}")
+    if memory_gib is not None and not (np.isfinite(memory_gib) and memory_gib > 0):
+        raise InputError(f"--memory-gib must be > 0, got {memory_gib}")
     if isinstance(volume, (str, Path)):
         volume = read_volume(volume, crop, lazy=bool(chunk_slices))
     elif crop is not None:
@@ -271,7 +279,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         det = detect_chunked(source, diameter, chunk_slices=chunk_slices, scheduler=scheduler,
                              blur=1.0 if blur is None else blur, fit_radius=fit_radius,
                              threshold=threshold, backend=backend, progress=progress,
-                             cache=cache, resume=resume)
+                             cache=cache, resume=resume, tile=tile,
+                             memory_limit=None if memory_gib is None else memory_gib * 2**30)
     else:
         det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius, psf=psf,
                      threshold=threshold, backend=backend, progress=progress)
@@ -344,7 +353,8 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             chunk_slices: int | None = None, scheduler="threads", margin: float | None = None,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
             label=None, psf: str = "gaussian", container: bool = True, voxel_size=None,
-            units: str | None = None, progress: bool = False) -> Analysis:
+            units: str | None = None, progress: bool = False, tile: int | None = None,
+            memory_gib: float = 4.0) -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
 
     Parameters
@@ -353,7 +363,7 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     diameter : float or "auto"
         Bead diameter, voxels.
     crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container,
-    voxel_size, units :
+    voxel_size, units, tile, memory_gib :
         See :func:`detect_stack`.
     margin : float, optional
         Leave out cells within this many diameters of the domain's boundary (the volume
@@ -394,7 +404,8 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     det, pk = detect_stack(volume, diameter, crop=crop, blur=blur, fit_radius=fit_radius,
                            threshold=threshold, backend=backend, chunk_slices=chunk_slices,
                            scheduler=scheduler, label=label, psf=psf, container=container,
-                           voxel_size=voxel_size, units=units, progress=progress)
+                           voxel_size=voxel_size, units=units, progress=progress,
+                           tile=tile, memory_gib=memory_gib)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
     from .detect.radii import laguerre_decision

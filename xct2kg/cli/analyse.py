@@ -36,6 +36,7 @@ def run(args) -> int:
                   fit_radius=args.fit_radius, threshold=args.threshold,
                   backend=None if args.fft == "auto" else args.fft,
                   chunk_slices=args.chunk_slices, scheduler=args.scheduler,
+                  tile=args.tile, memory_gib=args.memory_gib,
                   margin=args.margin, laguerre=args.laguerre, n_boot=args.bootstrap,
                   seed=args.seed, out=args.out, psf=args.psf,
                   container=not args.no_container, voxel_size=args.voxel_size,

@@ -48,6 +48,13 @@ def add_common(p):
     p.add_argument("--chunk-slices", type=int, metavar="N",
                    help="out-of-core: detect in z slabs of N slices (plus halos) scheduled by "
                         "dask, for stacks larger than memory (default: whole volume)")
+    p.add_argument("--tile", type=int, metavar="N",
+                   help="with --chunk-slices: also cut each slab into N x N voxel tiles in y "
+                        "and x (plus halos); default whole slabs unless one would need more "
+                        "than --memory-gib")
+    p.add_argument("--memory-gib", type=float, default=4.0, metavar="GIB",
+                   help="with --chunk-slices: memory the detection tasks may use together "
+                        "(default 4): sets the default tile and how many run at once")
     p.add_argument("--scheduler", type=_scheduler, default="threads", metavar="SCHEDULER",
                    help="dask scheduler for --chunk-slices: threads (default), processes, "
                    "synchronous, or a dask.distributed scheduler address (tcp://host:8786)")
@@ -115,6 +122,7 @@ def run(args) -> int:
                                threshold=args.threshold,
                                backend=None if args.fft == "auto" else args.fft,
                                chunk_slices=args.chunk_slices, scheduler=args.scheduler,
+                               tile=args.tile, memory_gib=args.memory_gib,
                                progress=not args.quiet, cache=cache, resume=args.resume)
     except InputError:
         # bad input fails the same way again: no slabs worth keeping (a kept cache is the

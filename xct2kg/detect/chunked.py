@@ -32,6 +32,7 @@ had not finished, and the result is the uninterrupted run's, bit for bit.
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,20 @@ from ..errors import InputError, NoGrainsError
 from .levels import normalise, validate_volume
 from .pipeline import FLAG_CUT, FLAG_OUTSIDE, Detection, detect, face_flags
 
-__all__ = ["detect_chunked", "plan_slabs"]
+__all__ = ["detect_chunked", "plan_slabs", "plan_tasks", "DETECT_BYTES_PER_VOXEL", "MEMORY_LIMIT"]
+
+
+#: Working memory of :func:`~xct2kg.detect.detect` per voxel it reads, bytes: measured
+#: 12.7 x float32 (peak RSS increase 320 MiB on a 134 x 222 x 222 uint16 slab, d = 20,
+#: blur 1, SNR 10), rounded up.
+DETECT_BYTES_PER_VOXEL = 56
+
+#: Default memory budget of the chunked detection's tasks together, bytes.
+MEMORY_LIMIT = 4 << 30
+
+
+def _task_bytes(nz: int, ny: int, nx: int) -> float:
+    return float(DETECT_BYTES_PER_VOXEL) * nz * ny * nx
 
 
 def plan_slabs(nz: int, chunk_slices: int, halo: int,
@@ -70,6 +84,76 @@ def plan_slabs(nz: int, chunk_slices: int, halo: int,
     return out
 
 
+def plan_tasks(shape, diameter: float, chunk_slices: int, halo: int, tile: int | None = None,
+               memory_limit: float | None = MEMORY_LIMIT, tile_halo: int | None = None):
+    """The tasks of :func:`detect_chunked`: z slabs, or y-x tiles of them.
+
+    Parameters
+    ----------
+    shape : (nz, ny, nx)
+    diameter : float
+        Voxels; every task reads at least ``3 d + 1`` voxels along each cut axis.
+    chunk_slices, halo : int
+        Core slices per slab and the halo (voxels, every cut axis).
+    tile : int, optional
+        Core voxels of a tile in y and x; default whole slabs unless one slab's estimated
+        memory (:data:`DETECT_BYTES_PER_VOXEL` per voxel read) exceeds ``memory_limit``,
+        then the largest tile whose estimate fits (at least ``2 d``).
+    memory_limit : float or None
+        Bytes for all running tasks together; None: no limit.
+    tile_halo : int, optional
+        The halo (every axis) when the slabs are tiled; default ``halo``.
+
+    Returns
+    -------
+    slabs : list of (core0, core1, read0, read1)
+        :func:`plan_slabs` along z.
+    plan : list of (core, read)
+        Per task the core and read ranges, ``((z0, z1),)`` or ``((z0, z1), (y0, y1),
+        (x0, x1))``.
+    tile : int or None
+    task_bytes : float
+        Estimated memory of the largest task.
+    workers : int
+        Tasks to run at once: the CPU count, fewer where the limit needs it (at least 1).
+    halo : int
+        The halo used.
+    """
+    nz, ny, nx = (int(v) for v in shape)
+    d = float(diameter)
+    min_read = int(math.ceil(3 * d)) + 1
+    slabs = plan_slabs(nz, chunk_slices, halo, min_read=min_read)
+    read_z = max(s[3] - s[2] for s in slabs)
+    if tile is None and memory_limit is not None and \
+            _task_bytes(read_z, ny, nx) > memory_limit:
+        halo = halo if tile_halo is None else tile_halo
+        slabs = plan_slabs(nz, chunk_slices, halo, min_read=min_read)
+        read_z = max(s[3] - s[2] for s in slabs)
+        side = math.sqrt(memory_limit / (DETECT_BYTES_PER_VOXEL * read_z)) - 2 * halo
+        tile = max(int(side), int(math.ceil(2 * d)), 1)
+    elif tile is not None and tile_halo is not None:
+        halo = tile_halo
+        slabs = plan_slabs(nz, chunk_slices, halo, min_read=min_read)
+        read_z = max(s[3] - s[2] for s in slabs)
+    if tile is not None:
+        if tile < 1:
+            raise InputError(f"tile must be >= 1, got {tile}")
+        ys = plan_slabs(ny, tile, halo, min_read=min_read)
+        xs = plan_slabs(nx, tile, halo, min_read=min_read)
+        plan = [(((z[0], z[1]), (y[0], y[1]), (x[0], x[1])),
+                 ((z[2], z[3]), (y[2], y[3]), (x[2], x[3])))
+                for z in slabs for y in ys for x in xs]
+        read_yx = (max(y[3] - y[2] for y in ys), max(x[3] - x[2] for x in xs))
+    else:
+        plan = [(((z[0], z[1]),), ((z[2], z[3]),)) for z in slabs]
+        read_yx = (ny, nx)
+    per_task = _task_bytes(read_z, *read_yx)
+    workers = os.cpu_count() or 1
+    if memory_limit is not None:
+        workers = max(1, min(workers, int(memory_limit // per_task)))
+    return slabs, plan, tile, per_task, workers, halo
+
+
 def _open(source):
     if isinstance(source, (str, Path)):
         from ..stack import open_volume
@@ -82,15 +166,25 @@ _PART_ARRAYS = ("centres", "radii", "score", "residual", "flag", "centre_std")
 _PART_SCALARS = ("diameter", "diameter_std", "blur", "void", "grain", "noise")
 
 
-def _empty_part(core0, core1, read0, read1):
+def _empty_part(core, read):
     return {"centres": np.empty((0, 3)), "radii": np.empty(0), "score": np.empty(0),
             "residual": np.empty(0), "flag": np.empty(0, np.int64),
             "centre_std": np.empty((0, 3)), **{k: float("nan") for k in _PART_SCALARS},
-            "info": {"slab": [core0, core1], "read": [read0, read1], "n": 0, "seconds": 0.0}}
+            "info": _part_info(core, read, 0, 0.0)}
 
 
-def _slab_file(cache, core0, core1) -> Path:
-    return Path(cache) / f"slab-{core0:06d}-{core1:06d}.npz"
+def _part_info(core, read, n, seconds) -> dict:
+    """``slab``/``read``: the z ranges; ``tile``/``tile_read``: the y, x ranges of a tile."""
+    info = {"slab": list(core[0]), "read": list(read[0]), "n": n, "seconds": seconds}
+    if len(core) == 3:
+        info["tile"] = [list(core[1]), list(core[2])]
+        info["tile_read"] = [list(read[1]), list(read[2])]
+    return info
+
+
+def _slab_file(cache, core) -> Path:
+    name = "-".join(f"{a:06d}-{b:06d}" for a, b in core)
+    return Path(cache) / f"slab-{name}.npz"
 
 
 def _save_part(path: Path, part: dict) -> None:
@@ -118,43 +212,83 @@ def _load_part(path: Path):
     return part
 
 
-def _detect_slab(source, core0, core1, read0, read1, nz, diameter, kwargs, cache=None):
-    """Detect in one slab; keep the grains whose centres its core slices own.
+def _detect_slab(source, core, read, shape, diameter, kwargs, cache=None):
+    """Detect in one slab (or tile); keep the grains whose centres its core voxels own.
 
-    ``source`` is the stack path (the task reads its rows) or the slab's rows themselves.
-    With ``cache`` (a folder) a finished slab is read from / written to its own file, so
-    a killed run redoes only the slabs that had not finished.
+    ``core`` and ``read`` are ``((z0, z1),)`` for a z slab of the whole cross-section or
+    ``((z0, z1), (y0, y1), (x0, x1))`` for a tile; ``shape`` is the whole volume's.
+    ``source`` is the stack path (the task reads its voxels) or the task's voxels
+    themselves. With ``cache`` (a folder) a finished slab is read from / written to its own
+    file, so a killed run redoes only the slabs that had not finished.
     """
     if cache is not None:
-        done = _load_part(_slab_file(cache, core0, core1))
+        done = _load_part(_slab_file(cache, core))
         if done is not None:
             done["info"]["cached"] = True
             return done
-    if isinstance(source, np.ndarray):  # the task's own rows
+    sl = tuple(slice(a, b) for a, b in read)
+    if isinstance(source, np.ndarray):  # the task's own voxels
         block = np.asarray(source)
     else:
-        block = np.asarray(_open(source)[read0:read1])
+        block = np.asarray(_open(source)[sl])
     try:
         det = detect(block, diameter, **kwargs)
     except NoGrainsError:  # an empty slab (e.g. above a poured bed): nothing to own
-        part = _empty_part(core0, core1, read0, read1)
+        part = _empty_part(core, read)
     else:
-        z = det.centres[:, 0] + read0
-        lo = -np.inf if core0 == 0 else core0 - 0.5
-        hi = np.inf if core1 == nz else core1 - 0.5
-        own = (z >= lo) & (z < hi)
-        cen = det.centres[own].copy()
-        cen[:, 0] += read0
-        part = {"centres": cen, "radii": det.radii[own], "score": det.score[own],
+        cen = det.centres.copy()
+        own = np.ones(len(cen), bool)
+        for ax, ((c0, c1), (r0, _)) in enumerate(zip(core, read)):
+            cen[:, ax] += r0
+            lo = -np.inf if c0 == 0 else c0 - 0.5
+            hi = np.inf if c1 == shape[ax] else c1 - 0.5
+            own &= (cen[:, ax] >= lo) & (cen[:, ax] < hi)
+        part = {"centres": cen[own], "radii": det.radii[own], "score": det.score[own],
                 "residual": det.residual[own], "flag": det.flag[own],
                 "centre_std": det.centre_std[own], "diameter": det.diameter,
                 "diameter_std": det.diameter_std, "blur": det.blur, "void": det.void_level,
                 "grain": det.grain_level, "noise": det.noise,
-                "info": {"slab": [core0, core1], "read": [read0, read1], "n": int(own.sum()),
-                         "seconds": det.info.get("seconds")}}
+                "info": _part_info(core, read, int(own.sum()), det.info.get("seconds"))}
     if cache is not None:
-        _save_part(_slab_file(cache, core0, core1), part)
+        _save_part(_slab_file(cache, core), part)
     return part
+
+
+class _SlabReport:
+    """Per-slab progress lines on stderr: slab count, its z range, grains, seconds, and the
+    process's peak RSS so far (what an out-of-core run must keep bounded)."""
+
+    def __init__(self, n_slabs: int, t_start: float):
+        self.n, self.done, self.t0 = n_slabs, 0, t_start
+
+    def __call__(self, part: dict) -> None:
+        import sys
+        import time
+
+        self.done += 1
+        info = part["info"]
+        z0, z1 = info["slab"]
+        where = f"z {z0}-{z1}"
+        if "tile" in info:
+            (y0, y1), (x0, x1) = info["tile"]
+            where += f", y {y0}-{y1}, x {x0}-{x1}"
+        sec = info.get("seconds")
+        cached = " (cached)" if info.get("cached") else ""
+        print(f"detect: slab {self.done}/{self.n} {where}: {info['n']} grains"
+              f"{cached}, {sec or 0.0:.1f} s; {time.perf_counter() - self.t0:.0f} s elapsed, "
+              f"peak RSS {_peak_rss_mib():.0f} MiB", file=sys.stderr, flush=True)
+
+
+def _peak_rss_mib() -> float:
+    """Peak resident set of this process in MiB (NaN where ``resource`` is unavailable)."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - Windows
+        return float("nan")
+    import sys
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / (2**20 if sys.platform == "darwin" else 2**10)
 
 
 def _check_cache(cache: Path, key: dict, resume: bool) -> None:
@@ -222,6 +356,7 @@ def _connect(address):
 
 
 def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: int | None = None,
+                   tile: int | None = None, memory_limit: float | None = MEMORY_LIMIT,
                    scheduler="threads", blur: float = 1.0, fit_radius: bool = False,
                    levels=None, progress: bool = False, cache=None, resume: bool = False,
                    **detect_kwargs) -> Detection:
@@ -240,7 +375,18 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     chunk_slices : int, optional
         Core slices per slab; default about four diameters.
     halo : int, optional
-        Extra slices read on each side; default ``ceil(d + 4 blur + 3)``.
+        Extra slices read on each side (and, with tiles, voxels in y and x); default
+        ``ceil(d + 4 blur + 3)``, with tiles ``ceil(1.5 d + 4 blur + 3)`` (every axis).
+    tile : int, optional
+        Also cut each slab into tiles of ``tile`` x ``tile`` core voxels in y and x (each
+        read with the halo): the memory of a task no longer grows with the cross-section.
+        Default: whole slabs, unless one slab's estimated working memory
+        (:data:`DETECT_BYTES_PER_VOXEL` per voxel read) exceeds ``memory_limit``; then the
+        largest tile that fits.
+    memory_limit : float or None
+        Bytes the detection tasks may use together (default :data:`MEMORY_LIMIT`, 4 GiB):
+        sets the default tile and how many tasks the ``threads`` / ``processes``
+        schedulers run at once (at most the CPU count). None: no limit.
     scheduler : str or dask.distributed.Client
         ``"threads"`` (default: measured fastest on one machine, see the module notes),
         ``"processes"``, ``"synchronous"``, a Client, or the address of a running
@@ -252,7 +398,8 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         Passed to :func:`xct2kg.detect.detect`. ``levels`` default: measured once on a
         strided sample of the whole volume, so every slab uses the same grey scale.
     progress : bool
-        dask progress bar (local schedulers).
+        One line per finished slab on stderr (its z range, grains, seconds and the
+        process's peak RSS so far), under every scheduler.
     cache : path-like, optional
         Folder for one file per finished slab (and a manifest of the job); the caller
         removes it once the result is safely written.
@@ -286,11 +433,24 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         probe = np.asarray(vol[max(0, mid - 64):min(nz, mid + 64)])
         diameter = detect(probe, "auto", blur=blur, levels=levels).diameter
     d = float(diameter)
+    tile_halo = None
     if halo is None:
         halo = int(math.ceil(d + 4.0 * blur + 3.0))
+        # tiles: also the neighbours' far halves (a whole grain at a tile corner moved 0.11
+        # voxel with the slab halo, 0.011 with this one; d = 12, tests/test_chunked.py)
+        tile_halo = int(math.ceil(1.5 * d + 4.0 * blur + 3.0))
     if chunk_slices is None:
         chunk_slices = max(int(round(4 * d)), 1)
-    slabs = plan_slabs(nz, chunk_slices, halo, min_read=int(math.ceil(3 * d)) + 1)
+    slabs, plan, tile, per_task, workers, halo = plan_tasks(
+        (nz, ny, nx), d, chunk_slices, halo, tile, memory_limit, tile_halo)
+    if progress:
+        import sys
+
+        what = f"{len(slabs)} slabs" if tile is None else \
+            f"{len(plan)} tiles ({len(slabs)} slabs of {tile}x{tile}-voxel tiles)"
+        print(f"detect: diameter {d:.3f} voxels, {what}, halo {halo}; about "
+              f"{per_task / 2**30:.2f} GiB per task, {workers} at a time", file=sys.stderr,
+              flush=True)
     kwargs = dict(detect_kwargs, blur=blur, fit_radius=fit_radius, levels=levels)
     if cache is not None:
         from ..io import jsonable
@@ -300,33 +460,47 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         key = json.loads(json.dumps(jsonable({
             "job": "xct2kg.detect_chunked/1", "source": _source_identity(source, vol),
             "shape": [nz, ny, nx], "dtype": str(vol.dtype), "diameter": d,
-            "chunk_slices": chunk_slices, "halo": halo, "kwargs": dict(sorted(kwargs.items()))})))
+            "chunk_slices": chunk_slices, "halo": halo, "kwargs": dict(sorted(kwargs.items())),
+            **({} if tile is None else {"tile": tile})})))
         _check_cache(cache, key, resume)
     # numpy arrays: each task its own rows (a view; a process worker gets only those rows);
     # paths and lazy volumes: each task reads its rows itself
     own_rows = isinstance(source, np.ndarray)
-    tasks = [dask.delayed(_detect_slab)(vol[s[2]:s[3]] if own_rows else source, *s, nz, d,
-                                        kwargs, None if cache is None else str(cache))
-             for s in slabs]
+    tasks = [dask.delayed(_detect_slab)(
+        vol[tuple(slice(a, b) for a, b in read)] if own_rows else source, core, read,
+        (nz, ny, nx), d, kwargs, None if cache is None else str(cache))
+        for core, read in plan]
     own_client = isinstance(scheduler, str) and "://" in scheduler
     client = _connect(scheduler) if own_client else (
         None if isinstance(scheduler, str) else scheduler)
     used = scheduler if client is None else "distributed"
     if used == "threads" and not _threads_are_safe():
         used = scheduler = "synchronous"
+    report = _SlabReport(len(plan), t_start) if progress else None
+    local = {} if scheduler == "synchronous" else {"num_workers": workers}
     if client is not None:
         try:
-            parts = client.gather(client.compute(tasks))
+            futures = client.compute(tasks)
+            if report is not None:
+                from distributed import as_completed
+
+                for fut in as_completed(futures):
+                    report(fut.result())
+            parts = client.gather(futures)
         finally:
             if own_client:
                 client.close()
-    elif progress:
-        from dask.diagnostics import ProgressBar
+    elif report is not None:
+        from dask.callbacks import Callback
 
-        with ProgressBar():
-            parts = dask.compute(*tasks, scheduler=scheduler)
+        def posttask(key, result, dsk, state, worker_id):
+            if isinstance(result, dict) and "info" in result:
+                report(result)
+
+        with Callback(posttask=posttask):
+            parts = dask.compute(*tasks, scheduler=scheduler, **local)
     else:
-        parts = dask.compute(*tasks, scheduler=scheduler)
+        parts = dask.compute(*tasks, scheduler=scheduler, **local)
     from_cache = sum(bool(p["info"].get("cached")) for p in parts)
     parts = [p for p in parts if len(p["radii"])]
     if not parts:
@@ -346,6 +520,7 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
                      diameter_std=dstd, blur=mean["blur"], void_level=mean["void"],
                      grain_level=mean["grain"], noise=mean["noise"], shape=(nz, ny, nx),
                      info={"chunked": True, "chunk_slices": chunk_slices, "halo": halo,
+                           "tile": tile, "task_bytes": per_task, "workers": workers,
                            "scheduler": used, "seconds": time.perf_counter() - t_start,
                            "slabs": [p["info"] for p in parts],
                            "slabs_from_cache": from_cache,
