@@ -45,12 +45,32 @@ def _box_faces(lo, hi, fv, fc):
 
 
 @njit(cache=True, error_model="numpy")
-def _clip(nx, ny, nz, cc, fv, fc, nf, gv, gc, cut, eps):
-    """Cut the polyhedron (fv, fc, nf) by ``n . u <= cc`` into (gv, gc); returns nf' or -1."""
+def _clip(nx, ny, nz, cc, fv, fc, fr2, nf, poly, cut, order, eps):
+    """Cut the polyhedron (fv, fc, nf) by ``n . u <= cc`` in place; returns nf' or -1.
+
+    Faces wholly inside the half-space stay where they are (moved down over dropped faces);
+    cut faces are rebuilt through ``poly``; the new face goes last. ``fr2`` holds each
+    face's largest squared vertex distance from the centre, kept up to date.
+    """
     ng = 0
     ncut = 0
     for f in range(nf):
         k = fc[f]
+        inside = True
+        for e in range(k):
+            if nx * fv[f, e, 0] + ny * fv[f, e, 1] + nz * fv[f, e, 2] - cc >= -eps:
+                inside = False
+                break
+        if inside:  # untouched: no vertex on or beyond the plane
+            if ng != f:
+                for e in range(k):
+                    fv[ng, e, 0] = fv[f, e, 0]
+                    fv[ng, e, 1] = fv[f, e, 1]
+                    fv[ng, e, 2] = fv[f, e, 2]
+                fc[ng] = k
+                fr2[ng] = fr2[f]
+            ng += 1
+            continue
         m = 0
         for e in range(k):
             ax_ = fv[f, e, 0]
@@ -65,9 +85,9 @@ def _clip(nx, ny, nz, cc, fv, fc, nf, gv, gc, cut, eps):
             if sa <= eps:
                 if m >= V_MAX:
                     return -1
-                gv[ng, m, 0] = ax_
-                gv[ng, m, 1] = ay_
-                gv[ng, m, 2] = az_
+                poly[m, 0] = ax_
+                poly[m, 1] = ay_
+                poly[m, 2] = az_
                 m += 1
                 if sa >= -eps:
                     if ncut >= C_MAX:
@@ -83,18 +103,25 @@ def _clip(nx, ny, nz, cc, fv, fc, nf, gv, gc, cut, eps):
                 pz = az_ + (bz_ - az_) * s
                 if m >= V_MAX or ncut >= C_MAX:
                     return -1
-                gv[ng, m, 0] = px
-                gv[ng, m, 1] = py
-                gv[ng, m, 2] = pz
+                poly[m, 0] = px
+                poly[m, 1] = py
+                poly[m, 2] = pz
                 m += 1
                 cut[ncut, 0] = px
                 cut[ncut, 1] = py
                 cut[ncut, 2] = pz
                 ncut += 1
         if m >= 3:
-            if ng >= F_MAX:
-                return -1
-            gc[ng] = m
+            r2 = 0.0
+            for e in range(m):
+                fv[ng, e, 0] = poly[e, 0]
+                fv[ng, e, 1] = poly[e, 1]
+                fv[ng, e, 2] = poly[e, 2]
+                d2 = poly[e, 0] ** 2 + poly[e, 1] ** 2 + poly[e, 2] ** 2
+                if d2 > r2:
+                    r2 = d2
+            fc[ng] = m
+            fr2[ng] = r2
             ng += 1
     if ncut >= 3:
         # the new face: cut points ordered by angle about their centroid in the plane
@@ -119,52 +146,108 @@ def _clip(nx, ny, nz, cc, fv, fc, nf, gv, gc, cut, eps):
         e2x = ny * e1z - nz * e1y
         e2y = nz * e1x - nx * e1z
         e2z = nx * e1y - ny * e1x
-        ang = cut[:, 3]
         for q in range(ncut):
             dx = cut[q, 0] - mx
             dy = cut[q, 1] - my
             dz = cut[q, 2] - mz
-            ang[q] = np.arctan2(dx * e2x + dy * e2y + dz * e2z, dx * e1x + dy * e1y + dz * e1z)
-        order = np.argsort(ang[:ncut])
+            cut[q, 3] = np.arctan2(dx * e2x + dy * e2y + dz * e2z,
+                                   dx * e1x + dy * e1y + dz * e1z)
+        # stable insertion sort of the angles (what np.argsort gives for distinct angles,
+        # without its allocation)
+        for q in range(ncut):
+            order[q] = q
+        for q in range(1, ncut):
+            o = order[q]
+            a = cut[o, 3]
+            r = q - 1
+            while r >= 0 and cut[order[r], 3] > a:
+                order[r + 1] = order[r]
+                r -= 1
+            order[r + 1] = o
         if ng >= F_MAX:
             return -1
         m = 0
         for q in range(ncut):
             p = order[q]
             if m > 0:
-                ddx = cut[p, 0] - gv[ng, m - 1, 0]
-                ddy = cut[p, 1] - gv[ng, m - 1, 1]
-                ddz = cut[p, 2] - gv[ng, m - 1, 2]
+                ddx = cut[p, 0] - fv[ng, m - 1, 0]
+                ddy = cut[p, 1] - fv[ng, m - 1, 1]
+                ddz = cut[p, 2] - fv[ng, m - 1, 2]
                 if ddx * ddx + ddy * ddy + ddz * ddz <= eps * eps:
                     continue            # the same point, cut from two faces
             if m >= V_MAX:
                 return -1
-            gv[ng, m, 0] = cut[p, 0]
-            gv[ng, m, 1] = cut[p, 1]
-            gv[ng, m, 2] = cut[p, 2]
+            fv[ng, m, 0] = cut[p, 0]
+            fv[ng, m, 1] = cut[p, 1]
+            fv[ng, m, 2] = cut[p, 2]
             m += 1
         if m >= 2:
-            ddx = gv[ng, 0, 0] - gv[ng, m - 1, 0]
-            ddy = gv[ng, 0, 1] - gv[ng, m - 1, 1]
-            ddz = gv[ng, 0, 2] - gv[ng, m - 1, 2]
+            ddx = fv[ng, 0, 0] - fv[ng, m - 1, 0]
+            ddy = fv[ng, 0, 1] - fv[ng, m - 1, 1]
+            ddz = fv[ng, 0, 2] - fv[ng, m - 1, 2]
             if ddx * ddx + ddy * ddy + ddz * ddz <= eps * eps:
                 m -= 1
         if m >= 3:
-            gc[ng] = m
+            r2 = 0.0
+            for e in range(m):
+                d2 = fv[ng, e, 0] ** 2 + fv[ng, e, 1] ** 2 + fv[ng, e, 2] ** 2
+                if d2 > r2:
+                    r2 = d2
+            fc[ng] = m
+            fr2[ng] = r2
             ng += 1
     return ng
 
 
 @njit(cache=True, error_model="numpy")
-def _farthest2(fv, fc, nf):
-    """Squared distance of the cell's farthest vertex from its centre (vertices relative)."""
+def _farthest2(fr2, nf):
+    """Squared distance of the cell's farthest vertex from its centre (per-face maxima)."""
     R2 = 0.0
     for f in range(nf):
+        if fr2[f] > R2:
+            R2 = fr2[f]
+    return R2
+
+
+@njit(cache=True, error_model="numpy")
+def _face_r2(fv, fc, fr2, nf):
+    for f in range(nf):
+        r2 = 0.0
         for e in range(fc[f]):
             d2 = fv[f, e, 0] ** 2 + fv[f, e, 1] ** 2 + fv[f, e, 2] ** 2
-            if d2 > R2:
-                R2 = d2
-    return R2
+            if d2 > r2:
+                r2 = d2
+        fr2[f] = r2
+
+
+@njit(cache=True, error_model="numpy")
+def _nearest_boundary_point(x, y, z, dist_kind, dpar):
+    """The point of the domain's boundary nearest to (x, y, z) (inside the domain)."""
+    if dist_kind == 0:
+        best = x - dpar[0]
+        ux, uy, uz = dpar[0], y, z
+        for ax in range(3):
+            v = x if ax == 0 else (y if ax == 1 else z)
+            for side in range(2):
+                dv = v - dpar[ax] if side == 0 else dpar[ax + 3] - v
+                if dv < best:
+                    best = dv
+                    w = dpar[ax] if side == 0 else dpar[ax + 3]
+                    ux = w if ax == 0 else x
+                    uy = w if ax == 1 else y
+                    uz = w if ax == 2 else z
+        return ux, uy, uz
+    rho = np.hypot(x - dpar[0], y - dpar[1])
+    dw = dpar[2] - rho
+    d0 = z - dpar[3]
+    d1 = dpar[4] - z
+    if d0 <= dw and d0 <= d1:
+        return x, y, dpar[3]
+    if d1 <= dw:
+        return x, y, dpar[4]
+    if rho > 0.0:
+        return dpar[0] + (x - dpar[0]) * dpar[2] / rho, dpar[1] + (y - dpar[1]) * dpar[2] / rho, z
+    return dpar[0] + dpar[2], y, z
 
 
 @njit(cache=True, error_model="numpy")
@@ -194,9 +277,10 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
         Build every cell completely. If False, stop as soon as the answer to "does the cell
         reach the boundary" is certain: no vertex of the partly cut cell (a superset of the
         cell) is within ``tol`` (no; checked after each cut with the ball of the farthest
-        vertex, ``cdist - R > tol``, and at the end vertex by vertex), or one such vertex is
-        certainly in the cell (yes: no point beyond the last neighbour can be nearer to it
-        in power distance).
+        vertex, ``cdist - R > tol``, and at the end vertex by vertex), or a point on or
+        beyond the boundary is certainly in the cell (yes: the boundary point nearest to the
+        centre, tested before the cell is built, or a vertex within ``tol``; no point
+        beyond the last neighbour can be nearer to it in power distance).
 
     Returns
     -------
@@ -215,10 +299,11 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
     zhi = np.full(m, -np.inf)
     status = np.zeros(m, np.int64)
     fv = np.empty((F_MAX, V_MAX, 3))
-    gv = np.empty((F_MAX, V_MAX, 3))
     fc = np.empty(F_MAX, np.int64)
-    gc = np.empty(F_MAX, np.int64)
+    fr2 = np.empty(F_MAX)             # per face: largest squared vertex distance
+    poly = np.empty((V_MAX, 3))
     cut = np.empty((C_MAX, 4))        # x, y, z, angle
+    order = np.empty(C_MAX, np.int64)
     rlo = np.empty(3)
     rhi = np.empty(3)
     rmax2 = 0.0
@@ -238,8 +323,38 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
         rhi[0] = hi[0] - xi
         rhi[1] = hi[1] - yi
         rhi[2] = hi[2] - zi
+        if not exact:
+            # certain "yes" without building the cell: the boundary point nearest to the
+            # centre is in the cell (no listed seed nearer to it in power distance, and no
+            # later one can be). A convex cell holding a point of the convex domain's
+            # boundary has a vertex on or beyond it.
+            ux, uy, uz = _nearest_boundary_point(xi, yi, zi, dist_kind, dpar)
+            pi_ = (ux - xi) ** 2 + (uy - yi) ** 2 + (uz - zi) ** 2 - ri2
+            hit = True
+            for q in range(k):
+                j = nbr[c, q]
+                if j < 0:
+                    break
+                pj = (ux - points[j, 0]) ** 2 + (uy - points[j, 1]) ** 2 \
+                    + (uz - points[j, 2]) ** 2
+                if lag:
+                    pj -= radii[j] * radii[j]
+                if pj < pi_:
+                    hit = False
+                    break
+            if hit and nbr[c, k - 1] >= 0:
+                j = nbr[c, k - 1]
+                dk = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
+                             + (points[j, 2] - zi) ** 2)
+                du = max(cdist[c], 0.0)
+                hit = dk > du and (dk - du) ** 2 - rmax2 > pi_
+            if hit:
+                status[c] = 2
+                mind[c] = min(cdist[c], 0.0)
+                continue
         nf = _box_faces(rlo, rhi, fv, fc)
-        R2 = _farthest2(fv, fc, nf)
+        _face_r2(fv, fc, fr2, nf)
+        R2 = _farthest2(fr2, nf)
         done = False
         ok = True
         settled = False
@@ -265,14 +380,13 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
             # this plane: n . u <= cc with n = (dx, dy, dz); skip if it misses the cell
             if cc > 0.0 and cc * cc > R2 * dd:
                 continue
-            ng = _clip(dx / dn, dy / dn, dz / dn, cc / dn, fv, fc, nf, gv, gc, cut, eps)
+            ng = _clip(dx / dn, dy / dn, dz / dn, cc / dn, fv, fc, fr2, nf, poly, cut, order,
+                       eps)
             if ng < 0:
                 ok = False
                 break
-            fv, gv = gv, fv
-            fc, gc = gc, fc
             nf = ng
-            R2 = _farthest2(fv, fc, nf)
+            R2 = _farthest2(fr2, nf)
             if nf == 0:
                 break
             if not exact and cdist[c] - np.sqrt(R2) > tol:

@@ -15,6 +15,7 @@ an internal signature, so it is confined here:
 from __future__ import annotations
 
 import itertools
+from operator import itemgetter
 
 import numpy as np
 
@@ -118,10 +119,10 @@ def tessellate(points, radii, bounds, periodic, *, with_vertices=False) -> Cells
         rr = np.ascontiguousarray(radii, dtype=np.float64)
         cells = core.compute_box_power(pts, ids, rr, bnds, blocks, per, 8, opts)
     m = len(cells)
-    cid = np.fromiter((c["id"] for c in cells), np.int64, m)
+    cid = np.fromiter(map(itemgetter("id"), cells), np.int64, m)
     volume = np.zeros(n)
     present = np.zeros(n, bool)
-    volume[cid] = np.fromiter((c["volume"] for c in cells), np.float64, m)
+    volume[cid] = np.fromiter(map(itemgetter("volume"), cells), np.float64, m)
     present[cid] = True
     if not with_vertices:
         return Cells(volume, present)

@@ -10,7 +10,8 @@ Bounded samples (box or cylinder) are tessellated inside the domain's bounding b
 walls (voro++: volumes only); whether a cell reaches the boundary is decided from its
 vertices, rebuilt in numba (:mod:`xct2kg._cell_kernels`) for the cells close enough to the
 boundary to possibly reach it -- the same planes, the same tolerance, and no Python vertex
-lists. A cell enters the statistics only if its bead is not a wall bead, its centre is at
+lists; a cell whose nearest boundary point is certainly in it is settled without building it.
+One k-d tree serves the prefilter and the neighbour lists. A cell enters the statistics only if its bead is not a wall bead, its centre is at
 least ``margin`` (in bead diameters) from the domain boundary, and no vertex of its cell lies
 on or beyond the boundary -- such interior cells are exactly the cells of the unbounded
 tessellation, whatever the walls. Every other cell keeps its (clipped) volume and a reason.
@@ -102,15 +103,20 @@ def _bounded_cells(points, radii, bounds, domain, exact=True):
     zhi = np.full(n, -np.inf)
     idx = np.flatnonzero(cells.present)
     tol = _REACH_TOL * max(b[1] - b[0] for b in bounds)
+    tree = None
+    if idx.size:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(points)
     if not exact and idx.size:
         # only cells whose centre lies within the largest empty-ball reach of the boundary
         # can reach it; the others keep their centre distance (> tol) as a stand-in
-        far = _cannot_reach(points, radii, domain, tol)
+        far = _cannot_reach(points, radii, domain, tol, tree)
         mind[idx[far[idx]]] = domain.distance_to_boundary(points[idx[far[idx]]])
         idx = idx[~far[idx]]
     if idx.size:
         mind[idx], zlo[idx], zhi[idx] = _vertex_extents(points, radii, bounds, domain, idx,
-                                                        tol, exact)
+                                                        tol, exact, tree=tree)
     volume = cells.volume
     return volume, mind, zlo, zhi
 
@@ -148,7 +154,7 @@ def _surface_samples(domain, h):
     return np.concatenate(out)
 
 
-def _cannot_reach(points, radii, domain, tol):
+def _cannot_reach(points, radii, domain, tol, tree=None):
     """True for points whose cell certainly does not reach ``domain``'s boundary.
 
     A cell that reaches it and holds its own centre contains a boundary point ``u``, so
@@ -165,7 +171,8 @@ def _cannot_reach(points, radii, domain, tol):
     lengths = [b[1] - b[0] for b in domain.bounds()]
     h = 0.5 * (float(np.prod(lengths)) / max(n, 1)) ** (1.0 / 3.0)
     samples = _surface_samples(domain, h)
-    tree = cKDTree(points)
+    if tree is None:
+        tree = cKDTree(points)
     dist, nn = tree.query(samples, k=1)
     if radii is None:
         H = dist
@@ -185,7 +192,7 @@ def _cannot_reach(points, radii, domain, tol):
     return far
 
 
-def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24):
+def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24, tree=None):
     """Smallest boundary distance and z range of the vertices of cells ``idx`` (numba).
 
     The cells are rebuilt one by one from their ``k`` nearest neighbours (voro++'s planes,
@@ -208,7 +215,8 @@ def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24):
         kind, par = 0, np.array([*domain.lower, *domain.upper], float)
     rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
           else np.empty(0))
-    tree = cKDTree(pts)
+    if tree is None:
+        tree = cKDTree(pts)
     cdist = np.ascontiguousarray(domain.distance_to_boundary(pts[idx]), dtype=np.float64)
     mind = np.full(idx.size, np.inf)
     zlo = np.full(idx.size, np.inf)
