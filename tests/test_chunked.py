@@ -110,6 +110,13 @@ def test_memory_limit_picks_tiles_and_workers():
     slabs, plan, tile, per_task, workers, _ = plan_tasks((100, 80, 80), 12.0, 24, 19, None,
                                                          4 << 30)
     assert tile is None and len(plan) == len(slabs) and workers == os.cpu_count()
+    # the automatic diameter's probe: cropped about the axis to fit, whole when it fits
+    from xct2kg.detect.chunked import AUTO_BYTES_PER_VOXEL, _probe_window
+
+    w = _probe_window((300, 1100, 1100), 4 << 30)
+    n = np.prod([s.stop - s.start for s in w])
+    assert AUTO_BYTES_PER_VOXEL * n <= 4 << 30 and abs(w[1].start + w[1].stop - 1100) <= 1
+    assert _probe_window((100, 80, 80), 4 << 30)[1:] == (slice(0, 80), slice(0, 80))
 
 
 def test_tiles_agree_with_whole_volume(volume, capsys):

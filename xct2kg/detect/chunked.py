@@ -53,6 +53,28 @@ DETECT_BYTES_PER_VOXEL = 56
 MEMORY_LIMIT = 4 << 30
 
 
+#: Working memory of ``detect(..., "auto")`` per voxel, bytes: measured 152 (peak RSS
+#: increase 0.9 GiB on a 128 x 222 x 222 uint16 probe, d = 20), rounded up. The zero-padded
+#: autocorrelation makes it three times :data:`DETECT_BYTES_PER_VOXEL`.
+AUTO_BYTES_PER_VOXEL = 160
+
+
+def _probe_window(shape, memory_limit):
+    """The sub-volume the automatic diameter is measured on: the middle 128 slices, cropped
+    about the axis in y and x (square) to fit ``memory_limit`` at
+    :data:`AUTO_BYTES_PER_VOXEL` (at least 64 voxels a side)."""
+    nz, ny, nx = shape
+    mid = nz // 2
+    z = slice(max(0, mid - 64), min(nz, mid + 64))
+    if memory_limit is None:
+        return z, slice(None), slice(None)
+    side = int(math.sqrt(memory_limit / (AUTO_BYTES_PER_VOXEL * (z.stop - z.start))))
+    side = max(side, 64)
+    y0 = max(0, (ny - side) // 2)
+    x0 = max(0, (nx - side) // 2)
+    return z, slice(y0, min(ny, y0 + side)), slice(x0, min(nx, x0 + side))
+
+
 def _task_bytes(nz: int, ny: int, nx: int) -> float:
     return float(DETECT_BYTES_PER_VOXEL) * nz * ny * nx
 
@@ -371,7 +393,8 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         one slab per task, never the whole array) or a :class:`xct2kg.stack.LazyVolume`
         (each task reads its rows).
     diameter : float or "auto"
-        Bead diameter in voxels; ``"auto"`` is estimated once on the middle slab.
+        Bead diameter in voxels; ``"auto"`` is estimated once on the middle 128 slices,
+        cropped about the axis in y and x to fit ``memory_limit``.
     chunk_slices : int, optional
         Core slices per slab; default about four diameters.
     halo : int, optional
@@ -429,8 +452,12 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         _, void, grain = normalise(np.asarray(vol[::step]))
         levels = (void, grain)
     if diameter == "auto":
-        mid = nz // 2
-        probe = np.asarray(vol[max(0, mid - 64):min(nz, mid + 64)])
+        probe = np.asarray(vol[_probe_window((nz, ny, nx), memory_limit)])
+        if progress:
+            import sys
+
+            print(f"detect: diameter auto on a {'x'.join(map(str, probe.shape))} probe",
+                  file=sys.stderr, flush=True)
         diameter = detect(probe, "auto", blur=blur, levels=levels).diameter
     d = float(diameter)
     tile_halo = None
