@@ -10,10 +10,11 @@ Bounded samples (box or cylinder) are tessellated inside the domain's bounding b
 walls (voro++: volumes only); whether a cell reaches the boundary is decided from its
 vertices, rebuilt in numba (:mod:`xct2kg._cell_kernels`) for the cells close enough to the
 boundary to possibly reach it -- the same planes, the same tolerance, and no Python vertex
-lists; a cell whose nearest boundary point is certainly in it is settled without building it.
-One k-d tree serves the prefilter and the neighbour lists. A cell enters the statistics only if its bead is not a wall bead, its centre is at
-least ``margin`` (in bead diameters) from the domain boundary, and no vertex of its cell lies
-on or beyond the boundary -- such interior cells are exactly the cells of the unbounded
+lists; a cell whose nearest boundary point is certainly in it is settled without building it,
+and one k-d tree serves the prefilter and the neighbour lists. A cell enters the
+statistics only if its bead is not a wall bead, its centre is at least ``margin`` (in bead
+diameters) from the domain boundary, and no vertex of its cell lies on or beyond the
+boundary -- such interior cells are exactly the cells of the unbounded
 tessellation, whatever the walls. Every other cell keeps its (clipped) volume and a reason.
 """
 
