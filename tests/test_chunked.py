@@ -114,8 +114,10 @@ def test_memory_limit_picks_tiles_and_workers():
     from xct2kg.detect.chunked import AUTO_BYTES_PER_VOXEL, _probe_window
 
     w = _probe_window((300, 1100, 1100), 4 << 30)
+    assert [s.stop - s.start for s in w] == [128, 256, 256] and w[1].start == 422
+    w = _probe_window((300, 1100, 1100), 1 << 30)
     n = np.prod([s.stop - s.start for s in w])
-    assert AUTO_BYTES_PER_VOXEL * n <= 4 << 30 and abs(w[1].start + w[1].stop - 1100) <= 1
+    assert AUTO_BYTES_PER_VOXEL * n <= 1 << 30 and abs(w[1].start + w[1].stop - 1100) <= 1
     assert _probe_window((100, 80, 80), 4 << 30)[1:] == (slice(0, 80), slice(0, 80))
 
 

@@ -59,16 +59,23 @@ MEMORY_LIMIT = 4 << 30
 AUTO_BYTES_PER_VOXEL = 160
 
 
+#: Largest y and x side of the automatic diameter's probe, voxels (128 x 256 x 256: about
+#: 600 beads at d = 20, 1.3 GiB; a fixed size, so the peak memory does not grow with the
+#: cross-section).
+PROBE_SIDE = 256
+
+
 def _probe_window(shape, memory_limit):
     """The sub-volume the automatic diameter is measured on: the middle 128 slices, cropped
-    about the axis in y and x (square) to fit ``memory_limit`` at
+    about the axis in y and x (square) to :data:`PROBE_SIDE` and to fit ``memory_limit`` at
     :data:`AUTO_BYTES_PER_VOXEL` (at least 64 voxels a side)."""
     nz, ny, nx = shape
     mid = nz // 2
     z = slice(max(0, mid - 64), min(nz, mid + 64))
-    if memory_limit is None:
-        return z, slice(None), slice(None)
-    side = int(math.sqrt(memory_limit / (AUTO_BYTES_PER_VOXEL * (z.stop - z.start))))
+    side = PROBE_SIDE
+    if memory_limit is not None:
+        side = min(side, int(math.sqrt(memory_limit
+                                       / (AUTO_BYTES_PER_VOXEL * (z.stop - z.start)))))
     side = max(side, 64)
     y0 = max(0, (ny - side) // 2)
     x0 = max(0, (nx - side) // 2)
@@ -394,7 +401,7 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         (each task reads its rows).
     diameter : float or "auto"
         Bead diameter in voxels; ``"auto"`` is estimated once on the middle 128 slices,
-        cropped about the axis in y and x to fit ``memory_limit``.
+        cropped about the axis to at most 256 x 256 voxels (and to fit ``memory_limit``).
     chunk_slices : int, optional
         Core slices per slab; default about four diameters.
     halo : int, optional
