@@ -16,6 +16,9 @@ For each ``--n-beads`` it
      sizes, where a LAMMPS pour on 2 cores is out of reach (hours);
    - ``auto``: ``dem`` up to 3,000 beads, else ``ls``;
 
+   ``--n-beads`` counts the loose beads of a pour; the table's ``n_beads`` is every
+   rendered bead, the pour's frozen wall and floor beads included;
+
 2. renders it at ``--diameter`` voxels per bead (default 20) chunk by chunk into a TIFF
    (:func:`synthetic.render.write_stack`, blur 1 voxel, SNR 10, uint16, the tube wall and
    floor as their own grey phase);
