@@ -1,5 +1,9 @@
-"""Per-grain radii a Laguerre analysis can trust: standard errors and shrinkage.
+"""Per-grain radii a Laguerre analysis can trust: the fit, standard errors and shrinkage.
 
+:func:`fit_radii` fits each grain's centre and radius after the common-radius fit, with the
+grey levels, the blur and the radii's common mode refitted on the volume's interior (near a
+face the model is incomplete, and through the globals that biased every radius by
+-0.1..-0.3 %);
 :func:`radius_errors` gives each fitted radius its standard error from the grain's own
 Gauss-Newton normal equations (centre and radius jointly, at the converged model);
 :func:`shrink_radii` is an empirical-Bayes (normal-normal) estimate: the spread of the true
@@ -18,17 +22,26 @@ import numpy as np
 
 __all__ = ["RadiusEstimate", "fit_radii", "radius_errors", "per_grain_radii",
            "laguerre_decision", "shrink_radii", "assess_radii", "RESOLVED_RATIO",
-           "NEAR_FACE_ERROR_FACTOR"]
+           "NEAR_FACE_ERROR_FACTOR", "GLOBAL_MARGIN_S", "RADIUS_ERROR_CALIBRATION"]
 
 #: Per-grain radii are used (Laguerre) only where the estimated true CV of the radii is more
 #: than this many times the median relative standard error of one radius.
 RESOLVED_RATIO = 3.0
 
+#: The actual radius error over the stated noise-only one (:func:`radius_errors`) allowed for
+#: in the decision: the largest ratio measured against truth in the bulk, 1.30 (crops of
+#: four packings at d = 14, blur 1.2, SNR 8: 1.08-1.30; periodic renders at d = 12-16, blur
+#: 1-1.5, SNR 5-15: 0.8-1.1), rounded up. The stated error holds the neighbours and the
+#: globals fixed; their share is what the ratio covers.
+RADIUS_ERROR_CALIBRATION = 1.4
+
 #: The radius error of a grain centred within a diameter of a volume face, over its
 #: noise-only standard error: its neighbours across the face are cut grains, fitted less well,
-#: and their errors reach it through the contacts. Measured 2.4 (d = 10, blur 1, SNR 10) and
-#: 2.7 (d = 14, blur 1.5, SNR 10) for centres 0.5-1 d inside, against 1.1-1.4 deeper in.
-NEAR_FACE_ERROR_FACTOR = 2.5
+#: and their errors reach it through the contacts. Measured 1.4, 1.95, 2.1 and 2.4 (four
+#: packings, d = 14, blur 1.2, SNR 8, centres 0.5-1 d inside; mean 1.95) with the globals
+#: refitted on the interior (2.4-2.7 before, when the face effects reached every grain
+#: through the levels and the blur).
+NEAR_FACE_ERROR_FACTOR = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,16 +128,56 @@ def radius_errors(norm, centres, radii, s, levels, noise, *, exclude=None) -> np
     return out
 
 
-def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter: int = 20,
-              tol: float = 2e-3, omega: float = 0.85):
-    """Per-grain radii (and centres) with the globals of a converged common-radius fit held.
+#: The grey levels, the model width and the common mode of the radii are refitted on the
+#: voxels at least ``R + GLOBAL_MARGIN_S * s`` from every volume face (R the median radius).
+#: Near a face the model is incomplete (grains centred outside are not all in it, a
+#: renderer's reflect-mode blur): there the common fit's levels and width trade against the
+#: radii of every grain. Measured on a clean render (d = 16, blur 1, CV 2 %): with every
+#: voxel the radii come out -0.066 %, the void level +0.005 and the width -0.7 %; with the
+#: faces' half-diameter left out +0.0001 %, levels and width exact. ``R + 3 s`` is the
+#: deepest a grain centred outside the volume reaches in (3 s: its blur tail to 1e-3).
+GLOBAL_MARGIN_S = 3.0
 
-    Block-Jacobi Gauss-Newton on each grain's centre and radius against the full-model
-    residual, the model width ``s`` and grey levels fixed. Fitting the radii together with
-    the globals (``refine(fit_radius=True)``) lets the common mode of the radii and the
-    levels / blur correct the same residual at once and drifts away (measured at d = 14,
-    blur 1.2, SNR 8: steps growing ~11 % per iteration after 10 iterations); with the
-    globals held the grains' steps are only weakly coupled through their contacts.
+#: Least share of the fitted voxels the interior of :data:`GLOBAL_MARGIN_S` must hold for
+#: the globals to be refitted there; below it (a volume of a few diameters) they are refitted
+#: on every voxel and ``info["globals_region"]`` says so.
+MIN_INTERIOR_FRACTION = 0.1
+
+
+#: Least number of grains with their whole shell in that interior for the common radius
+#: shift (otherwise the whole volume is used).
+MIN_DEEP_GRAINS = 20
+
+#: The grain steps are damped where they reverse from this iteration on.
+DAMP_FROM = 8
+
+
+def _interior_weights(shape, margin, exclude):
+    """uint8 weights: 1 on voxels at least ``margin`` from every face (and not excluded)."""
+    n = np.asarray(shape)
+    ax = [np.minimum(np.arange(k), k - 1 - np.arange(k)) >= margin for k in n]
+    w = (ax[0][:, None, None] & ax[1][None, :, None] & ax[2][None, None, :])
+    if exclude is not None:
+        w = w & ~np.asarray(exclude, dtype=bool)
+    return np.ascontiguousarray(w).view(np.uint8)
+
+
+def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter: int = 40,
+              tol: float = 2e-3, omega: float = 0.85, fit_globals: bool = True,
+              blur_bounds=(0.0, 6.0)):
+    """Per-grain radii (and centres) from a converged common-radius fit.
+
+    Each iteration is two Gauss-Newton steps in turn: (1) the globals -- grey levels, model
+    width ``s`` and a shift common to every radius -- exactly, from the normal equations of
+    the voxels in the interior (:data:`GLOBAL_MARGIN_S`); (2) each grain's centre and radius
+    (block Jacobi against the full-model residual, relaxed by ``omega``) with the globals
+    held. Fitting both at once (``refine(fit_radius=True)``) lets the common mode of the
+    radii and the levels / blur correct the same residual in the same step and drifts away
+    (measured at d = 14, blur 1.2, SNR 8: steps growing ~11 % per iteration); holding the
+    globals at the common fit's values instead leaves the radii biased by that fit's
+    levels and width (-0.13 % at d = 16, blur 1, SNR 10, CV 2 %; the levels alone moved it
+    to -0.09 % over three alternations). In turn the two steps converge in ~10-20
+    iterations.
 
     Parameters
     ----------
@@ -132,37 +185,89 @@ def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter
     centres : (N, 3), radius : float or (N,)
         Starting centres (z, y, x) and radii, voxels (from the common-radius fit).
     s, levels, noise :
-        Model width, (void, grain) levels and RMS noise of that fit.
+        Model width, (void, grain) levels and RMS noise of that fit (starting values of the
+        globals when ``fit_globals``).
     exclude : (nz, ny, nx) bool, optional
         Voxels left out of the fit.
     max_iter, tol :
-        Stop when the largest centre or radius step is below ``tol`` voxels.
+        Stop when the largest centre or radius step of a grain centred inside the volume
+        and the common radius and width steps are below ``tol`` voxels.
     omega : float
         Relaxation of the grain steps.
+    fit_globals : bool
+        Refit the levels, the width and the common radius (False holds them).
+    blur_bounds : (lo, hi)
+        PSF sigma bounds (voxels) of the refitted width.
 
     Returns
     -------
-    centres : (N, 3), radii : (N,), std : (N,) float64, n_iter : int, converged : bool
-        ``std`` is :func:`radius_errors` at the result.
+    centres : (N, 3), radii : (N,), std : (N,) float64, n_iter : int, converged : bool,
+    globals : dict
+        ``std`` is :func:`radius_errors` at the result; ``globals`` holds ``s``, ``void``,
+        ``grain`` and ``region`` (``"interior"``, ``"whole volume"`` or ``"held"``).
     """
-    from ._kernels import _TAB_STEP, _gn_kernel, _model_kernel, _nslab, _table_for
+    from ._kernels import _TAB_STEP, _gn_kernel, _model_kernel, _model_sums_kernel, _nslab, \
+        _table_for
+    from .fit import _global_system
+    from .model import model_width
 
     img = np.ascontiguousarray(norm, dtype=np.float32)
     cen = np.array(centres, dtype=np.float64).reshape(-1, 3)
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(cen),)).copy()
+    s = float(s)
     n0, n1, n2 = img.shape
+    nslab = _nslab(n0)
     alive = np.ones(len(rad), np.bool_)
     wmask = np.zeros((0, 0, 0), np.uint8) if exclude is None else \
         np.ascontiguousarray(~np.asarray(exclude, dtype=bool)).view(np.uint8)
     b, a = (float(v) for v in levels)
-    r_lo, r_hi = 0.5 * float(np.median(rad)), 2.0 * float(np.median(rad))
+    r_med = float(np.median(rad))
+    r_lo, r_hi = 0.5 * r_med, 2.0 * r_med
+    s_lo, s_hi = max(0.3, model_width(blur_bounds[0])), model_width(blur_bounds[1])
+    # convergence is judged on the grains centred inside the volume: a cap of a grain
+    # centred outside (3 voxels out at d = 12) has too little information to stop moving
+    inside = np.all((cen >= -0.5) & (cen <= np.asarray(img.shape) - 0.5), axis=1)
+    region = "held"
+    if fit_globals:
+        reach = r_med + GLOBAL_MARGIN_S * s
+        gw = _interior_weights(img.shape, reach, exclude)
+        n_fit = img.size if exclude is None else int(wmask.sum())
+        # the common radius shift and the width's derivatives from the grains whose whole
+        # shell lies in the interior: the grain steps of the others see the faces, and with
+        # them in the common shift the two steps had no common fixed point (a shift of
+        # 5e-4 voxel undone by the grain steps every iteration, d = 12, blur 1.5)
+        face = np.minimum(cen + 0.5, np.asarray(img.shape) - 0.5 - cen).min(axis=1)
+        gmask = np.ascontiguousarray(face >= 2.0 * reach)
+        region = "interior"
+        if int(gw.sum()) < MIN_INTERIOR_FRACTION * n_fit or gmask.sum() < MIN_DEEP_GRAINS:
+            gw, region = wmask, "whole volume"
+            gmask = np.ones(len(rad), np.bool_)
+    damp = np.ones(len(rad))
+    prev = None
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
-        tab = _table_for(rad, float(s))  # exact profile where the radii differ
-        S = _model_kernel(n0, n1, n2, cen, rad, float(s), alive, _nslab(n0), tab,
-                          1.0 / _TAB_STEP)
-        H, g, _ = _gn_kernel(img, S, cen, rad, float(s), a, b, alive, 2.0, tab,
+        gstep = 0.0
+        if fit_globals:
+            tab = _table_for(rad, s)
+            _, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab,
+                                         1.0 / _TAB_STEP, gw, gmask)
+            Hg, gg, _ = _global_system(gsum, a, b, True, True)
+            try:
+                dv = np.linalg.solve(Hg, gg)
+            except np.linalg.LinAlgError:
+                dv = np.zeros(4)
+            if np.all(np.isfinite(dv)):
+                a += float(dv[0])
+                b += float(dv[1])
+                dR = float(np.clip(dv[2], -0.5, 0.5))
+                rad = np.where(gmask, np.clip(rad + dR, r_lo, r_hi), rad)
+                s_new = float(np.clip(s + np.clip(dv[3], -0.5, 0.5), s_lo, s_hi))
+                gstep = max(abs(dR), abs(s_new - s))
+                s = s_new
+        tab = _table_for(rad, s)  # exact profile where the radii differ
+        S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, 1.0 / _TAB_STEP)
+        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive, 2.0, tab,
                              1.0 / _TAB_STEP, False, True, wmask)
         del S
         diag = np.einsum("nii->ni", H)
@@ -172,13 +277,23 @@ def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter
             A = H[ok] + 1e-6 * np.einsum("ni,ij->nij", diag[ok], np.eye(4))
             step[ok] = np.linalg.solve(A, g[ok][..., None])[..., 0]
         step = np.clip(omega * step, -1.0, 1.0)
+        # a grain whose step reverses its last one (a period-2 cycle between neighbours,
+        # seen on cut grains at d = 12, blur 1.5) is damped; the damping relaxes again while
+        # its steps keep their direction (as in :func:`~xct2kg.detect.fit.refine`)
+        if prev is not None and it > DAMP_FROM:
+            rev = np.einsum("ij,ij->i", step, prev) < -0.25 * (
+                np.einsum("ij,ij->i", step, step) + np.einsum("ij,ij->i", prev, prev))
+            damp = np.where(rev, np.maximum(0.5 * damp, 1 / 16), np.minimum(1.0, 1.5 * damp))
+            step *= damp[:, None]
+        prev = step.copy()
         cen += step[:, :3]
         rad = np.clip(rad + step[:, 3], r_lo, r_hi)
-        if float(np.abs(step).max()) < tol:
+        moved = float(np.abs(step[inside]).max()) if inside.any() else 0.0
+        if max(moved, gstep) < tol:
             converged = True
             break
-    std = radius_errors(img, cen, rad, s, levels, noise, exclude=exclude)
-    return cen, rad, std, it, converged
+    std = radius_errors(img, cen, rad, s, (b, a), noise, exclude=exclude)
+    return cen, rad, std, it, converged, {"s": s, "void": b, "grain": a, "region": region}
 
 
 def _hyper(r, v, iters=200):
@@ -199,8 +314,21 @@ def _hyper(r, v, iters=200):
     return mu, tau2
 
 
-def assess_radii(cv_true: float, cv_noise: float, ratio: float = RESOLVED_RATIO):
-    """Whether per-grain radii resolve the polydispersity: ``cv_true > ratio * cv_noise``.
+def assess_radii(cv_true: float, cv_noise: float, ratio: float = RESOLVED_RATIO,
+                 calibration: float = RADIUS_ERROR_CALIBRATION):
+    """Whether per-grain radii resolve the polydispersity:
+    ``cv_true > ratio * calibration * cv_noise``.
+
+    Parameters
+    ----------
+    cv_true : float
+        Estimated CV of the true radii.
+    cv_noise : float
+        Median stated (noise-only) relative error of one radius.
+    ratio : float
+        How many times the radius error the spread must exceed.
+    calibration : float
+        Actual over stated radius error allowed for (:data:`RADIUS_ERROR_CALIBRATION`).
 
     Returns
     -------
@@ -208,12 +336,13 @@ def assess_radii(cv_true: float, cv_noise: float, ratio: float = RESOLVED_RATIO)
     """
     if not (np.isfinite(cv_true) and np.isfinite(cv_noise)):
         return False, "no radius standard errors"
-    if cv_true > ratio * cv_noise:
-        return True, (f"estimated true CV {100 * cv_true:.2f} % > {ratio:g} x radius error "
-                      f"{100 * cv_noise:.2f} %")
-    return False, (f"estimated true CV {100 * cv_true:.2f} % <= {ratio:g} x radius error "
-                   f"{100 * cv_noise:.2f} %: the per-grain radii do not resolve the "
-                   f"polydispersity")
+    err = calibration * cv_noise
+    what = (f"radius error {100 * err:.3f} % (stated {100 * cv_noise:.3f} % x {calibration:g}, "
+            f"the largest actual/stated ratio measured against truth)")
+    if cv_true > ratio * err:
+        return True, f"estimated true CV {100 * cv_true:.2f} % > {ratio:g} x {what}"
+    return False, (f"estimated true CV {100 * cv_true:.2f} % <= {ratio:g} x {what}: the "
+                   f"per-grain radii do not resolve the polydispersity")
 
 
 def shrink_radii(radii, std, *, use=None, ratio: float = RESOLVED_RATIO) -> RadiusEstimate:
@@ -272,27 +401,29 @@ def shrink_radii(radii, std, *, use=None, ratio: float = RESOLVED_RATIO) -> Radi
 def per_grain_radii(norm, fit, *, exclude=None):
     """The per-grain radii stage of :func:`~xct2kg.detect.detect` (``fit_radius=True``).
 
-    From a converged common-radius :class:`~xct2kg.detect.fit.Fit`: :func:`fit_radii` with
-    its globals held, then :func:`shrink_radii` with ``mean`` and ``tau`` set by the grains
-    centred a diameter or more inside the volume (at least 20 of them, else those not cut by
-    a face); the errors of grains closer to a face are multiplied by
-    :data:`NEAR_FACE_ERROR_FACTOR`.
+    From a converged common-radius :class:`~xct2kg.detect.fit.Fit`: :func:`fit_radii` (the
+    grains' centres and radii, and the globals refitted on the interior), then
+    :func:`shrink_radii` with ``mean`` and ``tau`` set by the grains centred a diameter or
+    more inside the volume (at least 20 of them, else those not cut by a face); the errors
+    of grains closer to a face are multiplied by :data:`NEAR_FACE_ERROR_FACTOR`.
 
     Returns
     -------
     fit : Fit
-        ``fit`` with the refitted centres and the posterior-mean radii (live grains).
+        ``fit`` with the refitted centres, the posterior-mean radii (live grains), and the
+        refitted model width and grey levels.
     std : (N,) float64
         Posterior standard deviation of each radius (voxels; NaN for dead grains).
     info : dict
         :attr:`RadiusEstimate.info` plus ``mean``, ``tau`` (voxels), ``n_iter``,
-        ``converged``.
+        ``converged``, ``globals_region`` (where the globals were refitted).
     """
     import dataclasses
 
     al = np.asarray(fit.alive)
-    cen, rad, sd, it, conv = fit_radii(norm, fit.centres[al], fit.radii[al], fit.s,
-                                       (fit.void, fit.grain), fit.noise, exclude=exclude)
+    cen, rad, sd, it, conv, glob = fit_radii(norm, fit.centres[al], fit.radii[al], fit.s,
+                                             (fit.void, fit.grain), fit.noise,
+                                             exclude=exclude)
     n = np.asarray(norm.shape, dtype=np.float64)
     face = np.minimum(cen + 0.5, n - 0.5 - cen).min(axis=1)
     near = face < 2.0 * rad
@@ -304,12 +435,22 @@ def per_grain_radii(norm, fit, *, exclude=None):
     radii = np.array(fit.radii)
     std = np.full(len(radii), np.nan)
     centres[al], radii[al], std[al] = cen, est.radii, est.std
-    info = dict(est.info, mean=est.mean, tau=est.tau, n_iter=it, converged=conv)
-    return dataclasses.replace(fit, centres=centres, radii=radii), std, info
+    info = dict(est.info, mean=est.mean, tau=est.tau, n_iter=it, converged=conv,
+                globals_region=glob["region"])
+    if not conv:
+        info["resolved"] = False
+        info["reason"] = f"the per-grain radius fit did not converge in {it} iterations"
+    fit = dataclasses.replace(fit, centres=centres, radii=radii, s=glob["s"],
+                              void=glob["void"], grain=glob["grain"])
+    return fit, std, info
 
 
 def laguerre_decision(radii_info, requested: bool = True) -> dict:
     """The ``radii`` block of a summary: are the per-grain radii used for Laguerre cells?
+
+    Decided here from the numbers, not taken from a flag: the per-grain fit converged and
+    the estimated true CV exceeds :data:`RESOLVED_RATIO` times the radius error, the stated
+    (noise-only) one times :data:`RADIUS_ERROR_CALIBRATION` (:func:`assess_radii`).
 
     Parameters
     ----------
@@ -322,11 +463,14 @@ def laguerre_decision(radii_info, requested: bool = True) -> dict:
     Returns
     -------
     dict
-        ``used`` (bool), ``reason``, ``cv_measured``, ``cv_noise`` (median relative
-        standard error of one radius), ``cv_true`` (estimated true CV), ``ratio_required``.
+        ``used`` (bool), ``reason``, ``cv_measured``, ``cv_noise`` (median stated relative
+        standard error of one radius), ``cv_error`` (``cv_noise`` times the calibration),
+        ``cv_true`` (estimated true CV), ``ratio_required``, ``error_calibration``,
+        ``globals_region`` (where levels, blur and the radii's common mode were refitted).
     """
-    out = {"used": False, "ratio_required": RESOLVED_RATIO, "cv_measured": None,
-           "cv_noise": None, "cv_true": None}
+    out = {"used": False, "ratio_required": RESOLVED_RATIO,
+           "error_calibration": RADIUS_ERROR_CALIBRATION, "cv_measured": None,
+           "cv_noise": None, "cv_error": None, "cv_true": None, "globals_region": None}
     if radii_info is None:
         out["reason"] = ("no per-grain radius assessment (fit_radius off, or a chunked "
                          "detection): Voronoi "
@@ -335,11 +479,22 @@ def laguerre_decision(radii_info, requested: bool = True) -> dict:
     for k in ("cv_measured", "cv_noise", "cv_true"):
         v = radii_info.get(k)
         out[k] = float(v) if v is not None and np.isfinite(v) else None
+    if out["cv_noise"] is not None:
+        out["cv_error"] = RADIUS_ERROR_CALIBRATION * out["cv_noise"]
+    out["globals_region"] = radii_info.get("globals_region")
     if not requested:
         out["reason"] = "Laguerre cells not requested"
         return out
-    out["used"] = bool(radii_info.get("resolved", False))
-    out["reason"] = str(radii_info.get("reason", ""))
+    if not radii_info.get("converged", True):
+        out["reason"] = (f"the per-grain radius fit did not converge "
+                         f"({radii_info.get('n_iter')} iterations)")
+    elif out["cv_true"] is None or out["cv_noise"] is None:
+        out["reason"] = str(radii_info.get("reason") or "no radius standard errors")
+    else:
+        out["used"], out["reason"] = assess_radii(out["cv_true"], out["cv_noise"])
+    if out["globals_region"] == "whole volume":
+        out["reason"] += ("; levels, blur and the radii's common mode fitted on every voxel "
+                          "(the volume has no interior a grain's reach from its faces)")
     if not out["used"]:
         out["reason"] += "; Voronoi cells with one diameter instead"
     return out
