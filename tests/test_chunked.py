@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from xct2kg.detect import detect_chunked, plan_slabs
-from xct2kg.detect import FLAG_CUT, FLAG_OUTSIDE, detect
+from xct2kg.detect import FLAG_OUTSIDE, detect
 
 
 @pytest.fixture(scope="module")
@@ -18,6 +18,26 @@ def volume():
     plan = plan_render(lubachevsky_stillinger(300, 0.05, seed=3).packing, 12.0)
     vol = render(plan, imaging=Imaging(blur=1.0, snr=10.0, dtype="uint16"), seed=3)
     return vol, plan.centres_zyx
+
+
+def assert_agree_in_bulk(dist, centres, shape, d=12.0):
+    """Chunked vs whole-volume centre differences ``dist`` (voxels) of grains at ``centres``.
+
+    At least one diameter from every face the slab fits agree at their step tolerance
+    (RMS < 0.01, max < 0.03 voxel). Nearer a face a grain's fit also depends on the slivers
+    of grains centred outside the volume, which a slab may find where the whole volume
+    does not, or the other way round: seen on the LS N = 300 seed 3 volume, the whole run
+    found a grain centred 5 voxels outside (x = -5.4) that its slab missed, and its
+    neighbour 6.9 voxels from the face moved 0.16 voxel (0.21 vs 0.06 from the truth) --
+    hence a loose bound there. The caller also checks the overall error against truth.
+    """
+    c = np.asarray(centres, float)
+    n = np.asarray(shape, float)
+    face = np.min(np.minimum(c + 0.5, n - 0.5 - c), axis=1)
+    bulk = face >= d
+    assert bulk.sum() > 0.25 * len(c)
+    assert np.sqrt(np.mean(dist[bulk] ** 2)) < 0.01 and dist[bulk].max() < 0.03
+    assert dist[~bulk].max() < 0.25
 
 
 def test_plan_covers_every_slice_once():
@@ -46,12 +66,8 @@ def test_chunked_agrees_with_whole_volume_to_fit_tolerance(volume, scheduler, tm
           f"{chunked.diameter:.5f} vs {whole.diameter:.5f}")
     # Not bit-equal: each slab fits its own common radius, blur and levels, and the fit
     # stops at a 5e-3 voxel step tolerance; the differences must stay at that level, well
-    # below the detector's own error, and not make the result worse. Grains cut by a volume
-    # face are determined far less well (their error against truth is 0.05-0.09 voxel on
-    # this volume, in both runs), so they get a bound at that level.
-    cut = (chunked.flag[(chunked.flag & FLAG_OUTSIDE) == 0] & FLAG_CUT) != 0
-    assert np.sqrt(np.mean(dist**2)) < 0.01
-    assert dist[~cut].max() < 0.03 and dist[cut].max() < 0.1
+    # below the detector's own error, and not make the result worse.
+    assert_agree_in_bulk(dist, b, volume.shape)
     assert err_chunk < 1.05 * err_whole
     assert chunked.diameter == pytest.approx(whole.diameter, rel=5e-4)
 
@@ -138,11 +154,9 @@ def test_tiles_agree_with_whole_volume(volume, capsys):
     b = tiled.centres[(tiled.flag & FLAG_OUTSIDE) == 0]
     assert len(a) == len(b)  # each grain owned by exactly one tile
     dist, _ = cKDTree(a).query(b)
-    cut = (tiled.flag[(tiled.flag & FLAG_OUTSIDE) == 0] & FLAG_CUT) != 0
     print(f"\n{len(b)} grains, {n_tasks} tiles: tiled - whole max {dist.max():.2e} voxel, "
           f"RMS {np.sqrt(np.mean(dist**2)):.2e}")
-    assert np.sqrt(np.mean(dist**2)) < 0.01
-    assert dist[~cut].max() < 0.03 and dist[cut].max() < 0.1
+    assert_agree_in_bulk(dist, b, volume.shape)
     err_whole = np.sqrt(np.mean(cKDTree(truth).query(a)[0] ** 2))
     err_tiled = np.sqrt(np.mean(cKDTree(truth).query(b)[0] ** 2))
     assert err_tiled < 1.05 * err_whole

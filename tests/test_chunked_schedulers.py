@@ -59,14 +59,31 @@ def assert_identical(det, ref, label):
     assert det.diameter == ref.diameter and det.blur == ref.blur, label
 
 
+def _clearly_inside(det, shape):
+    """Centres at least MATCH_TOL inside the volume's faces (at -0.5 and n - 0.5 voxel): a
+    grain whose centre lies closer to a face than the slab fits' own spread may be inside in
+    one run and outside in the other (seen: z = 59.498 whole vs 59.503 chunked, face 59.5)."""
+    c = det.centres
+    n = np.asarray(shape, float)
+    return np.min(np.minimum(c + 0.5, n - 0.5 - c), axis=1) > MATCH_TOL
+
+
 def test_reference_has_the_whole_volume_grains(volume, reference):
     whole = detect(volume, 12.0, blur=1.0, backend="pyfftw")
     a = whole.centres[(whole.flag & FLAG_OUTSIDE) == 0]
     b = reference.centres[(reference.flag & FLAG_OUTSIDE) == 0]
     assert len(reference.info["slabs"]) >= 3
-    assert len(a) == len(b) > 100
-    dist, _ = cKDTree(a).query(b)
-    assert dist.max() < MATCH_TOL
+    # every grain of one run is in the other, within the slab fits' spread
+    assert len(a) > 100 and len(b) > 100
+    assert cKDTree(whole.centres).query(b)[0].max() < MATCH_TOL
+    assert cKDTree(reference.centres).query(a)[0].max() < MATCH_TOL
+    # and a grain clearly inside in one run is inside in the other (only a centre within
+    # that spread of a face may be on either side)
+    for x, y in ((whole, reference), (reference, whole)):
+        sure = _clearly_inside(x, volume.shape)
+        _, j = cKDTree(y.centres).query(x.centres[sure])
+        assert sure.sum() >= len(a) - 3
+        assert not (y.flag[j] & FLAG_OUTSIDE).any()
 
 
 def run_many(volume, scheduler, n, ref, label, backend="pyfftw"):

@@ -9,8 +9,13 @@ Backends
     ``workers = threads``.
 ``"pyfftw"``
     :class:`pyfftw.FFTW` plans on aligned float32/complex64 buffers, planned with
-    ``FFTW_MEASURE`` under a planning time limit, kept in memory per (shape, threads) and
-    persisted as FFTW wisdom in the cache directory, so a shape is planned once per machine.
+    ``FFTW_ESTIMATE`` and kept in memory per (shape, threads). Not ``FFTW_MEASURE``: a
+    measured plan depends on timings, two processes (dask workers, a CLI run and its
+    ``--resume``) may pick different algorithms, and different algorithms round
+    differently (up to 1.6e-2 absolute on a 60 x 76 x 76 transform of values in [0, 1)),
+    which broke the bit-identical results across schedulers under load. The estimated plan
+    is deterministic and measured 1.1-2.2x the measured plan's time (detection spends ~8 %
+    of its time in FFTs).
 ``"auto"`` (default)
     Whichever of the two a one-off measurement on this machine found faster (one forward +
     inverse real transform of a 160^3 float32 volume, best of 3). The choice is cached in
@@ -36,7 +41,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import platform
 import threading
 import time
@@ -54,12 +58,11 @@ BACKENDS = ("scipy", "pyfftw")
 _LOCK = threading.Lock()          # guards _PLANS and planning (FFTW's planner is not reentrant)
 _CHOICE_LOCK = threading.Lock()   # guards the one-off measurement behind default_backend()
 _PLANS: dict = {}  # (shape, threads) -> (forward, inverse, lock held while using their buffers)
-_WISDOM_LOADED = False
 _DEFAULT: str | None = None
 
 
 def cache_dir() -> Path:
-    """Directory for per-machine caches (FFT backend choice, FFTW wisdom)."""
+    """Directory for per-machine caches (the FFT backend choice)."""
     return Path(os.environ.get("XCT2KG_CACHE_DIR", Path.home() / ".cache" / "xct2kg"))
 
 
@@ -87,37 +90,6 @@ def fast_shape(shape) -> tuple[int, ...]:
 
 # --------------------------------------------------------------------------- pyfftw plans
 
-def _wisdom_path() -> Path:
-    return cache_dir() / "fftw_wisdom.pickle"
-
-
-def _load_wisdom():
-    global _WISDOM_LOADED
-    if _WISDOM_LOADED:
-        return
-    _WISDOM_LOADED = True
-    import pyfftw
-
-    try:
-        with open(_wisdom_path(), "rb") as fh:
-            pyfftw.import_wisdom(pickle.load(fh))
-    except (OSError, pickle.PickleError, EOFError, ValueError, TypeError):
-        pass
-
-
-def _save_wisdom():
-    import pyfftw
-
-    from .io import atomic_path
-
-    try:
-        with atomic_path(_wisdom_path()) as tmp:
-            with open(tmp, "wb") as fh:
-                pickle.dump(pyfftw.export_wisdom(), fh)
-    except OSError:  # read-only home: wisdom is only an optimisation
-        pass
-
-
 def _plans(shape, threads):
     """(forward, inverse, lock) pyFFTW plans for a real float32 array of ``shape``.
 
@@ -129,20 +101,16 @@ def _plans(shape, threads):
             return _PLANS[key]
         import pyfftw
 
-        _load_wisdom()
         cshape = tuple(shape[:-1]) + (shape[-1] // 2 + 1,)
         a = pyfftw.empty_aligned(shape, dtype="float32")
         c = pyfftw.empty_aligned(cshape, dtype="complex64")
         axes = tuple(range(len(shape)))
-        t0 = time.perf_counter()
+        # FFTW_ESTIMATE: a deterministic plan (see the module docstring); no wisdom is
+        # loaded, as wisdom from a measured plan would be used in its place
         fwd = pyfftw.FFTW(a, c, axes=axes, direction="FFTW_FORWARD", threads=threads,
-                          flags=("FFTW_MEASURE", "FFTW_DESTROY_INPUT"),
-                          planning_timelimit=2.0)
+                          flags=("FFTW_ESTIMATE", "FFTW_DESTROY_INPUT"))
         inv = pyfftw.FFTW(c, a, axes=axes, direction="FFTW_BACKWARD", threads=threads,
-                          flags=("FFTW_MEASURE", "FFTW_DESTROY_INPUT"),
-                          planning_timelimit=2.0)
-        if time.perf_counter() - t0 > 0.05:  # new planning happened: persist it
-            _save_wisdom()
+                          flags=("FFTW_ESTIMATE", "FFTW_DESTROY_INPUT"))
         if len(_PLANS) > 8:
             _PLANS.pop(next(iter(_PLANS)))
         _PLANS[key] = (fwd, inv, threading.Lock())

@@ -264,11 +264,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     backend : {None, "auto", "scipy", "pyfftw"}, optional
         FFT backend (:mod:`xct2kg.fft`). ``None``/``"auto"`` has a hidden one-off cost: the
         first call on a machine times both backends (one forward + inverse real FFT of a
-        160^3 float32 volume, best of 3, plus pyFFTW planning capped at 2 s per plan) before
+        160^3 float32 volume, best of 3) before
         it correlates anything -- about 2 CPU-s, measured 18 s wall on a 2-core machine
         under load 12 -- and caches the choice per host in
-        ``<cache>/fft_backend.json``. With pyFFTW every new FFT shape is also planned once
-        (up to 2 s per direction; kept as FFTW wisdom). Name a backend, or set
+        ``<cache>/fft_backend.json``. Name a backend, or set
         ``XCT2KG_FFT_BACKEND``, to skip the measurement.
     psf : {"gaussian", "auto", "anisotropic", "learned"}
         Point spread of the model (:func:`~.psf.fit_point_spread`): the isotropic Gaussian;
