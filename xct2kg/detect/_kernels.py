@@ -367,11 +367,14 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
                     S[k, j, i] += w * _lookup_p(tab, inv_step, math.sqrt(r2), wz, R, s)
 
 
-@njit(cache=True, fastmath={"reassoc", "contract", "nsz"})
+@njit(cache=True)
 def _slab_sums(img, S, JR, Js, wmask, z0, z1, b, D, use_mask):
     """The 16 sums of :func:`_model_sums_kernel` over rows z0..z1-1 (``JR``, ``Js`` indexed
-    from z0); masked voxels weigh 0. Reassociated (SIMD): the sums differ from a serial
-    loop in the last bits only (~1e-16 relative), ~3x faster."""
+    from z0); masked voxels weigh 0. Serial order, no ``fastmath``: reassociated (SIMD)
+    sums were ~3x faster here, but numba's freshly compiled and cache-loaded copies of
+    them rounded differently, so a run in a dask worker or a second CLI process (cache
+    loaded) and the first run (compiled) differed in the last bits -- the bit-identical
+    chunked results across schedulers and after ``--resume`` need them serial."""
     n0, n1, n2 = img.shape
     t0 = t1 = t2 = t3 = t4 = t5 = t6 = t7 = t8 = t9 = 0.0
     t10 = t11 = t12 = t13 = t14 = t15 = 0.0
@@ -437,12 +440,13 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmas
     return S, acc.sum(axis=0)
 
 
-@njit(cache=True, fastmath={"reassoc", "contract", "nsz"})
+@njit(cache=True)
 def _gn_row(img, S, wmask, k, j, d2, cx, dz, dy, i0, i1, tab, inv_step, b, D, inner2, outer2,
             use_mask):
     """Centre sums (H 3x3 upper, g) of one row i0..i1 of a grain's shell: the isotropic
-    fast path of :func:`_gn_kernel`. Branch-free and without a conditional load, so it
-    compiles to SIMD (gathers from the table); voxels outside the shell or masked weigh 0."""
+    fast path of :func:`_gn_kernel`. Branch-free and without a conditional load; serial
+    sums (no ``fastmath``: see :func:`_slab_sums`); voxels outside the shell or masked
+    weigh 0."""
     m = tab.shape[1]
     h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
     if use_mask:
@@ -495,7 +499,7 @@ def _gn_row(img, S, wmask, k, j, d2, cx, dz, dy, i0, i1, tab, inv_step, b, D, in
     return h00, h01, h02, h11, h12, h22, g0, g1, g2
 
 
-@njit(cache=True, parallel=True, fastmath={"reassoc", "contract", "nsz"})
+@njit(cache=True, parallel=True)
 def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_res,
                with_r, wmask):
     """Per-grain Gauss-Newton normal equations against the full-model residual.
