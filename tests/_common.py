@@ -83,3 +83,21 @@ def evaluate(det, truth, shape, d):
     return {"missed": r["n_needed"] - r["n_found"], "n_needed": r["n_needed"],
             "false_pos": r["false_pos"], "inner": r["rms3d_inner"], "n_inner": r["n_inner"],
             "band": r["rms3d_band"], "n_band": r["n_band"]}
+
+
+def random_beads_in_tube(rng, radius, height, tries=20000):
+    """Random sequential placement of unit-diameter beads in an upright tube.
+
+    Up to ``tries`` candidate centres, uniform in the tube of ``radius`` (bead diameters)
+    and ``height`` above its floor at z = 0, each kept if it lies a radius inside the wall,
+    floor and top and touches no bead already kept. Returns centres ``(n, 3)`` as
+    (x, y, z) in bead diameters. A small DEM-free bounded packing for scanner tests.
+    """
+    pts = []
+    for _ in range(tries):
+        p = np.r_[rng.uniform(-radius + 0.5, radius - 0.5, 2), rng.uniform(0.5, height - 0.5)]
+        if np.hypot(p[0], p[1]) > radius - 0.5:
+            continue
+        if all(np.sum((p - q) ** 2) >= 1.0 for q in pts):
+            pts.append(p)
+    return np.array(pts)

@@ -18,7 +18,7 @@ from xct2kg.detect.model import sphere_profile
 from xct2kg.detect.noise import (_coupling_functions, derivative_autocorrelation,
                                  neighbour_coupling, residual_autocorrelation)
 
-from ._common import make_case
+from ._common import make_case, random_beads_in_tube
 from .test_psf_container import _tube_scan
 
 #: quoted centre errors within 30 % of the measured ones: the issue's requirement
@@ -139,14 +139,8 @@ def _fan_scan_d20():
 
     rng = np.random.default_rng(7)
     Rt, H = 2.6, 3.4
-    pts = []
-    for _ in range(20000):
-        p = np.r_[rng.uniform(-Rt + 0.5, Rt - 0.5, 2), rng.uniform(0.5, H - 0.5)]
-        if np.hypot(p[0], p[1]) > Rt - 0.5:
-            continue
-        if all(np.sum((p - q) ** 2) >= 1.0 for q in pts):
-            pts.append(p)
-    pk = Packing(np.array(pts), 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H), units="mm",
+    pts = random_beads_in_tube(rng, Rt, H)
+    pk = Packing(pts, 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H), units="mm",
                  diameter=1.0)
     plan = R.plan_render(pk, 20, wall_thickness=0.2, margin=0.6)
     sc = S.Scanner(S.Beam.two_energy(0.01, 3.5), geometry="fan", flux=1e3, gain_error=0.003,

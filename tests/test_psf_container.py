@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from synthetic.score import score_detection
-from tests._common import make_case
+from tests._common import make_case, random_beads_in_tube
 from xct2kg.detect import detect, refine, render_model
 from xct2kg.detect.psf import PointSpread, fit_point_spread, learn_profile, width_ratio
 
@@ -133,14 +133,7 @@ def _tube_scan():
 
     rng = np.random.default_rng(3)
     Rt, H = 3.2, 3.0  # tube radius and fill height, bead diameters
-    pts = []
-    for _ in range(20000):
-        p = np.r_[rng.uniform(-Rt + 0.5, Rt - 0.5, 2), rng.uniform(0.5, H - 0.5)]
-        if np.hypot(p[0], p[1]) > Rt - 0.5:
-            continue
-        if all(np.sum((p - q) ** 2) >= 1.0 for q in pts):
-            pts.append(p)
-    pos = np.array(pts)
+    pos = random_beads_in_tube(rng, Rt, H)
     pk = Packing(pos, 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H), units="mm", diameter=1.0)
     plan = R.plan_render(pk, 10, wall_thickness=0.3, margin=1.0)
     sc = S.Scanner(S.Beam.two_energy(0.02, 3.0), flux=2e3, gain_error=0.003,
