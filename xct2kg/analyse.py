@@ -167,7 +167,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  chunk_slices: int | None = None, scheduler="threads", label=None,
                  container: bool = True, psf: str = "gaussian", voxel_size=None,
                  units: str | None = None, progress: bool = False, cache=None,
-                 resume: bool = False, tile: int | None = None, memory_gib: float = 4.0):
+                 resume: bool = False, tile: int | None = None, memory_gib: float = 4.0,
+                 beam_hardening: str = "off", fbp_filter: str | None = None):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -190,6 +191,12 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         Name of the stack recorded in the packing's metadata (default the path).
     psf : str
         Point spread of the model (see :func:`xct2kg.detect.detect`; whole-volume only).
+    beam_hardening : {"off", "auto", "on"}
+        Beam-hardening correction of a CT scan (see :func:`xct2kg.detect.detect`;
+        whole-volume only).
+    fbp_filter : {"ramp", "shepp-logan", "hann"}, optional
+        The scan's reconstruction filter; default the stack metadata's
+        ``imaging.filter`` where our scanner wrote one, else ``ramp``.
     voxel_size : "dz,dy,dx" or (dz, dy, dx), optional
         Voxel edges in physical units: the stack is resampled to cubic voxels of the
         smallest edge for detection (:mod:`xct2kg.detect.voxels`; ``diameter`` is then in
@@ -271,6 +278,12 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         if progress:
             print(f"detect: resampled to cubic voxels of {h_iso:g} {units}: "
                   f"{'x'.join(map(str, arr.shape))}", file=sys.stderr)
+    if beam_hardening != "off":
+        if chunk_slices:
+            raise InputError("--beam-hardening works on the whole volume; drop "
+                             "--chunk-slices")
+        if fbp_filter is None:
+            fbp_filter = (meta.get("imaging") or {}).get("filter") or "ramp"
     if chunk_slices:
         source = arr
         if scheduler not in ("threads", "synchronous") and meta.get("path") \
@@ -283,7 +296,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                              memory_limit=None if memory_gib is None else memory_gib * 2**30)
     else:
         det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius, psf=psf,
-                     threshold=threshold, backend=backend, progress=progress)
+                     threshold=threshold, backend=backend, progress=progress,
+                     beam_hardening=beam_hardening, fbp_filter=fbp_filter or "ramp")
     crop_zyx = meta.get("crop_zyx")
     pk = det.to_packing(voxel_size=None if vsize else st.voxel_size, metadata={
         "source": {"kind": "xct2kg.detect", "stack": str(name), "crop_zyx": crop_zyx,
@@ -354,7 +368,8 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             laguerre: bool = False, n_boot: int = 1000, seed: int = 0, out=None,
             label=None, psf: str = "gaussian", container: bool = True, voxel_size=None,
             units: str | None = None, progress: bool = False, tile: int | None = None,
-            memory_gib: float = 4.0) -> Analysis:
+            memory_gib: float = 4.0, beam_hardening: str = "off",
+            fbp_filter: str | None = None) -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
 
     Parameters
@@ -363,7 +378,7 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     diameter : float or "auto"
         Bead diameter, voxels.
     crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container,
-    voxel_size, units, tile, memory_gib :
+    voxel_size, units, tile, memory_gib, beam_hardening, fbp_filter :
         See :func:`detect_stack`.
     margin : float, optional
         Leave out cells within this many diameters of the domain's boundary (the volume
@@ -405,7 +420,8 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
                            threshold=threshold, backend=backend, chunk_slices=chunk_slices,
                            scheduler=scheduler, label=label, psf=psf, container=container,
                            voxel_size=voxel_size, units=units, progress=progress,
-                           tile=tile, memory_gib=memory_gib)
+                           tile=tile, memory_gib=memory_gib, beam_hardening=beam_hardening,
+                           fbp_filter=fbp_filter)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
     from .detect.radii import laguerre_decision

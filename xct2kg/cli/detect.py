@@ -31,6 +31,13 @@ def add_common(p):
                         "measure the z/in-plane blur ratio and refit if it is not 1; "
                         "anisotropic = always; learned = the edge profile learned from the "
                         "data (FBP overshoot)")
+    p.add_argument("--beam-hardening", choices=("off", "auto", "on"), default="off",
+                   help="CT scans: correct beam-hardening streaks and cupping from the fitted "
+                        "grains (slice-wise FBP of parallel or rebinned fan rays assumed); "
+                        "auto = only where the fit's residual shows them")
+    p.add_argument("--fbp-filter", choices=("ramp", "shepp-logan", "hann"), default=None,
+                   help="the scan's reconstruction filter, for --beam-hardening (default: "
+                        "the stack's metadata where our scanner wrote it, else ramp)")
     p.add_argument("--voxel-size", metavar="DZ,DY,DX",
                    help="voxel edges in mm (or --voxel-units): anisotropic voxels are "
                         "resampled to cubic ones of the smallest edge (--diameter in those "
@@ -118,6 +125,7 @@ def run(args) -> int:
         vol = read_volume(args.stack, args.crop, lazy=bool(args.chunk_slices))
         det, pk = detect_stack(vol, args.diameter, blur=args.blur, fit_radius=args.fit_radius,
                                psf=args.psf, container=not args.no_container,
+                               beam_hardening=args.beam_hardening, fbp_filter=args.fbp_filter,
                                voxel_size=args.voxel_size, units=args.voxel_units,
                                threshold=args.threshold,
                                backend=None if args.fft == "auto" else args.fft,

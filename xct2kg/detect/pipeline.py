@@ -219,7 +219,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
-           correlated_noise: bool = True, progress: bool = False) -> Detection:
+           correlated_noise: bool = True, beam_hardening: str = "off",
+           fbp_filter: str = "ramp", progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -275,6 +276,17 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         refits with an anisotropic Gaussian where it differs from 1; ``anisotropic`` always
         does; ``learned`` refits with the tabulated edge profile learned from the data (FBP
         overshoot, filter blur). ``info["psf"]`` describes the result.
+    beam_hardening : {"off", "auto", "on"}
+        Correct beam-hardening streaks and cupping of a CT scan from the fitted model
+        (:mod:`~.beamhardening`: the basis images ``FBP(P^2)``, ``FBP(P^3)`` of the grains'
+        path lengths, fitted to the residual, subtracted, refitted). ``auto`` applies it
+        when a coefficient is significant (4 jackknife standard errors) and the streaks
+        reach 1.5 % of the contrast; ``on`` always. Assumes slice-wise FBP of parallel (or
+        rebinned fan) rays about the centre of the field of view. ``info["beam_hardening"]``
+        holds the coefficients. About doubles the cost on a CT scan (one projection and two
+        FBPs per slice).
+    fbp_filter : {"ramp", "shepp-logan", "hann"}
+        The filter the scan was reconstructed with (for ``beam_hardening``).
     correlated_noise : bool
         Scale the white-noise centre errors by the effect of the residual's measured
         autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
@@ -313,6 +325,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             print(f"detect: {msg} ({time.perf_counter() - t_start:.1f} s)", file=sys.stderr)
 
     validate_volume(volume, diameter)
+    if beam_hardening not in ("off", "auto", "on"):
+        raise InputError(f"beam hardening must be off, auto or on, got {beam_hardening!r}")
+    from .beamhardening import FILTERS
+    if fbp_filter not in FILTERS:
+        raise InputError(f"FBP filter must be one of {sorted(FILTERS)}, got {fbp_filter!r}")
     per_grain, fit_radius = fit_radius, False  # per-grain radii after the common fit (.radii)
     auto = isinstance(diameter, str) and diameter == "auto"
     blur0 = 1.0 if blur is None else float(blur)
@@ -434,11 +451,21 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
     flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
-    if level_drift and fit.alive.any() and not fit.diverged:
+    S = None
+    if beam_hardening != "off" and fit.alive.any() and not fit.diverged:
+        from .beamhardening import correct_beam_hardening
+
+        t0b = time.perf_counter()
         S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
+        info["beam_hardening"] = correct_beam_hardening(
+            norm, S, fit, excl, outside, mode=beam_hardening,
+            filt=fbp_filter, log=log, progress=progress)
+        times["beam_hardening"] = time.perf_counter() - t0b
+    if level_drift and fit.alive.any() and not fit.diverged:
+        if S is None:
+            S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
         field = level_field(norm, S, excl, suspect=bad, block=max(16.0, 4.0 * float(
             np.median(fit.radii[fit.alive]))))
-        del S
         if field is not None:
             quality["level_spread"] = field["spread"]
             # the grain level carries the drift (cupping scales the attenuation); the void
@@ -450,7 +477,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                 apply_level_field(norm, field, outside)
                 info["levels_flattened"] = True
                 flat_b, flat_a = field["mean"]
-    del bad
+    del bad, S
     keep = fit.alive
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))

@@ -1,0 +1,144 @@
+"""Beam-hardening correction of CT scans from the fitted grains (issue 12).
+
+The basis images ``FBP(P^k)`` of the model's path lengths are checked against the model
+itself (``FBP(P)`` is the model again: the geometry and the scale are right), the least
+squares against a volume built with known coefficients, and the whole detector against the
+truth of simulated scans (:mod:`synthetic.scanner`) with and without a polychromatic beam.
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from xct2kg.detect import detect
+from xct2kg.detect.beamhardening import (MIN_STREAKS, basis_images, fit_beam_hardening)
+from xct2kg.detect.model import render_model
+from xct2kg.errors import InputError
+
+from ._common import make_case, random_beads_in_tube
+
+#: FBP(FP(S)) with a ramp filter against S, inside the circle, RMS in units of the
+#: contrast: measured 0.021 (astra's linear projector and FBP round the edges and lose
+#: 1.7 % of the scale); the same with the model shifted by one voxel gives 0.098
+TOL_REPROJECT = 0.03
+#: recovered coefficients of a volume built from known ones, relative: white noise of 3 %
+#: of the contrast over 4 10^4 voxels
+TOL_COEF = 0.05
+#: the correction must cut the centre RMS of the hardened scan by at least 15 %
+#: (measured 28 %: 0.0107 -> 0.0077 d; small_d12 0.0057 -> 0.0042 d, pour_d12 0.0059 ->
+#: 0.0039 d with --psf anisotropic)
+MIN_GAIN = 0.15
+
+
+def _rms(det, truth, d):
+    c = det.centres[det.inside]
+    dist, idx = cKDTree(c).query(truth)
+    face = np.minimum(truth + 0.5, np.array(det.shape) - 0.5 - truth).min(axis=1)
+    m = (dist < 0.25 * d) & (face >= 0.5 * d)
+    return float(np.sqrt(((c[idx] - truth)[m] ** 2).sum(axis=1).mean()) / d), int(m.sum())
+
+
+def _disc_model(ny, nx, cy, cx, r_fov):
+    """Three balls in a slab and the outside of a circle centred at (cy, cx)."""
+    cen = np.array([[3.0, cy + 6.3, cx - 9.1], [4.0, cy - 8.2, cx + 2.4],
+                    [3.5, cy + 1.1, cx + 12.7]])
+    S = render_model((8, ny, nx), cen, 7.0, 0.6)
+    yy, xx = np.mgrid[:ny, :nx]
+    outside = np.broadcast_to((yy - cy) ** 2 + (xx - cx) ** 2 > r_fov ** 2, S.shape).copy()
+    return S, outside
+
+
+@pytest.mark.parametrize("cy, cx", [(31.5, 31.5), (29.0, 33.0)])
+def test_fbp_of_the_path_is_the_model(cy, cx):
+    """Power 1 with the ramp filter reconstructs the model: the circle's centre is the
+    rotation axis (centred and off-centre circles) and ``P`` is in units of 2 R."""
+    S, outside = _disc_model(64, 66, cy, cx, 27.0)
+    B = basis_images(S, outside, filt="ramp", powers=(1,))[0]
+    R = np.sqrt((~outside[0]).sum() / np.pi) + 0.5
+    inside = ~outside
+    err = B[inside] * (2 * R) - S[inside]
+    assert np.sqrt(np.mean(err ** 2)) < TOL_REPROJECT
+    assert (B[outside] == 0).all()
+
+
+def test_coefficients_recovered_from_a_known_volume():
+    """A slab of balls on a grid in a circle, plus known multiples of the basis (the sizes
+    measured on small_d12) and white noise: the least squares returns them."""
+    g = np.arange(-24.0, 25.0, 12.0)
+    zz, yy, xx = np.meshgrid([3.0, 9.0], g, g, indexing="ij")
+    cen = np.c_[zz.ravel(), yy.ravel() + 31.5, xx.ravel() + 31.5]
+    cen = cen[np.hypot(cen[:, 1] - 31.5, cen[:, 2] - 31.5) < 26.0]
+    S = render_model((12, 64, 64), cen, 5.5, 0.8)
+    yy, xx = np.mgrid[:64, :64]
+    outside = np.broadcast_to(np.hypot(yy - 31.5, xx - 31.5) > 31.5, S.shape).copy()
+    B = basis_images(S, outside, filt="hann")
+    truth = np.array([-60.0, 15.0])
+    rng = np.random.default_rng(4)
+    norm = (0.02 + 0.97 * S + truth[0] * B[0] + truth[1] * B[1]
+            + rng.normal(0.0, 0.03, S.shape)).astype(np.float32)
+    res = fit_beam_hardening(norm, S, (0.0, 1.0), B, ~outside, n_blocks=4)
+    print(f"\ncoefficients {res['coefficients']} +- {res['std']}")
+    assert np.asarray(res["coefficients"]) == pytest.approx(truth, rel=TOL_COEF)
+    assert res["level_terms"] == pytest.approx([0.02, -0.03], abs=0.005)
+    assert min(res["significance"]) > 5
+
+
+def _tube(hardening: bool):
+    """Random beads (d = 10 voxels) in a PMMA tube of 9 d with a floor, parallel beam, gain
+    errors, Poisson photons, detector blur, Hann FBP; two-energy or monochromatic beam."""
+    from synthetic import render as R
+    from synthetic import scanner as S
+    from xct2kg.packing import Cylinder, Packing
+
+    rng = np.random.default_rng(3)
+    Rt, H = 4.5, 3.0
+    pk = Packing(random_beads_in_tube(rng, Rt, H), 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H),
+                 units="mm", diameter=1.0)
+    plan = R.plan_render(pk, 10, wall_thickness=0.3, margin=1.0)
+    beam = S.Beam.two_energy(0.03, 3.5) if hardening else S.Beam.monochromatic(0.03, 0.012)
+    sc = S.Scanner(beam, flux=2e3, gain_error=0.003, detector_blur=0.5, filter="hann")
+    return S.scan(plan, sc, seed=5), np.asarray(plan.truth_xyz)[:, ::-1]
+
+
+def test_correction_on_a_hardened_scan_and_none_without_hardening():
+    d = 10.0
+    vol, truth = _tube(True)
+    off = detect(vol, d)
+    cor = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
+    bh = cor.info["beam_hardening"]
+    rms_off, n = _rms(off, truth, d)
+    rms_cor, n2 = _rms(cor, truth, d)
+    print(f"\nhardened tube ({n} beads): RMS {rms_off:.5f} -> {rms_cor:.5f} d, "
+          f"coefficients {bh['coefficients']}, significance {bh['significance']}, "
+          f"streaks {bh['rms_streaks']:.4f}")
+    assert n == n2 == len(truth)
+    assert bh["applied"] and bh["rms_streaks"] > 2 * MIN_STREAKS
+    assert rms_cor < (1.0 - MIN_GAIN) * rms_off
+    # the same phantom, monochromatic beam: auto leaves it alone, the centres unchanged
+    vol, truth = _tube(False)
+    off = detect(vol, d)
+    auto = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
+    bh = auto.info["beam_hardening"]
+    print(f"monochromatic: streaks {bh['rms_streaks']:.4f}, coefficients "
+          f"{bh['coefficients']}")
+    assert not bh["applied"] and bh["rms_streaks"] < 0.7 * MIN_STREAKS
+    assert np.array_equal(auto.centres, off.centres)
+
+
+def test_ordinary_render_is_left_alone():
+    """No reconstruction circle, no beam: the streak part stays far below the threshold."""
+    d = 12.0
+    vol, truth = make_case(72, d, 1.0, 10.0, seed=3)
+    det = detect(vol, d, beam_hardening="auto")
+    bh = det.info["beam_hardening"]
+    print(f"\nrender: streaks {bh['rms_streaks']:.4f}, coefficients {bh['coefficients']}")
+    assert not bh["applied"] and bh["rms_streaks"] < 0.5 * MIN_STREAKS
+
+
+def test_bad_options_are_input_errors():
+    vol = np.zeros((20, 20, 20), np.float32)
+    vol[5:15, 5:15, 5:15] = 1.0
+    with pytest.raises(InputError, match="beam hardening"):
+        detect(vol, 6.0, beam_hardening="yes")
+    with pytest.raises(InputError, match="FBP filter"):
+        detect(vol, 6.0, beam_hardening="on", fbp_filter="cosine")

@@ -1,0 +1,321 @@
+"""Image-domain beam-hardening correction from the fitted grain model (streaks, cupping).
+
+A polychromatic beam makes the measured line integral a non-linear function of the path
+length ``P`` through the grains, ``p(P) = mu P - c2 P^2 + c3 P^3 - ...``; filtered back
+projection (FBP) is linear, so the reconstruction is the ideal image plus
+``sum_k c_k FBP(P^k)``: dark streaks between dense grains and cupping. As in the empirical
+beam-hardening correction (EBHC, Kyriakou et al., Med. Phys. 37, 5179, 2010) and the
+Joseph-Spital post-reconstruction correction, the basis images ``B_k = FBP(P^k)`` are built
+from a segmentation -- here the detector's own fitted sphere model ``S`` (0 void, 1 grain),
+forward-projected slice by slice -- and their coefficients are fitted by linear least
+squares to the fit's residual (no tuning constants, no spectrum).
+
+What it assumes (say so to a user):
+
+- each z slice was reconstructed on its own by FBP from parallel rays over 180 deg (parallel
+  beam, or fan beam rebinned to parallel rays; not cone-beam FDK), with the rotation axis at
+  the centre of the reconstruction circle (the field of view the detector found; without
+  one, the centre of the slice);
+- the filter is known (``ramp``, ``shepp-logan`` or ``hann``, as astra-toolbox defines them;
+  our scanner writes it into the stack's metadata);
+- the grains are the one strongly hardening material (a light container adds a small
+  unmodelled part; its voxels are left out of the fit through ``exclude``);
+- grey values are linear in the reconstructed attenuation (no windowing that clips).
+
+Lengths in voxels; basis images in normalised grey units (void 0, grain 1) per unit
+coefficient, the path ``P`` in units of the slice's field-of-view diameter.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["FILTERS", "BeamHardening", "fit_beam_hardening", "basis_images"]
+
+#: FBP filters, named as the CLI names them -> astra-toolbox's names
+FILTERS = {"ramp": "ram-lak", "shepp-logan": "shepp-logan", "hann": "hann"}
+#: powers of the path length in the basis (P^2 and P^3: the Taylor terms of the
+#: polychromatic log transmission after the linear one)
+POWERS = (2, 3)
+#: ``"auto"`` applies the correction when a coefficient is significant (over its z-block
+#: jackknife standard error: 4, p < 1e-4 two-sided) and the streaks are large: their RMS
+#: (the correction's part that grey levels cannot take, in units of the contrast) above
+#: MIN_STREAKS, the level of drift the detector flattens (``detect(drift_min=0.015)``).
+#: Measured: 0.035 on small_d12 (two-energy beam, hardening 3.5), 0.0056 on the same
+#: phantom scanned monochromatic, noise-free with a ramp filter (where the basis takes
+#: model errors of the FBP, significant but not hardening, and applying it costs 6 %)
+MIN_SIGNIFICANCE = 4.0
+MIN_STREAKS = 0.015
+#: trial widths (voxels) of the spheres whose path lengths make the basis
+#: the fit uses voxels where the model is flat: S above CORE (grain) or below 1 - CORE
+CORE = 0.98
+WIDTHS = (0.3, 0.45, 0.6, 0.75, 0.9, 1.05)
+
+
+class BeamHardening(dict):
+    """The fitted correction (a dict, JSON-ready): ``coefficients`` of the basis images
+    ``FBP(P^k)`` for ``powers`` k, their ``std`` (z-block jackknife) and ``significance``
+    (``|c| / std``), ``level_terms`` (the constant and ``S`` coefficients, not subtracted),
+    ``rms_streaks`` (RMS of the correction's part orthogonal to the grey levels),
+    ``rms_residual_before`` and ``rms_fit`` (the residual before and after the whole
+    least-squares fit), all over the ``n_voxels`` fit voxels in units of the contrast;
+    ``applied``, ``mode``, ``filter``."""
+
+
+def _circle(outside_slice, shape):
+    """Centre (y, x) and radius (voxels) of the field of view of one slice."""
+    ny, nx = shape
+    if outside_slice is None or not outside_slice.any():
+        return (ny - 1) / 2.0, (nx - 1) / 2.0, 0.5 * math.hypot(ny, nx)
+    yy, xx = np.nonzero(~outside_slice)
+    if yy.size == 0:
+        return (ny - 1) / 2.0, (nx - 1) / 2.0, 0.0
+    return float(yy.mean()), float(xx.mean()), math.sqrt(yy.size / math.pi) + 0.5
+
+
+class _Projector:
+    """astra-toolbox CPU parallel-beam projector and FBP on an ``m x m`` square."""
+
+    def __init__(self, m, filt):
+        import astra
+
+        self._a = astra
+        self.m = m
+        n_angles = 2 * int(math.ceil(math.pi / 4.0 * m))  # the scanner's default count
+        ang = np.linspace(0.0, np.pi, n_angles, endpoint=False)
+        vg = astra.create_vol_geom(m, m)
+        pg = astra.create_proj_geom("parallel", 1.0, m, ang)
+        self._pid = astra.create_projector("linear", pg, vg)
+        self._vol = astra.data2d.create("-vol", vg, 0.0)
+        self._sino = astra.data2d.create("-sino", pg, 0.0)
+        self._rec = astra.data2d.create("-vol", vg, 0.0)
+        cfg = astra.astra_dict("FP")
+        cfg.update(ProjectorId=self._pid, ProjectionDataId=self._sino, VolumeDataId=self._vol)
+        self._fp = astra.algorithm.create(cfg)
+        cfg = astra.astra_dict("FBP")
+        cfg.update(ProjectorId=self._pid, ProjectionDataId=self._sino,
+                   ReconstructionDataId=self._rec, FilterType=FILTERS[filt])
+        self._fbp = astra.algorithm.create(cfg)
+
+    def project(self, img):
+        self._a.data2d.store(self._vol, img)
+        self._a.algorithm.run(self._fp)
+        return self._a.data2d.get(self._sino)
+
+    def fbp(self, sino):
+        self._a.data2d.store(self._sino, np.ascontiguousarray(sino, np.float32))
+        self._a.algorithm.run(self._fbp)
+        return self._a.data2d.get(self._rec)
+
+    def close(self):
+        a = self._a
+        a.algorithm.delete([self._fp, self._fbp])
+        a.data2d.delete([self._vol, self._sino, self._rec])
+        a.projector.delete(self._pid)
+
+
+def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progress=False):
+    """``FBP(P^k)`` of the model's path lengths ``P``, slice by slice.
+
+    Parameters
+    ----------
+    model : (nz, ny, nx) float32
+        Grain indicator (the fitted sphere sum ``S``, 0 void, 1 grain).
+    outside : (nz, ny, nx) bool, optional
+        Outside the reconstruction circle: the model is cut to the circle before projecting
+        and the basis images are 0 there. Its middle slice gives the circle (centre = the
+        rotation axis); without it the axis is the slice centre and the whole slice is used.
+    filt : {"ramp", "shepp-logan", "hann"}
+    powers : tuple of int, optional
+        Default :data:`POWERS`.
+    progress : bool
+        A progress bar (tqdm) on stderr.
+
+    Returns
+    -------
+    (len(powers), nz, ny, nx) float32
+        Basis images; the path ``P`` is in units of the field-of-view diameter ``2 R``.
+    """
+    from tqdm import tqdm
+
+    if filt not in FILTERS:
+        from ..errors import InputError
+        raise InputError(f"FBP filter must be one of {sorted(FILTERS)}, got {filt!r}")
+    powers = POWERS if powers is None else tuple(powers)
+    nz, ny, nx = model.shape
+    out = np.zeros((len(powers), nz, ny, nx), np.float32)
+    cy, cx, R = _circle(None if outside is None else outside[nz // 2], (ny, nx))
+    # an m x m square centred on the axis (astra's rotation axis is its centre): exact for
+    # the axis at a voxel centre or corner; a y/x half-voxel mismatch is rounded in x
+    m = 2 * int(math.ceil(R)) + 3
+    c2y = int(round(2 * cy))
+    if (c2y - (m - 1)) % 2:
+        m += 1
+    oy = (c2y - (m - 1)) // 2
+    ox = int(round(cx - (m - 1) / 2.0))
+    sy0, sy1 = max(0, oy), min(ny, oy + m)
+    sx0, sx1 = max(0, ox), min(nx, ox + m)
+    win = (slice(sy0 - oy, sy1 - oy), slice(sx0 - ox, sx1 - ox))
+    proj = _Projector(m, filt)
+    sq = np.zeros((m, m), np.float32)
+    scale = np.float32(1.0 / (2.0 * R))
+    try:
+        for z in tqdm(range(nz), desc="beam hardening", unit="slice", disable=not progress,
+                      leave=False):
+            sl = np.array(model[z], np.float32)
+            if outside is not None:
+                sl[outside[z]] = 0.0
+            if not sl.any():
+                continue
+            sq[win] = sl[sy0:sy1, sx0:sx1]
+            P = proj.project(sq) * scale
+            for i, k in enumerate(powers):
+                out[i, z, sy0:sy1, sx0:sx1] = proj.fbp(P ** k)[win]
+            if outside is not None:
+                out[:, z][:, outside[z]] = 0.0
+    finally:
+        proj.close()
+    return out
+
+
+def fit_beam_hardening(norm, model, levels, basis, use, *, n_blocks: int = 8):
+    """Coefficients of the basis images in the residual ``norm - (b + (a - b) S)``.
+
+    Linear least squares over the voxels ``use`` of ``r ~ c0 + c1 S + sum_k c_k B_k`` (the
+    constant and ``S`` take what the grey levels of the fit did not), accumulated slice by
+    slice; standard errors by the jackknife over ``n_blocks`` z blocks (the residual is
+    correlated within and across slices, so white-noise errors would be too small).
+
+    Parameters
+    ----------
+    norm, model : (nz, ny, nx) float32
+        Normalised volume and the fitted sphere sum ``S``.
+    levels : (b, a)
+        Void and grain levels of the fit (normalised units).
+    basis : (K, nz, ny, nx) float32
+        :func:`basis_images`.
+    use : (nz, ny, nx) bool
+        Voxels to fit (inside the field of view, not an unmodelled phase).
+
+    Returns
+    -------
+    BeamHardening
+        ``coefficients`` (K,), ``std`` (K,), ``significance`` (K,) = ``|c| / std``.
+    """
+    b, a = levels
+    K = basis.shape[0]
+    nz = norm.shape[0]
+    edges = np.linspace(0, nz, n_blocks + 1).round().astype(int)
+    XtX = np.zeros((n_blocks, K + 2, K + 2))
+    Xty = np.zeros((n_blocks, K + 2))
+    yy = np.zeros(n_blocks)
+    nvox = np.zeros(n_blocks)
+    for j in range(n_blocks):
+        for z in range(edges[j], edges[j + 1]):
+            u = use[z]
+            if not u.any():
+                continue
+            s = model[z][u].astype(np.float64)
+            r = norm[z][u].astype(np.float64) - (b + (a - b) * s)
+            X = np.empty((s.size, K + 2))
+            X[:, 0] = 1.0
+            X[:, 1] = s
+            for k in range(K):
+                X[:, 2 + k] = basis[k, z][u]
+            XtX[j] += X.T @ X
+            Xty[j] += X.T @ r
+            yy[j] += r @ r
+            nvox[j] += s.size
+    tot_A, tot_b = XtX.sum(0), Xty.sum(0)
+    coef = np.linalg.lstsq(tot_A, tot_b, rcond=None)[0]
+    live = nvox > 0
+    jk = np.array([np.linalg.lstsq(tot_A - XtX[j], tot_b - Xty[j], rcond=None)[0]
+                   for j in np.flatnonzero(live)])
+    nb = jk.shape[0]
+    std = np.sqrt((nb - 1) / nb * ((jk - jk.mean(0)) ** 2).sum(0)) if nb > 1 else \
+        np.full(K + 2, np.inf)
+    n = max(nvox.sum(), 1.0)
+    rss_before = yy.sum()
+    rss_fit = rss_before - coef @ tot_b  # after the whole least-squares fit
+    # what the correction changes beyond the grey levels: its part orthogonal to (1, S)
+    A_ll, A_lb, A_bb = tot_A[:2, :2], tot_A[:2, 2:], tot_A[2:, 2:]
+    schur = A_bb - A_lb.T @ np.linalg.solve(A_ll, A_lb)
+    streaks = math.sqrt(max(float(coef[2:] @ schur @ coef[2:]), 0.0) / n)
+    sig = np.abs(coef[2:]) / np.maximum(std[2:], 1e-300)
+    return BeamHardening(
+        coefficients=coef[2:].tolist(), std=std[2:].tolist(), significance=sig.tolist(),
+        level_terms=coef[:2].tolist(),
+        rms_residual_before=math.sqrt(rss_before / n),
+        rms_fit=math.sqrt(max(rss_fit, 0.0) / n), rms_streaks=streaks, n_voxels=int(n))
+
+
+def apply_beam_hardening(norm, basis, coefficients):
+    """Subtract ``sum_k c_k B_k`` from ``norm`` in place, slice by slice (no full-volume
+    temporary)."""
+    c = [np.float32(v) for v in coefficients]
+    for z in range(norm.shape[0]):
+        for k, ck in enumerate(c):
+            norm[z] -= ck * basis[k, z]
+    return norm
+
+
+def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "auto",
+                           filt: str = "ramp", log=None, progress=False):
+    """Fit the beam-hardening basis to the residual of a fit and subtract it from ``norm``
+    (in place) when ``mode`` is ``"on"``, or ``"auto"`` and some coefficient is significant
+    (:data:`MIN_SIGNIFICANCE` jackknife standard errors) and the streaks' RMS reaches
+    :data:`MIN_STREAKS` of the contrast.
+
+    The path lengths are those of the fit's own model ``S`` (the spheres at the fitted
+    width). Measured on small_d12 (d = 12, Hann): sharper spheres (width 0.6 voxel, closer
+    to the blur before the log) correlate better with the true hardening image (0.96 against
+    0.89 after removing the grey levels) but give the same centre errors (0.0043 against
+    0.0042 d), and the residual cannot tell the widths apart (within 0.5 %), so no width
+    is fitted.
+
+    Parameters
+    ----------
+    norm : (nz, ny, nx) float32
+        Normalised volume (corrected in place).
+    model : (nz, ny, nx) float32
+        The fit's sphere sum ``S`` (levels 0, 1).
+    fit : :class:`~xct2kg.detect.fit.Fit`
+        The fit (centres, radii, width, levels).
+    exclude : (nz, ny, nx) bool or None
+        Voxels the fit leaves out (outside the field of view, unmodelled phases).
+    outside : (nz, ny, nx) bool or None
+        Outside the reconstruction circle.
+    mode : {"auto", "on"}
+    filt : {"ramp", "shepp-logan", "hann"}
+        The filter the scan was reconstructed with.
+
+    Returns
+    -------
+    BeamHardening
+        With ``applied``.
+    """
+    levels = (fit.void, fit.grain)
+    # grain cores and open void only: at the grains' edges the residual is dominated by the
+    # model's point spread (FBP overshoot), which the basis must not absorb
+    use = (model > CORE) | (model < 1.0 - CORE)
+    if exclude is not None:
+        use &= ~exclude
+    basis = basis_images(model, outside, filt=filt, progress=progress)
+    res = fit_beam_hardening(norm, model, levels, basis, use)
+    res.update(powers=list(POWERS), filter=filt, mode=mode, min_significance=MIN_SIGNIFICANCE)
+    res["min_streaks"] = MIN_STREAKS
+    apply = mode == "on" or (mode == "auto" and max(res["significance"]) >= MIN_SIGNIFICANCE
+                             and res["rms_streaks"] >= MIN_STREAKS)
+    res["applied"] = bool(apply)
+    if apply:
+        apply_beam_hardening(norm, basis, res["coefficients"])
+    if log is not None:
+        log("beam hardening: coefficients {} (significance {}), streaks {:.4f} of the "
+            "contrast, residual RMS {:.4f} -> {:.4f}: {}".format(
+                np.round(res["coefficients"], 3).tolist(),
+                np.round(res["significance"], 1).tolist(), res["rms_streaks"],
+                res["rms_residual_before"], res["rms_fit"],
+                "corrected" if apply else "not applied"))
+    return res
