@@ -111,9 +111,14 @@ def test_correction_on_a_hardened_scan_and_none_without_hardening():
     print(f"\nhardened tube ({n} beads): RMS {rms_off:.5f} -> {rms_cor:.5f} d, "
           f"coefficients {bh['coefficients']}, significance {bh['significance']}, "
           f"streaks {bh['rms_streaks']:.4f}")
+    print(f"diameter {off.diameter:.4f} +- {off.diameter_std:.4f} -> {cor.diameter:.4f} +- "
+          f"{cor.diameter_std:.4f} (shift {bh['diameter_shift']:+.4f})")
     assert n == n2 == len(truth)
     assert bh["applied"] and bh["rms_streaks"] > 2 * MIN_STREAKS
     assert rms_cor < (1.0 - MIN_GAIN) * rms_off
+    # the quoted diameter error holds the correction's systematic
+    assert cor.diameter_std >= abs(bh["diameter_shift"]) > 0
+    assert abs(cor.diameter - d) < 2.0 * cor.diameter_std
     # the same phantom, monochromatic beam: auto leaves it alone, the centres unchanged
     vol, truth = _tube(False)
     off = detect(vol, d)

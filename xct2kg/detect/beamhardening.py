@@ -135,8 +135,9 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
 
     Returns
     -------
-    (len(powers), nz, ny, nx) float32
-        Basis images; the path ``P`` is in units of the field-of-view diameter ``2 R``.
+    list of (nz, ny, nx) float32
+        Basis images, one per power; the path ``P`` is in units of the field-of-view
+        diameter ``2 R``.
     """
     from tqdm import tqdm
 
@@ -145,7 +146,7 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
         raise InputError(f"FBP filter must be one of {sorted(FILTERS)}, got {filt!r}")
     powers = POWERS if powers is None else tuple(powers)
     nz, ny, nx = model.shape
-    out = np.zeros((len(powers), nz, ny, nx), np.float32)
+    out = [np.zeros((nz, ny, nx), np.float32) for _ in powers]
     cy, cx, R = _circle(None if outside is None else outside[nz // 2], (ny, nx))
     # an m x m square centred on the axis (astra's rotation axis is its centre): exact for
     # the axis at a voxel centre or corner; a y/x half-voxel mismatch is rounded in x
@@ -172,9 +173,9 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
             sq[win] = sl[sy0:sy1, sx0:sx1]
             P = proj.project(sq) * scale
             for i, k in enumerate(powers):
-                out[i, z, sy0:sy1, sx0:sx1] = proj.fbp(P ** k)[win]
-            if outside is not None:
-                out[:, z][:, outside[z]] = 0.0
+                out[i][z, sy0:sy1, sx0:sx1] = proj.fbp(P ** k)[win]
+                if outside is not None:
+                    out[i][z][outside[z]] = 0.0
     finally:
         proj.close()
     return out
@@ -194,7 +195,7 @@ def fit_beam_hardening(norm, model, levels, basis, use, *, n_blocks: int = 8):
         Normalised volume and the fitted sphere sum ``S``.
     levels : (b, a)
         Void and grain levels of the fit (normalised units).
-    basis : (K, nz, ny, nx) float32
+    basis : list of K (nz, ny, nx) float32
         :func:`basis_images`.
     use : (nz, ny, nx) bool
         Voxels to fit (inside the field of view, not an unmodelled phase).
@@ -205,7 +206,7 @@ def fit_beam_hardening(norm, model, levels, basis, use, *, n_blocks: int = 8):
         ``coefficients`` (K,), ``std`` (K,), ``significance`` (K,) = ``|c| / std``.
     """
     b, a = levels
-    K = basis.shape[0]
+    K = len(basis)
     nz = norm.shape[0]
     edges = np.linspace(0, nz, n_blocks + 1).round().astype(int)
     XtX = np.zeros((n_blocks, K + 2, K + 2))
@@ -223,7 +224,7 @@ def fit_beam_hardening(norm, model, levels, basis, use, *, n_blocks: int = 8):
             X[:, 0] = 1.0
             X[:, 1] = s
             for k in range(K):
-                X[:, 2 + k] = basis[k, z][u]
+                X[:, 2 + k] = basis[k][z][u]
             XtX[j] += X.T @ X
             Xty[j] += X.T @ r
             yy[j] += r @ r
@@ -251,14 +252,14 @@ def fit_beam_hardening(norm, model, levels, basis, use, *, n_blocks: int = 8):
         rms_fit=math.sqrt(max(rss_fit, 0.0) / n), rms_streaks=streaks, n_voxels=int(n))
 
 
-def apply_beam_hardening(norm, basis, coefficients):
-    """Subtract ``sum_k c_k B_k`` from ``norm`` in place, slice by slice (no full-volume
-    temporary)."""
-    c = [np.float32(v) for v in coefficients]
-    for z in range(norm.shape[0]):
-        for k, ck in enumerate(c):
-            norm[z] -= ck * basis[k, z]
-    return norm
+def correction_image(basis, coefficients):
+    """``sum_k c_k B_k`` as float32, built in the first basis image's memory (which it
+    overwrites); ``basis`` is a list of images."""
+    out = basis[0]
+    out *= np.float32(coefficients[0])
+    for k in range(1, len(coefficients)):
+        out += np.float32(coefficients[k]) * basis[k]
+    return out
 
 
 def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "auto",
@@ -293,8 +294,10 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
 
     Returns
     -------
-    BeamHardening
+    info : BeamHardening
         With ``applied``.
+    correction : (nz, ny, nx) float32 or None
+        The image subtracted from ``norm`` (None where not applied).
     """
     levels = (fit.void, fit.grain)
     # grain cores and open void only: at the grains' edges the residual is dominated by the
@@ -309,8 +312,11 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
     apply = mode == "on" or (mode == "auto" and max(res["significance"]) >= MIN_SIGNIFICANCE
                              and res["rms_streaks"] >= MIN_STREAKS)
     res["applied"] = bool(apply)
+    corr = None
     if apply:
-        apply_beam_hardening(norm, basis, res["coefficients"])
+        corr = correction_image(basis, res["coefficients"])
+        norm -= corr
+    del basis
     if log is not None:
         log("beam hardening: coefficients {} (significance {}), streaks {:.4f} of the "
             "contrast, residual RMS {:.4f} -> {:.4f}: {}".format(
@@ -318,4 +324,4 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
                 np.round(res["significance"], 1).tolist(), res["rms_streaks"],
                 res["rms_residual_before"], res["rms_fit"],
                 "corrected" if apply else "not applied"))
-    return res
+    return res, corr

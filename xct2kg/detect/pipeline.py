@@ -283,8 +283,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         when a coefficient is significant (4 jackknife standard errors) and the streaks
         reach 1.5 % of the contrast; ``on`` always. Assumes slice-wise FBP of parallel (or
         rebinned fan) rays about the centre of the field of view. ``info["beam_hardening"]``
-        holds the coefficients. About doubles the cost on a CT scan (one projection and two
-        FBPs per slice).
+        holds the coefficients and ``diameter_shift`` (the diameter fitted on the corrected
+        volume minus that on the uncorrected one, from the same start: a model systematic,
+        included in ``diameter_std``). About doubles the cost on a CT scan (one projection
+        and two FBPs per slice, one more fit).
     fbp_filter : {"ramp", "shepp-logan", "hann"}
         The filter the scan was reconstructed with (for ``beam_hardening``).
     correlated_noise : bool
@@ -303,7 +305,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         where the model is flat: 1 = no model error), ``n_moving``,
         ``diameter_std_model`` (white noise), ``diameter_std_grains`` (from the scatter of
         the grains' own radius estimates), ``diameter_std_jackknife`` (spatial blocks; the
-        quoted ``diameter_std`` is the largest of the three),
+        quoted ``diameter_std`` is the largest of the three, and of
+        ``diameter_std_beam_hardening`` where that correction was applied),
         ``outside_fov_fraction``, ``level_spread``, ``centre_std`` (the per-axis factors
         applied to the white-noise centre errors, with ``correlated_noise``).
 
@@ -451,13 +454,13 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
     flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
-    S = None
+    S = bh_corr = None
     if beam_hardening != "off" and fit.alive.any() and not fit.diverged:
         from .beamhardening import correct_beam_hardening
 
         t0b = time.perf_counter()
         S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
-        info["beam_hardening"] = correct_beam_hardening(
+        info["beam_hardening"], bh_corr = correct_beam_hardening(
             norm, S, fit, excl, outside, mode=beam_hardening,
             filt=fbp_filter, log=log, progress=progress)
         times["beam_hardening"] = time.perf_counter() - t0b
@@ -486,6 +489,21 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                                  fit_radius=fit_radius, max_iter=max_iter, tol=tol,
                                  levels=lev, exclude=excl, radius_bounds=r_bounds,
                                  blur_bounds=b_bounds, fallbacks=fallbacks, log=log)
+    if bh_corr is not None:
+        # the diameter's dependence on the correction (a model systematic the jackknife
+        # cannot see: the correction also takes part of the point-spread mismatch): the
+        # fit again from here on the uncorrected volume; quoted in diameter_std
+        norm += bh_corr
+        f_u = refine(norm, fit.centres, float(np.median(fit.radii[fit.alive])),
+                     blur=psf_sigma(fit.s, 0.01), max_iter=max_iter, tol=tol,
+                     levels=(fit.void, fit.grain), levels_first=False, exclude=excl,
+                     radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
+                     quality=False)
+        norm -= bh_corr
+        del bh_corr
+        info["beam_hardening"]["diameter_shift"] = 2.0 * float(
+            np.median(fit.radii[fit.alive]) - np.median(f_u.radii[f_u.alive]))
+        del f_u
     psf_used = None
     if psf != "gaussian" and not per_grain:
         from .psf import fit_point_spread
@@ -561,6 +579,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     else:
         diameter_fit = 2.0 * float(np.mean(r))
         diameter_std = 2.0 * fit.radius_std
+    shift = info.get("beam_hardening", {}).get("diameter_shift")
+    if shift is not None:
+        quality["diameter_std_beam_hardening"] = abs(shift)
+        diameter_std = max(diameter_std, abs(shift))
     inside = (flag & FLAG_OUTSIDE) == 0
     d_gr = contact_peak(c[inside], diameter_fit)
     info["diameter_gr"] = d_gr
