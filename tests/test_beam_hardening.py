@@ -6,6 +6,8 @@ squares against a volume built with known coefficients, and the whole detector a
 truth of simulated scans (:mod:`synthetic.scanner`) with and without a polychromatic beam.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -83,7 +85,7 @@ def test_coefficients_recovered_from_a_known_volume():
     assert min(res["significance"]) > 5
 
 
-def _tube(hardening: bool):
+def _tube_plan(hardening: bool):
     """Random beads (d = 10 voxels) in a PMMA tube of 9 d with a floor, parallel beam, gain
     errors, Poisson photons, detector blur, Hann FBP; two-energy or monochromatic beam."""
     from synthetic import render as R
@@ -96,7 +98,14 @@ def _tube(hardening: bool):
                  units="mm", diameter=1.0)
     plan = R.plan_render(pk, 10, wall_thickness=0.3, margin=1.0)
     beam = S.Beam.two_energy(0.03, 3.5) if hardening else S.Beam.monochromatic(0.03, 0.012)
-    sc = S.Scanner(beam, flux=2e3, gain_error=0.003, detector_blur=0.5, filter="hann")
+    return plan, S.Scanner(beam, flux=2e3, gain_error=0.003, detector_blur=0.5,
+                           filter="hann")
+
+
+def _tube(hardening: bool):
+    from synthetic import scanner as S
+
+    plan, sc = _tube_plan(hardening)
     return S.scan(plan, sc, seed=5), np.asarray(plan.truth_xyz)[:, ::-1]
 
 
@@ -147,3 +156,28 @@ def test_bad_options_are_input_errors():
         detect(vol, 6.0, beam_hardening="yes")
     with pytest.raises(InputError, match="FBP filter"):
         detect(vol, 6.0, beam_hardening="on", fbp_filter="cosine")
+
+
+def test_cli_takes_the_filter_from_our_scanner_and_refuses_slabs(tmp_path, capsys):
+    """``--fbp-filter`` defaults to the filter our scanner wrote into the stack's metadata;
+    slabs are refused with one line (exit 2) and nothing written."""
+    from synthetic import scanner as S
+    from xct2kg.cli import main
+    from xct2kg.packing import read_packing
+
+    plan, sc = _tube_plan(True)
+    tif = tmp_path / "scan.tif"
+    sc = dataclasses.replace(sc, dtype="uint16", grey={"void": 10000.0, "grain": 40000.0})
+    S.write_ct_stack(plan, tif, sc, seed=5,
+                     progress=False)
+    out = tmp_path / "c.csv"
+    assert main(["detect", str(tif), "--diameter", "10", "--beam-hardening", "auto",
+                 "--quiet", "--out", str(out)]) == 0
+    bh = read_packing(out).metadata["detection"]["beam_hardening"]
+    assert bh["filter"] == "hann" and bh["applied"]
+    capsys.readouterr()
+    bad = tmp_path / "d.csv"
+    assert main(["detect", str(tif), "--diameter", "10", "--beam-hardening", "on",
+                 "--chunk-slices", "20", "--out", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("xct2kg detect: error: --beam-hardening") and not bad.exists()
