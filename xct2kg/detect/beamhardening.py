@@ -49,6 +49,11 @@ POWERS = (2, 3)
 MIN_SIGNIFICANCE = 4.0
 MIN_STREAKS = 0.015
 #: trial widths (voxels) of the spheres whose path lengths make the basis
+#: projections over 180 deg per detector pixel of the basis: pi/4, half the count that
+#: samples the edge of the circle fully (the basis images are smooth across the streaks'
+#: width). Measured on small_d12: pi/2 and pi/4 give the same centres (0.00317 d), pi/8
+#: 0.00321 d, pi/16 0.0044 d; the cost is linear in it
+ANGLES_PER_PIXEL = math.pi / 4.0
 #: the fit uses voxels where the model is flat: S above CORE (grain) or below 1 - CORE
 CORE = 0.98
 WIDTHS = (0.3, 0.45, 0.6, 0.75, 0.9, 1.05)
@@ -83,7 +88,7 @@ class _Projector:
 
         self._a = astra
         self.m = m
-        n_angles = 2 * int(math.ceil(math.pi / 4.0 * m))  # the scanner's default count
+        n_angles = 2 * int(math.ceil(ANGLES_PER_PIXEL / 2.0 * m))
         ang = np.linspace(0.0, np.pi, n_angles, endpoint=False)
         vg = astra.create_vol_geom(m, m)
         pg = astra.create_proj_geom("parallel", 1.0, m, ang)
