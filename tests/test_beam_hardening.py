@@ -181,3 +181,41 @@ def test_cli_takes_the_filter_from_our_scanner_and_refuses_slabs(tmp_path, capsy
                  "--chunk-slices", "20", "--out", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("xct2kg detect: error: --beam-hardening") and not bad.exists()
+
+
+#: d = 12 tube of 13 d, every artefact: the correction with the anisotropic point spread
+#: must reach this fraction of the centre RMS without it (measured 0.51: 0.0055 -> 0.0028 d,
+#: 199 beads; diameter 12.010 +- 0.020 -> 11.957 +- 0.053)
+SLOW_RATIO = 0.75
+
+
+@pytest.mark.slow
+def test_correction_on_a_wide_tube_d12():
+    """Random beads at d = 12 in a tube of 13 d (the hardening grows with the path through
+    the sample), two-energy beam, rings, Poisson, detector blur, Hann FBP."""
+    from synthetic import render as R
+    from synthetic import scanner as S
+    from xct2kg.packing import Cylinder, Packing
+
+    d = 12.0
+    rng = np.random.default_rng(11)
+    Rt, H = 6.5, 3.0
+    pk = Packing(random_beads_in_tube(rng, Rt, H), 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H),
+                 units="mm", diameter=1.0)
+    plan = R.plan_render(pk, d, wall_thickness=0.3, margin=1.0)
+    sc = S.Scanner(S.Beam.two_energy(0.016, 3.5), flux=1e3, gain_error=0.003,
+                   detector_blur=0.5, filter="hann")
+    vol = S.scan(plan, sc, seed=2)
+    truth = np.asarray(plan.truth_xyz)[:, ::-1]
+    off = detect(vol, d, psf="anisotropic")
+    cor = detect(vol, d, psf="anisotropic", beam_hardening="auto", fbp_filter="hann")
+    rms_off, n = _rms(off, truth, d)
+    rms_cor, n2 = _rms(cor, truth, d)
+    bh = cor.info["beam_hardening"]
+    print(f"\nwide tube {vol.shape}, {n} beads: RMS {rms_off:.5f} -> {rms_cor:.5f} d, diameter "
+          f"{off.diameter:.4f} +- {off.diameter_std:.4f} -> {cor.diameter:.4f} +- "
+          f"{cor.diameter_std:.4f}, streaks {bh['rms_streaks']:.4f}")
+    assert n == n2 == len(truth)
+    assert bh["applied"]
+    assert rms_cor < SLOW_RATIO * rms_off
+    assert abs(cor.diameter - d) < 2.0 * cor.diameter_std
