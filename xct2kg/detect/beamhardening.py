@@ -8,7 +8,7 @@ beam-hardening correction (EBHC, Kyriakou et al., Med. Phys. 37, 5179, 2010) and
 Joseph-Spital post-reconstruction correction, the basis images ``B_k = FBP(P^k)`` are built
 from a segmentation -- here the detector's own fitted sphere model ``S`` (0 void, 1 grain),
 forward-projected slice by slice -- and their coefficients are fitted by linear least
-squares to the fit's residual (no tuning constants, no spectrum).
+squares to the fit's residual (fitted, not tuned: no spectrum is needed).
 
 What it assumes (say so to a user):
 
@@ -32,7 +32,8 @@ import math
 
 import numpy as np
 
-__all__ = ["FILTERS", "BeamHardening", "fit_beam_hardening", "basis_images"]
+__all__ = ["FILTERS", "MIN_SIGNIFICANCE", "MIN_STREAKS", "BeamHardening", "basis_images",
+           "fit_beam_hardening", "correction_image", "correct_beam_hardening"]
 
 #: FBP filters, named as the CLI names them -> astra-toolbox's names
 FILTERS = {"ramp": "ram-lak", "shepp-logan": "shepp-logan", "hann": "hann"}
@@ -43,12 +44,12 @@ POWERS = (2, 3)
 #: jackknife standard error: 4, p < 1e-4 two-sided) and the streaks are large: their RMS
 #: (the correction's part that grey levels cannot take, in units of the contrast) above
 #: MIN_STREAKS, the level of drift the detector flattens (``detect(drift_min=0.015)``).
-#: Measured: 0.035 on small_d12 (two-energy beam, hardening 3.5), 0.0056 on the same
-#: phantom scanned monochromatic, noise-free with a ramp filter (where the basis takes
-#: model errors of the FBP, significant but not hardening, and applying it costs 6 %)
+#: Measured: 0.035 on small_d12, 0.039 on pour_d12, 0.040 on fan_d20 (two-energy beam,
+#: hardening 3.5); 0.005 on small_d12_ideal (monochromatic, noise-free, ramp filter: the
+#: basis takes model errors of the FBP there, significant but not hardening, and applying
+#: it costs 6 % in centre RMS), 0.001 on an ordinary render without a scanner
 MIN_SIGNIFICANCE = 4.0
 MIN_STREAKS = 0.015
-#: trial widths (voxels) of the spheres whose path lengths make the basis
 #: projections over 180 deg per detector pixel of the basis: pi/4, half the count that
 #: samples the edge of the circle fully (the basis images are smooth across the streaks'
 #: width). Measured on small_d12: pi/2 and pi/4 give the same centres (0.00317 d), pi/8
@@ -56,7 +57,6 @@ MIN_STREAKS = 0.015
 ANGLES_PER_PIXEL = math.pi / 4.0
 #: the fit uses voxels where the model is flat: S above CORE (grain) or below 1 - CORE
 CORE = 0.98
-WIDTHS = (0.3, 0.45, 0.6, 0.75, 0.9, 1.05)
 
 
 class BeamHardening(dict):
