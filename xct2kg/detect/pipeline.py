@@ -493,16 +493,23 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         # the diameter's dependence on the correction (a model systematic the jackknife
         # cannot see: the correction also takes part of the point-spread mismatch): the
         # fit again from here on the uncorrected volume; quoted in diameter_std
+        # (the blur held: under a point spread the model lacks, e.g. long in z, a free
+        # blur runs off with the radius)
         norm += bh_corr
         f_u = refine(norm, fit.centres, float(np.median(fit.radii[fit.alive])),
                      blur=psf_sigma(fit.s, 0.01), max_iter=max_iter, tol=tol,
                      levels=(fit.void, fit.grain), levels_first=False, exclude=excl,
                      radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
-                     quality=False)
+                     fit_blur=False, quality=False)
         norm -= bh_corr
         del bh_corr
-        info["beam_hardening"]["diameter_shift"] = 2.0 * float(
-            np.median(fit.radii[fit.alive]) - np.median(f_u.radii[f_u.alive]))
+        shift = None
+        if _fit_holds(f_u) and not f_u.at_bounds:
+            shift = 2.0 * float(np.median(fit.radii[fit.alive]) - np.median(f_u.radii[f_u.alive]))
+        else:
+            why = f"at bounds: {', '.join(f_u.at_bounds)}" if _fit_holds(f_u) else _why(f_u)
+            fallbacks.append(f"beam hardening: diameter shift not measured ({why})")
+        info["beam_hardening"]["diameter_shift"] = shift
         del f_u
     psf_used = None
     if psf != "gaussian" and not per_grain:
@@ -580,7 +587,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         diameter_fit = 2.0 * float(np.mean(r))
         diameter_std = 2.0 * fit.radius_std
     shift = info.get("beam_hardening", {}).get("diameter_shift")
-    if shift is not None:
+    if shift is not None and math.isfinite(shift):
         quality["diameter_std_beam_hardening"] = abs(shift)
         diameter_std = max(diameter_std, abs(shift))
     inside = (flag & FLAG_OUTSIDE) == 0
