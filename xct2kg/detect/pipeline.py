@@ -219,7 +219,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
-           correlated_noise: bool = True, progress: bool = False) -> Detection:
+           correlated_noise: bool = True, beam_hardening: str = "off",
+           fbp_filter: str = "ramp", progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -275,6 +276,19 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         refits with an anisotropic Gaussian where it differs from 1; ``anisotropic`` always
         does; ``learned`` refits with the tabulated edge profile learned from the data (FBP
         overshoot, filter blur). ``info["psf"]`` describes the result.
+    beam_hardening : {"off", "auto", "on"}
+        Correct beam-hardening streaks and cupping of a CT scan from the fitted model
+        (:mod:`~.beamhardening`: the basis images ``FBP(P^2)``, ``FBP(P^3)`` of the grains'
+        path lengths, fitted to the residual, subtracted, refitted). ``auto`` applies it
+        when a coefficient is significant (4 jackknife standard errors) and the streaks
+        reach 1.5 % of the contrast; ``on`` always. Assumes slice-wise FBP of parallel (or
+        rebinned fan) rays about the centre of the field of view. ``info["beam_hardening"]``
+        holds the coefficients and ``diameter_shift`` (the diameter fitted on the corrected
+        volume minus that on the uncorrected one, from the same start: a model systematic,
+        included in ``diameter_std``). About doubles the cost on a CT scan (one projection
+        and two FBPs per slice, one more fit).
+    fbp_filter : {"ramp", "shepp-logan", "hann"}
+        The filter the scan was reconstructed with (for ``beam_hardening``).
     correlated_noise : bool
         Scale the white-noise centre errors by the effect of the residual's measured
         autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
@@ -291,7 +305,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         where the model is flat: 1 = no model error), ``n_moving``,
         ``diameter_std_model`` (white noise), ``diameter_std_grains`` (from the scatter of
         the grains' own radius estimates), ``diameter_std_jackknife`` (spatial blocks; the
-        quoted ``diameter_std`` is the largest of the three),
+        quoted ``diameter_std`` is the largest of the three, and of
+        ``diameter_std_beam_hardening`` where that correction was applied),
         ``outside_fov_fraction``, ``level_spread``, ``centre_std`` (the per-axis factors
         applied to the white-noise centre errors, with ``correlated_noise``).
 
@@ -313,6 +328,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             print(f"detect: {msg} ({time.perf_counter() - t_start:.1f} s)", file=sys.stderr)
 
     validate_volume(volume, diameter)
+    if beam_hardening not in ("off", "auto", "on"):
+        raise InputError(f"beam hardening must be off, auto or on, got {beam_hardening!r}")
+    from .beamhardening import FILTERS
+    if fbp_filter not in FILTERS:
+        raise InputError(f"FBP filter must be one of {sorted(FILTERS)}, got {fbp_filter!r}")
     per_grain, fit_radius = fit_radius, False  # per-grain radii after the common fit (.radii)
     auto = isinstance(diameter, str) and diameter == "auto"
     blur0 = 1.0 if blur is None else float(blur)
@@ -434,11 +454,21 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
     flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
-    if level_drift and fit.alive.any() and not fit.diverged:
+    S = bh_corr = None
+    if beam_hardening != "off" and fit.alive.any() and not fit.diverged:
+        from .beamhardening import correct_beam_hardening
+
+        t0b = time.perf_counter()
         S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
+        info["beam_hardening"], bh_corr = correct_beam_hardening(
+            norm, S, fit, excl, outside, mode=beam_hardening,
+            filt=fbp_filter, log=log, progress=progress)
+        times["beam_hardening"] = time.perf_counter() - t0b
+    if level_drift and fit.alive.any() and not fit.diverged:
+        if S is None:
+            S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
         field = level_field(norm, S, excl, suspect=bad, block=max(16.0, 4.0 * float(
             np.median(fit.radii[fit.alive]))))
-        del S
         if field is not None:
             quality["level_spread"] = field["spread"]
             # the grain level carries the drift (cupping scales the attenuation); the void
@@ -450,7 +480,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                 apply_level_field(norm, field, outside)
                 info["levels_flattened"] = True
                 flat_b, flat_a = field["mean"]
-    del bad
+    del bad, S
     keep = fit.alive
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
@@ -459,6 +489,28 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                                  fit_radius=fit_radius, max_iter=max_iter, tol=tol,
                                  levels=lev, exclude=excl, radius_bounds=r_bounds,
                                  blur_bounds=b_bounds, fallbacks=fallbacks, log=log)
+    if bh_corr is not None:
+        # the diameter's dependence on the correction (a model systematic the jackknife
+        # cannot see: the correction also takes part of the point-spread mismatch): the
+        # fit again from here on the uncorrected volume; quoted in diameter_std
+        # (the blur held: under a point spread the model lacks, e.g. long in z, a free
+        # blur runs off with the radius)
+        norm += bh_corr
+        f_u = refine(norm, fit.centres, float(np.median(fit.radii[fit.alive])),
+                     blur=psf_sigma(fit.s, 0.01), max_iter=max_iter, tol=tol,
+                     levels=(fit.void, fit.grain), levels_first=False, exclude=excl,
+                     radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
+                     fit_blur=False, quality=False)
+        norm -= bh_corr
+        del bh_corr
+        shift = None
+        if _fit_holds(f_u) and not f_u.at_bounds:
+            shift = 2.0 * float(np.median(fit.radii[fit.alive]) - np.median(f_u.radii[f_u.alive]))
+        else:
+            why = f"at bounds: {', '.join(f_u.at_bounds)}" if _fit_holds(f_u) else _why(f_u)
+            fallbacks.append(f"beam hardening: diameter shift not measured ({why})")
+        info["beam_hardening"]["diameter_shift"] = shift
+        del f_u
     psf_used = None
     if psf != "gaussian" and not per_grain:
         from .psf import fit_point_spread
@@ -534,6 +586,10 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     else:
         diameter_fit = 2.0 * float(np.mean(r))
         diameter_std = 2.0 * fit.radius_std
+    shift = info.get("beam_hardening", {}).get("diameter_shift")
+    if shift is not None and math.isfinite(shift):
+        quality["diameter_std_beam_hardening"] = abs(shift)
+        diameter_std = max(diameter_std, abs(shift))
     inside = (flag & FLAG_OUTSIDE) == 0
     d_gr = contact_peak(c[inside], diameter_fit)
     info["diameter_gr"] = d_gr
