@@ -122,11 +122,14 @@ def ls_tube_packing(n: int, tube_d: float | None, seed: int):
 
 
 class _RssSampler(threading.Thread):
-    """Samples ``VmRSS`` of a process every ``dt`` seconds (KiB); keeps the maximum."""
+    """Samples ``VmRSS`` of a process every ``dt`` seconds (KiB); keeps the maximum, and the
+    maxima of its parts ``RssAnon`` (the process's own memory) and ``RssFile`` (pages of
+    memory-mapped files it has mapped: they count in RSS but are page cache)."""
 
     def __init__(self, pid: int, dt: float = 0.2):
         super().__init__(daemon=True)
         self.pid, self.dt, self.peak, self.samples = pid, dt, 0, 0
+        self.peak_anon = self.peak_file = 0
         self._stop = threading.Event()
 
     def run(self):
@@ -138,7 +141,10 @@ class _RssSampler(threading.Thread):
                         if line.startswith("VmRSS:"):
                             self.peak = max(self.peak, int(line.split()[1]))
                             self.samples += 1
-                            break
+                        elif line.startswith("RssAnon:"):
+                            self.peak_anon = max(self.peak_anon, int(line.split()[1]))
+                        elif line.startswith("RssFile:"):
+                            self.peak_file = max(self.peak_file, int(line.split()[1]))
             except OSError:
                 return
             self._stop.wait(self.dt)
@@ -174,6 +180,8 @@ def run_child(cmd: list[str], env: dict, log: Path) -> dict:
         raise SystemExit(f"{' '.join(cmd)} failed with exit {proc.returncode}; see {log}")
     return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime,
             "peak_rss_mib": ru.ru_maxrss / 1024.0, "sampled_rss_mib": sampler.peak / 1024.0,
+            "sampled_anon_mib": sampler.peak_anon / 1024.0,
+            "sampled_file_mib": sampler.peak_file / 1024.0,
             "stdout": out.decode(errors="replace")}
 
 
@@ -292,6 +300,7 @@ def one_size(n: int, args, work: Path, env: dict) -> dict:
            "render_cpu_s": t_render[0], "render_wall_s": t_render[1],
            "analyse_wall_s": run["wall_s"], "analyse_cpu_s": run["cpu_s"],
            "peak_rss_mib": run["peak_rss_mib"], "sampled_rss_mib": run["sampled_rss_mib"],
+           "sampled_anon_mib": run["sampled_anon_mib"], "sampled_file_mib": run["sampled_file_mib"],
            "chunk_slices": args.chunk_slices, "load1": os.getloadavg()[0],
            "mvoxel_per_cpu_s": float(np.prod(shape)) / 1e6 / run["cpu_s"], **acc}
     if not args.keep:

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import __version__
 from . import kgamma as kg
+from .stack import read_block
 from .io import atomic_path
 from .packing import Packing
 from .voronoi import CellVolumes
@@ -466,7 +467,7 @@ def plot_slices(volume, det, path, offset=(0, 0, 0), n=3) -> None:
     zs = [int(round(nz * (i + 1) / (n + 1))) for i in range(n)]
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), squeeze=False)
     for ax, z in zip(axes[0], zs):
-        sl = np.asarray(volume[z], dtype=np.float32)
+        sl = read_block(volume, z, np.float32)
         ax.imshow(sl, cmap="gray", origin="lower", interpolation="nearest")
         dz = det.centres[:, 0] - z
         hit = np.abs(dz) < det.radii

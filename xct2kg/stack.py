@@ -26,7 +26,62 @@ from .errors import InputError
 from .io import read_json
 
 __all__ = ["LazyVolume", "Stack", "VolumePath", "open_volume", "parse_volume_path",
-           "read_stack", "stack_sidecar_path", "truth_path"]
+           "read_block", "read_stack", "stack_sidecar_path", "truth_path"]
+
+
+def _file_mapping(a):
+    """The ``mmap.mmap`` behind a memory-mapped array or a view of one, else None."""
+    import mmap
+
+    while a is not None:
+        m = getattr(a, "_mmap", None)
+        if isinstance(m, mmap.mmap):
+            return m
+        if isinstance(a, mmap.mmap):
+            return a
+        a = getattr(a, "base", None)
+    return None
+
+
+def read_block(volume, key=Ellipsis, dtype=None) -> np.ndarray:
+    """Read part of a (possibly lazy) volume into memory, without growing the process's RSS.
+
+    A memory-mapped stack keeps every page it has been read through resident *in the
+    process* (they count in its RSS) for as long as the mapping lives: reading a 2.5 GiB
+    stack through one long-lived memmap, block by block, ends with 2.5 GiB more RSS although
+    each block was dropped. This copies ``volume[key]`` and then tells the kernel that the
+    mapping's pages are not needed (``madvise(MADV_DONTNEED)``; the data stay in the page
+    cache, a later read maps them again). HDF5 / Zarr views (:class:`LazyVolume`) and
+    in-memory arrays are simply indexed.
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        A memmap, a :class:`LazyVolume` or an array.
+    key : index
+        What to read (any numpy index).
+    dtype : numpy dtype, optional
+        Convert to this dtype.
+
+    Returns
+    -------
+    numpy.ndarray
+        A new array that owns its memory (never a view of the file).
+    """
+    m = _file_mapping(volume)
+    part = volume[key]
+    if isinstance(part, LazyVolume):  # reading it makes a new array already
+        out = np.asarray(part, dtype=dtype)
+    else:
+        out = np.array(part, dtype=dtype, copy=True)
+    if m is not None and hasattr(m, "madvise"):
+        import mmap
+
+        try:
+            m.madvise(mmap.MADV_DONTNEED)
+        except (OSError, ValueError):  # a closed or private mapping: nothing to release
+            pass
+    return out
 
 
 class Stack(NamedTuple):
@@ -317,6 +372,13 @@ class LazyVolume:
                 a, b, _ = k.indices(r.stop - r.start)
                 region.append(slice(r.start + a, r.start + max(a, b)))
             return LazyVolume(self.source, self._full, self.dtype, self._lead, tuple(region))
+        if all(isinstance(k, slice) and (k.step is None or k.step > 0) for k in key):
+            # stepped slices (e.g. every 22nd slice for the grey levels): read only those
+            region = []
+            for k, r in zip(key, self._region):
+                a, b, st = k.indices(r.stop - r.start)
+                region.append(slice(r.start + a, r.start + max(a, b), st))
+            return self._read(tuple(region))
         # anything else: read the region of this view, then index it in memory
         return self._read(self._region)[key]
 

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, NoGrainsError
+from ..stack import read_block
 from .levels import normalise, validate_volume
 from .pipeline import FLAG_CUT, FLAG_OUTSIDE, Detection, detect, face_flags
 
@@ -256,10 +257,12 @@ def _detect_slab(source, core, read, shape, diameter, kwargs, cache=None):
             done["info"]["cached"] = True
             return done
     sl = tuple(slice(a, b) for a, b in read)
+    # a copy, and the file's pages released: a long-lived memmap would otherwise keep every
+    # slab it was read through resident (RSS grew by the whole stack over a paper-size run)
     if isinstance(source, np.ndarray):  # the task's own voxels
-        block = np.asarray(source)
+        block = read_block(source)
     else:
-        block = np.asarray(_open(source)[sl])
+        block = read_block(_open(source), sl)
     try:
         det = detect(block, diameter, **kwargs)
     except NoGrainsError:  # an empty slab (e.g. above a poured bed): nothing to own
@@ -355,7 +358,7 @@ def _source_identity(source, vol) -> dict:
                 "bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
     h = hashlib.sha1()
     for z0 in range(0, vol.shape[0], 16):
-        h.update(np.ascontiguousarray(vol[z0:z0 + 16]).tobytes())
+        h.update(read_block(vol, np.s_[z0:z0 + 16]).tobytes())
     return {"sha1": h.hexdigest()}
 
 
@@ -456,10 +459,10 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     validate_volume(vol, None if diameter == "auto" else diameter)
     if levels is None:
         step = max(1, nz // 64)
-        _, void, grain = normalise(np.asarray(vol[::step]))
+        _, void, grain = normalise(read_block(vol, np.s_[::step]))
         levels = (void, grain)
     if diameter == "auto":
-        probe = np.asarray(vol[_probe_window((nz, ny, nx), memory_limit)])
+        probe = read_block(vol, _probe_window((nz, ny, nx), memory_limit))
         if progress:
             import sys
 

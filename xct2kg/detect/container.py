@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..stack import read_block
+
 __all__ = ["Container", "find_container"]
 
 _PCT = 1.0       # percentile over z (and per slice) that sees the void between beads
@@ -160,7 +162,7 @@ def find_container(volume, centres, diameter, levels, *, wall_level=None):
     proj = np.empty((ny, nx), np.float32)
     by = max(1, _CHUNK_BYTES // (4 * (zhi - zlo) * nx))
     for y0 in range(0, ny, by):  # blocks of rows: bounded memory on a memory-mapped stack
-        blk = np.asarray(vol[zlo:zhi, y0:y0 + by], dtype=np.float32)
+        blk = read_block(vol, np.s_[zlo:zhi, y0:y0 + by], np.float32)
         proj[y0:y0 + by] = np.partition(blk, k, axis=0)[k]
     proj = np.nan_to_num((proj - np.float32(b)) * np.float32(1.0 / (a - b)))
     cy, cx = np.median(c[:, 1]), np.median(c[:, 2])
@@ -223,7 +225,7 @@ def _slice_stat(vol, cy, cx, r, b, a, fn):
         return out
     bz = max(1, _CHUNK_BYTES // (4 * m.size))
     for z0 in range(0, nz, bz):
-        blk = np.asarray(vol[z0:z0 + bz, y0:y1, x0:x1], dtype=np.float32)[:, m]
+        blk = read_block(vol, np.s_[z0:z0 + bz, y0:y1, x0:x1], np.float32)[:, m]
         out[z0:z0 + bz] = fn((blk - np.float32(b)) * np.float32(1.0 / (a - b)))
     return out
 

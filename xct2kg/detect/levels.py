@@ -247,7 +247,7 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
 
 
 def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
-                    min_fraction: float = 0.02, outside=None):
+                    min_grains: float = 1.0, outside=None):
     """Voxels the sphere model cannot explain (a container wall or floor, debris).
 
     The residual of the fit, in units of the contrast, smoothed by a Gaussian of ``smooth``
@@ -262,16 +262,24 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
     outside : (nz, ny, nx) bool, optional
         Outside the field of view: residual taken as 0 (the caller excludes it anyway).
 
+    min_grains : float
+        Smallest connected structure (6-connected bad voxels) that is masked, in grain
+        volumes ``4/3 pi R^3``.
+
     Returns
     -------
     unmodelled : (nz, ny, nx) bool
-        True for a voxel the model leaves unexplained; all False when under
-        ``min_fraction`` of the voxels are bad. Below 2 % the bad voxels are the caps of
-        grains cut by the faces too thin to detect: masking them lowers the RMS centre error
-        near the faces (e.g. 0.0013 -> 0.0009 d at d = 20) but, being chosen from the
-        residual, biases the radii by +0.1 to +0.4 %, so it is not done by default.
+        True for a voxel of a structure the model leaves unexplained: a connected set of
+        bad voxels at least ``min_grains`` grain volumes large (a wall, a floor, debris, a
+        missed grain), dilated by ``grow``. Smaller sets are left in: they are the caps of
+        grains cut by the faces too thin to detect (masking them lowers the RMS centre
+        error near the faces, e.g. 0.0013 -> 0.0009 d at d = 20, but, being chosen from the
+        residual, biases the radii by +0.1 to +0.4 %). The rule is by size, not by the
+        fraction of bad voxels in the volume (the rule before): a tube wall is under 2 % of
+        a large cross-section (a paper-size scan, or a y-x tile of it that holds the wall's
+        arc), went unmasked there and biased the common radius by -0.26 %.
     """
-    from scipy.ndimage import binary_dilation, gaussian_filter
+    from scipy.ndimage import binary_dilation, gaussian_filter, label
 
     nz = norm.shape[0]
     cen = fit.centres[fit.alive]
@@ -294,10 +302,18 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         gaussian_filter(r, smooth, output=r, mode="nearest")
         bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
         del r
-    if bad.mean() < min_fraction:
+    if not bad.any():
+        return bad
+    lab, _ = label(bad)
+    sizes = np.bincount(lab.ravel())
+    big = sizes >= min_grains * 4.0 / 3.0 * math.pi * float(np.median(rad)) ** 3
+    big[0] = False
+    if not big.any():
         bad[...] = False
         return bad
-    return binary_dilation(bad, iterations=grow)
+    keep = big[lab]
+    del lab
+    return binary_dilation(keep, iterations=grow)
 
 
 
