@@ -152,3 +152,51 @@ def test_bad_paths_one_line_exit_2(bad_files, tmp_path, capsys, spec, message):
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0], err
     assert not out.exists()
+
+
+def test_stepped_slices_of_lazy_volumes_read_only_those_slices(volumes):
+    """``vol[::k]`` (the chunked detection's grey-level sample) reads the k-th slices
+    straight from the dataset (it read the whole volume before), same values as numpy."""
+    from xct2kg.stack import read_block
+
+    for key in ("h5", "zarr"):
+        lv = open_volume(volumes[key]).data
+        np.testing.assert_array_equal(lv[::5], volumes["vol"][::5])
+        np.testing.assert_array_equal(lv[2:40:3, ::2, 1::4], volumes["vol"][2:40:3, ::2, 1::4])
+        np.testing.assert_array_equal(read_block(lv, np.s_[::7]), volumes["vol"][::7])
+
+
+def _rss_file_kib() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("RssFile:"):
+                return int(line.split()[1])
+    pytest.skip("no RssFile in /proc/self/status")
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/status"), reason="Linux only")
+def test_read_block_does_not_keep_the_stack_resident(tmp_path):
+    """Reading a memory-mapped stack block by block through one long-lived memmap keeps
+    every page it touched in the process's RSS (the 150,000-bead run: +2.5 GiB);
+    :func:`read_block` copies and releases them. 24 MiB stack; the plain read is the
+    control (it must grow by most of the stack, or the measurement is meaningless)."""
+    from xct2kg.stack import read_block, read_stack
+
+    vol = (np.arange(96 * 256 * 512, dtype=np.uint32) % 65521).astype(np.uint16)
+    tifffile.imwrite(tmp_path / "big.tif", vol.reshape(96, 256, 512))
+    mib = 96 * 256 * 512 * 2 / 2**20
+    data = read_stack(tmp_path / "big.tif").data
+    assert isinstance(data, np.memmap)
+    r0 = _rss_file_kib()
+    total = 0
+    for z0 in range(0, 96, 16):
+        blk = read_block(data, np.s_[z0:z0 + 16])
+        assert blk.base is None or not isinstance(blk.base, np.memmap)
+        total += int(blk[::7, ::13, ::11].sum())
+    grown_block = (_rss_file_kib() - r0) / 1024
+    for z0 in range(0, 96, 16):
+        total -= int(np.asarray(data[z0:z0 + 16])[::7, ::13, ::11].sum())
+    grown_plain = (_rss_file_kib() - r0) / 1024
+    assert total == 0                        # same voxels both ways
+    assert grown_plain > 0.7 * mib           # the control: a plain read keeps them
+    assert grown_block < 0.1 * mib
