@@ -9,8 +9,9 @@ Scheme
 Each sphere holds exactly one scheduled event (a collision, a neighbour-list update or a
 *check*); a two-level queue orders them (blocks of 16 spheres, a 4-ary heap of the block
 minima that stays in the core's cache), and while an event is processed the records of the
-spheres whose events come next are prefetched (at N = 10^5 the sphere records are in L3,
-whose latency, not the arithmetic, set the cost per collision). Index arrays are int32 (half
+spheres whose events come next, and at a collision those of both lists, are prefetched (at
+N = 10^5 the sphere records are out of cache, and the latency, not the arithmetic, set the
+cost per collision). Index arrays are int32 (half
 the memory traffic).
 Scheduling follows the Skoge-Donev code: when sphere ``i`` predicts, a partner ``j`` is
 accepted only if their collision comes before ``j``'s own event; the collision is then given
@@ -240,6 +241,25 @@ def _prefetch_next(P, Bd, nb, ev_t, ev_p, barg, hkey, nblk):
             _prefetch(nb, c)
             _prefetch(Bd, c)
             _prefetch(ev_t, c & -QB)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _prefetch_list(P, ev_t, nb, nbn, i):
+    """Start fetching the records (and event times) of the spheres on ``i``'s list.
+
+    Called for both spheres of a collision before it is processed: ``i`` re-predicts at
+    once and its partner's check is the next event, and each prediction reads the ~12-15
+    records of a list (at N = 10^5, ~17 MB of records, they come from memory: a dependent
+    load over 16-32 MB costs 90-160 ns here against 40 ns within 8 MB). Same process, from
+    p = 10^3 states, six runs each (median us per collision, N = 10^4 / 3 10^4 / 10^5):
+    without 1.33 / 1.51 / 1.82, with 1.33 / 1.52 / 1.52; the partner's list alone 1.65 at
+    10^5. Prefetching the lists of the next block minima as well, or madvise'd huge pages
+    for the work arrays, gave nothing on top (1.58-1.75 at 10^5).
+    """
+    for m in range(nbn[i]):
+        j = nb[i, m] >> 5
+        _prefetch(P, j)
+        _prefetch(ev_t, j)
 
 
 # ----------------------------------------------------------------------------- cells
@@ -729,6 +749,8 @@ def _cycle(pos, vel, rad, gr, L, n_target, phi_target, counters):
             if p >= 0:
                 # collision of i and p at time t
                 j = p
+                _prefetch_list(P, ev_t, nb, nbn, j)     # j's check comes next
+                _prefetch_list(P, ev_t, nb, nbn, i)
                 dti = t - P[i, P_TL]
                 dtj = t - P[j, P_TL]
                 for ax in range(3):
