@@ -185,6 +185,43 @@ def test_boundary_reach_equals_voro_vertex_lists(domain_kind, laguerre):
         np.testing.assert_allclose(cells.volume, ref.volume, rtol=1e-12, atol=0)
 
 
+#: Share of cells the sampled-boundary prefilter must settle on random points (measured
+#: 0.82-0.85 for 2049-2600 points; below 0.7 it would no longer pay for itself).
+MIN_SETTLED = 0.7
+
+
+@pytest.mark.parametrize("laguerre", [False, True])
+@pytest.mark.parametrize("domain_kind", ["cylinder", "box"])
+def test_reach_prefilter_is_sound_against_voro_vertex_lists(domain_kind, laguerre):
+    # The prefilter's "far" cells (certainly not reaching the boundary) and "sure" cells
+    # (certainly reaching it, from the boundary samples' nearest centres) are checked
+    # against the vertex lists of voro++ itself, and must settle most cells.
+    from scipy.spatial import cKDTree
+
+    from xct2kg._voro_adapter import tessellate
+    from xct2kg.voronoi import _cannot_reach
+
+    rng = np.random.default_rng(11)
+    L = 14.0
+    pts = rng.random((2600, 3)) * L
+    radii = 0.5 * rng.lognormal(0, 0.1, len(pts))
+    dom = (Cylinder((L / 2, L / 2), L / 2, 0.0, L) if domain_kind == "cylinder"
+           else Box((0.0, 0.0, 0.0), (L, L, L)))
+    keep = dom.distance_to_boundary(pts) > 0
+    pts, radii = pts[keep], radii[keep]
+    rr = radii if laguerre else None
+    ref = tessellate(pts, rr, dom.bounds(), (False,) * 3, with_vertices=True)
+    vd = dom.distance_to_boundary(ref.vertices)
+    mind = np.full(len(pts), np.inf)
+    has = ref.block_counts > 0
+    mind[ref.block_ids[has]] = np.minimum.reduceat(vd, ref.block_starts[has])
+    reaches = mind <= 1e-9 * L
+    far, sure = _cannot_reach(pts, rr, dom, 1e-9 * L, cKDTree(pts))
+    assert not np.any(far & reaches)
+    assert not np.any(sure & ~reaches)
+    assert (far | sure).mean() >= MIN_SETTLED
+
+
 @pytest.mark.parametrize("laguerre", [False, True])
 @pytest.mark.parametrize("n", [2, 5, 12, 30])
 def test_few_beads_in_a_box_tile_the_box(n, laguerre):

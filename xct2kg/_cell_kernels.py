@@ -449,3 +449,127 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
         zlo[c] = z0
         zhi[c] = z1
     return mind, zlo, zhi, status
+
+
+@njit(cache=True, error_model="numpy")
+def may_reach(points, radii, cand, samples, snn, hs, rho):
+    """Which candidate cells can hold a point within ``rho`` of a boundary sample.
+
+    A cell ``i`` holding a point ``u`` with ``|u - u_s| <= rho`` for a sample ``u_s``
+    satisfies ``pi_i(u) <= pi_j(u)`` for every seed ``j`` (``pi`` the power distance,
+    ``|u - x|^2 - r^2``; ``r = 0`` for Voronoi cells); ``pi_i - pi_j`` is affine in ``u``,
+    so for ``j = snn[s]`` (the seed nearest to ``u_s``) either ``i == j`` or ``u_s`` lies
+    within ``rho`` of the half-space ``pi_i <= pi_j``:
+    ``pi_i(u_s) - pi_j(u_s) <= 2 rho |x_i - x_j|``. Only samples with
+    ``|x_i - u_s| <= hs[s] + 2 rho`` can pass (``hs`` bounds the empty-ball reach at the
+    sample, see :func:`xct2kg.voronoi._cannot_reach`); they are found through a bucket grid
+    of side ``max(hs) + 2 rho``.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    radii : (n,) float64
+        Laguerre radii, or an empty array for Voronoi cells.
+    cand : (m,) int64
+        The cells to test.
+    samples : (s, 3) float64
+        Boundary samples; ``snn`` (s,) int64 their nearest seeds, ``hs`` (s,) float64.
+    rho : float
+        Every point the caller cares about lies within ``rho`` of a sample.
+
+    Returns
+    -------
+    (m,) bool
+        False where the cell certainly holds no such point.
+    """
+    m = cand.shape[0]
+    ns = samples.shape[0]
+    out = np.zeros(m, np.bool_)
+    if ns == 0 or m == 0:
+        return out
+    lag = radii.shape[0] > 0
+    W = 0.0
+    for s in range(ns):
+        if hs[s] > W:
+            W = hs[s]
+    W += 2.0 * rho
+    lo = np.empty(3)
+    dims = np.empty(3, np.int64)
+    for a in range(3):
+        lo[a] = samples[0, a]
+        hi = samples[0, a]
+        for s in range(ns):
+            if samples[s, a] < lo[a]:
+                lo[a] = samples[s, a]
+            if samples[s, a] > hi:
+                hi = samples[s, a]
+        dims[a] = int((hi - lo[a]) / W) + 1
+    nbk = dims[0] * dims[1] * dims[2]
+    start = np.zeros(nbk + 1, np.int64)
+    bk = np.empty(ns, np.int64)
+    for s in range(ns):
+        b = 0
+        for a in range(3):
+            c = int((samples[s, a] - lo[a]) / W)
+            if c >= dims[a]:
+                c = dims[a] - 1
+            b = b * dims[a] + c
+        bk[s] = b
+        start[b + 1] += 1
+    for b in range(nbk):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    order = np.empty(ns, np.int64)
+    for s in range(ns):
+        order[fill[bk[s]]] = s
+        fill[bk[s]] += 1
+    cl = np.empty(3, np.int64)
+    for c in range(m):
+        i = cand[c]
+        xi = points[i, 0]
+        yi = points[i, 1]
+        zi = points[i, 2]
+        ri2 = radii[i] * radii[i] if lag else 0.0
+        for a in range(3):
+            q = int(np.floor((points[i, a] - lo[a]) / W))
+            cl[a] = q
+        found = False
+        for oz in range(-1, 2):
+            bz = cl[2] + oz
+            if bz < 0 or bz >= dims[2] or found:
+                continue
+            for oy in range(-1, 2):
+                by = cl[1] + oy
+                if by < 0 or by >= dims[1] or found:
+                    continue
+                for ox in range(-1, 2):
+                    bx = cl[0] + ox
+                    if bx < 0 or bx >= dims[0]:
+                        continue
+                    b = (bx * dims[1] + by) * dims[2] + bz
+                    for q in range(start[b], start[b + 1]):
+                        s = order[q]
+                        ux = samples[s, 0]
+                        uy = samples[s, 1]
+                        uz = samples[s, 2]
+                        di2 = (ux - xi) ** 2 + (uy - yi) ** 2 + (uz - zi) ** 2
+                        lim = hs[s] + 2.0 * rho
+                        if di2 > lim * lim:
+                            continue
+                        j = snn[s]
+                        if j == i:
+                            found = True
+                            break
+                        pj = (ux - points[j, 0]) ** 2 + (uy - points[j, 1]) ** 2 \
+                            + (uz - points[j, 2]) ** 2
+                        if lag:
+                            pj -= radii[j] * radii[j]
+                        dij = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
+                                      + (points[j, 2] - zi) ** 2)
+                        if di2 - ri2 - pj <= 2.0 * rho * dij:
+                            found = True
+                            break
+                    if found:
+                        break
+        out[c] = found
+    return out

@@ -11,7 +11,11 @@ walls (voro++: volumes only); whether a cell reaches the boundary is decided fro
 vertices, rebuilt in numba (:mod:`xct2kg._cell_kernels`) for the cells close enough to the
 boundary to possibly reach it -- the same planes, the same tolerance, and no Python vertex
 lists; a cell whose nearest boundary point is certainly in it is settled without building it,
-and one k-d tree serves the prefilter and the neighbour lists. A cell enters the
+and one k-d tree serves the prefilter and the neighbour lists. The prefilter samples the
+boundary: a sample's nearest centre certainly reaches it, and a cell whose centre is farther
+(in power distance) than the sample's nearest centre from every sample near it, by more than
+the sample spacing allows, certainly does not; only the rest are built (117,661 random
+points in a cylinder: 6,338 cells built instead of 26,154). A cell enters the
 statistics only if its bead is not a wall bead, its centre is at least ``margin`` (in bead
 diameters) from the domain boundary, and no vertex of its cell lies on or beyond the
 boundary -- such interior cells are exactly the cells of the unbounded
@@ -36,6 +40,12 @@ REASONS = ("wall", "empty_cell", "cell_reaches_boundary", "near_boundary")
 #: A cell reaches the boundary when a vertex lies within this fraction of the sample's
 #: largest extent of it (or beyond).
 _REACH_TOL = 1e-9
+
+#: Centres queried per boundary sample for its power-nearest one (Laguerre cells).
+_SAMPLE_K = 8
+
+#: Boundary sample spacing of the reach prefilter, in mean centre spacings.
+_SAMPLE_SPACING = 0.5
 
 @dataclass(frozen=True, eq=False)
 class CellVolumes:
@@ -112,9 +122,10 @@ def _bounded_cells(points, radii, bounds, domain, exact=True):
     if not exact and idx.size:
         # only cells whose centre lies within the largest empty-ball reach of the boundary
         # can reach it; the others keep their centre distance (> tol) as a stand-in
-        far = _cannot_reach(points, radii, domain, tol, tree)
+        far, sure = _cannot_reach(points, radii, domain, tol, tree)
         mind[idx[far[idx]]] = domain.distance_to_boundary(points[idx[far[idx]]])
-        idx = idx[~far[idx]]
+        mind[idx[sure[idx] & ~far[idx]]] = 0.0     # certainly reaches it
+        idx = idx[~(far[idx] | sure[idx])]
     if idx.size:
         mind[idx], zlo[idx], zhi[idx] = _vertex_extents(points, radii, bounds, domain, idx,
                                                         tol, exact, tree=tree)
@@ -156,7 +167,12 @@ def _surface_samples(domain, h):
 
 
 def _cannot_reach(points, radii, domain, tol, tree=None):
-    """True for points whose cell certainly does not reach ``domain``'s boundary.
+    """Cells that certainly do not reach ``domain``'s boundary, and (Voronoi) some that do.
+
+    Returns ``(far, sure)``: boolean masks over ``points``. ``sure`` marks the nearest
+    centre (in power distance) of each boundary sample: its cell holds the sample, a point
+    of the boundary (or beyond it, on a cap's sampling grid), so a convex cell in a convex
+    domain has a vertex on or beyond the boundary.
 
     A cell that reaches it and holds its own centre contains a boundary point ``u``, so
     ``dist(x_i) <= |u - x_i| <= H(u)`` with ``H(u) = min_j sqrt(|u - x_j|^2 - r_j^2 +
@@ -164,33 +180,67 @@ def _cannot_reach(points, radii, domain, tol, tree=None):
     1-Lipschitz, so its largest value over boundary samples plus the sample spacing bounds it
     on the whole boundary; any ``j`` (here the nearest centre) bounds ``H`` from above. A
     Laguerre cell may miss its own centre (``|x_i - x_j|^2 < r_j^2 - r_i^2`` for some j):
-    such cells are never ruled out here.
+    such cells are never ruled out here. The cells within that bound are then tested
+    sample by sample (:func:`xct2kg._cell_kernels.may_reach`): a point of the cell within
+    ``tol`` of the boundary lies within ``h / sqrt(2) + tol`` of a sample, which puts the
+    sample within that distance of the half-space where the cell's centre is nearer (in
+    power distance) than the sample's nearest centre. At 117,661 random points in a
+    cylinder this leaves 16,761 of the 26,154 cells within the global bound (11,814 of
+    which reach the boundary), and ``sure`` settles all but 6,338 of them.
     """
     from scipy.spatial import cKDTree
 
     n = points.shape[0]
     lengths = [b[1] - b[0] for b in domain.bounds()]
-    h = 0.5 * (float(np.prod(lengths)) / max(n, 1)) ** (1.0 / 3.0)
+    h = _SAMPLE_SPACING * (float(np.prod(lengths)) / max(n, 1)) ** (1.0 / 3.0)
     samples = _surface_samples(domain, h)
     if tree is None:
         tree = cKDTree(points)
-    dist, nn = tree.query(samples, k=1)
+    kq = 1 if radii is None else min(_SAMPLE_K, n)
+    dist, nn = tree.query(samples, k=kq)
+    sure = np.zeros(n, bool)
     if radii is None:
         H = dist
+        sure[nn] = True
     else:
+        # the power-nearest of each sample's kq nearest centres; it is the nearest of all
+        # where no later centre can beat it (power >= dist_kq^2 - rmax^2)
+        dist = dist.reshape(len(samples), kq)
+        nn = nn.reshape(len(samples), kq)
         r2max = float(np.max(radii)) ** 2
-        H = np.sqrt(dist ** 2 - radii[nn] ** 2 + r2max)
+        pw = dist ** 2 - radii[nn] ** 2
+        b = np.argmin(pw, axis=1)
+        rows = np.arange(len(samples))
+        pmin = pw[rows, b]
+        nn = nn[rows, b]
+        H = np.sqrt(pmin + r2max)
+        sure[nn[(pmin < dist[:, -1] ** 2 - r2max) | (kq == n)]] = True
     F = float(H.max()) + h / np.sqrt(2.0)
     far = domain.distance_to_boundary(points) > F + 4.0 * tol
+    cand = np.flatnonzero(~far)
+    if cand.size:
+        # the same bound sample by sample, through the bisector (radical) plane of the
+        # sample's nearest seed: most of the shell within F is ruled out here
+        from ._cell_kernels import may_reach
+
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
+              else np.empty(0))
+        near = may_reach(pts, rr, cand.astype(np.int64), np.ascontiguousarray(samples),
+                         np.asarray(nn, np.int64), np.ascontiguousarray(H, np.float64),
+                         h / np.sqrt(2.0) + 4.0 * tol)
+        far[cand[~near]] = True
     if radii is not None:
-        pairs = tree.query_pairs(float(np.max(radii)), output_type="ndarray")
+        # |x_a - x_b|^2 < r_b^2 - r_a^2 needs |x_a - x_b| < sqrt(rmax^2 - rmin^2)
+        reach = float(np.sqrt(max(r2max - float(np.min(radii)) ** 2, 0.0)))
+        pairs = tree.query_pairs(reach, output_type="ndarray")
         if len(pairs):
             a, b = pairs[:, 0], pairs[:, 1]
             d2 = np.sum((points[a] - points[b]) ** 2, axis=1)
             r2a, r2b = radii[a] ** 2, radii[b] ** 2
             far[a[d2 < r2b - r2a]] = False     # centre a may lie outside its cell
             far[b[d2 < r2a - r2b]] = False
-    return far
+    return far, sure
 
 
 def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24, tree=None):
