@@ -457,10 +457,11 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
 
     A cell ``i`` holding a point ``u`` with ``|u - u_s| <= rho`` for a sample ``u_s``
     satisfies ``pi_i(u) <= pi_j(u)`` for every seed ``j`` (``pi`` the power distance,
-    ``|u - x|^2 - r^2``; ``r = 0`` for Voronoi cells); ``pi_i - pi_j`` is affine in ``u``,
-    so for ``j = snn[s]`` (the seed nearest to ``u_s``) either ``i == j`` or ``u_s`` lies
-    within ``rho`` of the half-space ``pi_i <= pi_j``:
-    ``pi_i(u_s) - pi_j(u_s) <= 2 rho |x_i - x_j|``. Only samples with
+    ``|u - x|^2 - r^2``; ``r = 0`` for Voronoi cells); ``pi_i - pi_j`` is affine in ``u``
+    (gradient ``2 |x_i - x_j|``), so ``u_s`` lies within ``rho`` of each half-space
+    ``pi_i <= pi_j``: ``pi_i(u_s) - pi_j(u_s) <= 2 rho |x_i - x_j|`` for every listed
+    ``j = snn[s, t]`` other than ``i`` (if ``i`` is the nearest, ``snn[s, 0]``, the sample
+    is in the cell). Only samples with
     ``|x_i - u_s| <= hs[s] + 2 rho`` can pass (``hs`` bounds the empty-ball reach at the
     sample, see :func:`xct2kg.voronoi._cannot_reach`); they are found through a bucket grid
     of side ``max(hs) + 2 rho``.
@@ -473,7 +474,8 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
     cand : (m,) int64
         The cells to test.
     samples : (s, 3) float64
-        Boundary samples; ``snn`` (s,) int64 their nearest seeds, ``hs`` (s,) float64.
+        Boundary samples; ``snn`` (s, k) int64 some of their nearest seeds, the (power-)
+        nearest first; ``hs`` (s,) float64.
     rho : float
         Every point the caller cares about lies within ``rho`` of a sample.
 
@@ -484,6 +486,7 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
     """
     m = cand.shape[0]
     ns = samples.shape[0]
+    kn = snn.shape[1]
     out = np.zeros(m, np.bool_)
     if ns == 0 or m == 0:
         return out
@@ -556,17 +559,24 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
                         lim = hs[s] + 2.0 * rho
                         if di2 > lim * lim:
                             continue
-                        j = snn[s]
-                        if j == i:
+                        if snn[s, 0] == i:
                             found = True
                             break
-                        pj = (ux - points[j, 0]) ** 2 + (uy - points[j, 1]) ** 2 \
-                            + (uz - points[j, 2]) ** 2
-                        if lag:
-                            pj -= radii[j] * radii[j]
-                        dij = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
-                                      + (points[j, 2] - zi) ** 2)
-                        if di2 - ri2 - pj <= 2.0 * rho * dij:
+                        ok = True
+                        for t in range(kn):
+                            j = snn[s, t]
+                            if j == i or j < 0:
+                                continue
+                            pj = (ux - points[j, 0]) ** 2 + (uy - points[j, 1]) ** 2 \
+                                + (uz - points[j, 2]) ** 2
+                            if lag:
+                                pj -= radii[j] * radii[j]
+                            dij = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
+                                          + (points[j, 2] - zi) ** 2)
+                            if di2 - ri2 - pj > 2.0 * rho * dij:
+                                ok = False
+                                break
+                        if ok:
                             found = True
                             break
                     if found:

@@ -15,7 +15,7 @@ and one k-d tree serves the prefilter and the neighbour lists. The prefilter sam
 boundary: a sample's nearest centre certainly reaches it, and a cell whose centre is farther
 (in power distance) than the sample's nearest centre from every sample near it, by more than
 the sample spacing allows, certainly does not; only the rest are built (117,661 random
-points in a cylinder: 6,338 cells built instead of 26,154). A cell enters the
+points in a cylinder: 5,432 cells built instead of 26,154). A cell enters the
 statistics only if its bead is not a wall bead, its centre is at least ``margin`` (in bead
 diameters) from the domain boundary, and no vertex of its cell lies on or beyond the
 boundary -- such interior cells are exactly the cells of the unbounded
@@ -41,8 +41,10 @@ REASONS = ("wall", "empty_cell", "cell_reaches_boundary", "near_boundary")
 #: largest extent of it (or beyond).
 _REACH_TOL = 1e-9
 
-#: Centres queried per boundary sample for its power-nearest one (Laguerre cells).
-_SAMPLE_K = 8
+#: Centres queried per boundary sample (Laguerre, Voronoi cells): the power-nearest one
+#: and the planes of the prefilter (4 / 2 measured as good as 8 / 4 and cheaper).
+_SAMPLE_K = 4
+_SAMPLE_K_VORONOI = 2
 
 #: Boundary sample spacing of the reach prefilter, in mean centre spacings.
 _SAMPLE_SPACING = 0.5
@@ -183,10 +185,10 @@ def _cannot_reach(points, radii, domain, tol, tree=None):
     such cells are never ruled out here. The cells within that bound are then tested
     sample by sample (:func:`xct2kg._cell_kernels.may_reach`): a point of the cell within
     ``tol`` of the boundary lies within ``h / sqrt(2) + tol`` of a sample, which puts the
-    sample within that distance of the half-space where the cell's centre is nearer (in
-    power distance) than the sample's nearest centre. At 117,661 random points in a
-    cylinder this leaves 16,761 of the 26,154 cells within the global bound (11,814 of
-    which reach the boundary), and ``sure`` settles all but 6,338 of them.
+    sample within that distance of each half-space where the cell's centre is nearer (in
+    power distance) than one of the sample's nearest centres. At 117,661 random points in
+    a cylinder, of the 26,154 cells within the global bound (11,814 of which reach the
+    boundary) 5,432 are left to build (Laguerre: 6,469 of 27,957).
     """
     from scipy.spatial import cKDTree
 
@@ -196,25 +198,28 @@ def _cannot_reach(points, radii, domain, tol, tree=None):
     samples = _surface_samples(domain, h)
     if tree is None:
         tree = cKDTree(points)
-    kq = 1 if radii is None else min(_SAMPLE_K, n)
+    kq = min(_SAMPLE_K_VORONOI if radii is None else _SAMPLE_K, n)
     dist, nn = tree.query(samples, k=kq)
+    dist = dist.reshape(len(samples), kq)
+    nn = nn.reshape(len(samples), kq)
     sure = np.zeros(n, bool)
     if radii is None:
-        H = dist
-        sure[nn] = True
+        H = dist[:, 0]
+        sure[nn[:, 0]] = True
     else:
-        # the power-nearest of each sample's kq nearest centres; it is the nearest of all
-        # where no later centre can beat it (power >= dist_kq^2 - rmax^2)
-        dist = dist.reshape(len(samples), kq)
-        nn = nn.reshape(len(samples), kq)
+        # the power-nearest of each sample's kq nearest centres (moved to the front); it
+        # is the nearest of all where no later centre can beat it (power >= dist_kq^2 -
+        # rmax^2)
         r2max = float(np.max(radii)) ** 2
         pw = dist ** 2 - radii[nn] ** 2
         b = np.argmin(pw, axis=1)
         rows = np.arange(len(samples))
         pmin = pw[rows, b]
-        nn = nn[rows, b]
+        first = nn[rows, b]
+        nn[rows, b] = nn[:, 0]
+        nn[:, 0] = first
         H = np.sqrt(pmin + r2max)
-        sure[nn[(pmin < dist[:, -1] ** 2 - r2max) | (kq == n)]] = True
+        sure[first[(pmin < dist[:, -1] ** 2 - r2max) | (kq == n)]] = True
     F = float(H.max()) + h / np.sqrt(2.0)
     far = domain.distance_to_boundary(points) > F + 4.0 * tol
     cand = np.flatnonzero(~far)
@@ -227,7 +232,7 @@ def _cannot_reach(points, radii, domain, tol, tree=None):
         rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
               else np.empty(0))
         near = may_reach(pts, rr, cand.astype(np.int64), np.ascontiguousarray(samples),
-                         np.asarray(nn, np.int64), np.ascontiguousarray(H, np.float64),
+                         np.ascontiguousarray(nn, np.int64), np.ascontiguousarray(H, np.float64),
                          h / np.sqrt(2.0) + 4.0 * tol)
         far[cand[~near]] = True
     if radii is not None:
