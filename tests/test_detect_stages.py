@@ -117,16 +117,16 @@ def test_fit_of_an_ideal_sphere_and_its_read_only_record(one_sphere):
 
 
 def test_unmodelled_mask_keeps_a_thin_wall_and_drops_a_small_blob():
-    """The mask is chosen by structure size, not by the bad fraction of the volume: a
-    one-voxel plate of 0.5 % of the voxels is masked (the rule before, >= 2 % of the
-    volume, left such a wall in: a tube wall in a large tile biased the radius -0.26 %),
-    a blob smaller than one grain volume is not (a cap of a grain cut by a face)."""
+    """Under 2 % bad voxels the mask is chosen by structure size: a one-voxel plate of
+    0.5 % of the voxels is masked (the 2 % rule alone left such a wall in: a tube wall in a
+    large tile biased the radius -0.26 %), a blob smaller than one grain volume is not (a
+    cap of a grain cut by a face)."""
     c = np.array([[30.3, 31.6, 30.8]])
     n = 64
     img = D.render_model((n, n, n), c, 5.0, D.model_width(1.0))
-    img[:, :20, 58] += 0.8                    # the plate: 0.49 % of the voxels; its
-    plate = np.zeros(img.shape, bool)         # smoothed residual is ~1.5 %: the old
-    plate[:, :20, 58] = True                  # rule masked nothing here (checked)
+    img[:, :20, 45] += 0.8                    # the plate: 0.49 % of the voxels; its
+    plate = np.zeros(img.shape, bool)         # smoothed residual is ~1.5 %: the 2 %
+    plate[:, :20, 45] = True                  # rule alone masked nothing here (checked)
     blob = (slice(8, 11), slice(40, 43), slice(8, 11))
     img[blob] += 0.8                          # 27 voxels << 4/3 pi 5^3 = 524
     fit = D.refine(img, c, 5.0, blur=1.0, fit_global=False, tol=1e-3)
@@ -134,7 +134,7 @@ def test_unmodelled_mask_keeps_a_thin_wall_and_drops_a_small_blob():
     assert plate.mean() < 0.005
     assert bad[plate].mean() > 0.99           # the whole plate (grown by 2 voxels)
     assert not bad[blob].any()
-    # the sphere, 20 voxels from the plate, keeps its voxels
+    # the sphere, 9 voxels from the plate, keeps its voxels
     zz, yy, xx = np.indices(img.shape)
     inner = (zz - c[0, 0]) ** 2 + (yy - c[0, 1]) ** 2 + (xx - c[0, 2]) ** 2 < 36
     assert not bad[inner].any()

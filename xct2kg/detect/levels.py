@@ -247,7 +247,7 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
 
 
 def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
-                    min_grains: float = 1.0, outside=None):
+                    min_fraction: float = 0.02, min_grains: float = 1.0, outside=None):
     """Voxels the sphere model cannot explain (a container wall or floor, debris).
 
     The residual of the fit, in units of the contrast, smoothed by a Gaussian of ``smooth``
@@ -261,25 +261,28 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         The fit whose model is subtracted.
     outside : (nz, ny, nx) bool, optional
         Outside the field of view: residual taken as 0 (the caller excludes it anyway).
-
+    min_fraction : float
+        At least this fraction of bad voxels: all of them are masked.
     min_grains : float
-        Smallest connected structure (6-connected bad voxels) that is masked, in grain
-        volumes ``4/3 pi R^3``.
+        Under ``min_fraction``: a connected structure (6-connected bad voxels) is masked
+        when it holds at least ``min_grains`` grain volumes ``4/3 pi R^3`` of voxels and a
+        quarter of one deeper than ``R + 2 smooth + 1`` inside the field of view and the
+        volume's faces.
 
     Returns
     -------
     unmodelled : (nz, ny, nx) bool
-        True for a voxel of a structure the model leaves unexplained: a connected set of
-        bad voxels at least ``min_grains`` grain volumes large (a wall, a floor, debris, a
-        missed grain), dilated by ``grow``. Smaller sets are left in: they are the caps of
-        grains cut by the faces too thin to detect (masking them lowers the RMS centre
-        error near the faces, e.g. 0.0013 -> 0.0009 d at d = 20, but, being chosen from the
-        residual, biases the radii by +0.1 to +0.4 %). The rule is by size, not by the
-        fraction of bad voxels in the volume (the rule before): a tube wall is under 2 % of
-        a large cross-section (a paper-size scan, or a y-x tile of it that holds the wall's
-        arc), went unmasked there and biased the common radius by -0.26 %.
+        True for a voxel the model leaves unexplained, dilated by ``grow``. With at least
+        ``min_fraction`` bad voxels, all of them (as always). Under it, only the deep
+        structures of ``min_grains``: a tube wall is under 2 % of a large cross-section (a
+        paper-size scan, or a y-x tile of it that holds the wall's arc); it went unmasked
+        there and biased the common radius by -0.26 %. What is left in are the caps of
+        grains cut by the faces or the edge of the field of view, too thin to detect (within
+        about R of them): masking them lowers the RMS centre error near the faces (e.g.
+        0.0013 -> 0.0009 d at d = 20) but, being chosen from the residual, biases the radii
+        by +0.1 to +0.4 %.
     """
-    from scipy.ndimage import binary_dilation, gaussian_filter, label
+    from scipy.ndimage import binary_dilation, binary_erosion, gaussian_filter, label
 
     nz = norm.shape[0]
     cen = fit.centres[fit.alive]
@@ -302,12 +305,21 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         gaussian_filter(r, smooth, output=r, mode="nearest")
         bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
         del r
+    if bad.mean() >= min_fraction:
+        return binary_dilation(bad, iterations=grow)
     if not bad.any():
         return bad
-    lab, _ = label(bad)
-    sizes = np.bincount(lab.ravel())
-    big = sizes >= min_grains * 4.0 / 3.0 * math.pi * float(np.median(rad)) ** 3
+    lab, n = label(bad)
+    r_med = float(np.median(rad)) if len(rad) else 1.0
+    v_grain = 4.0 / 3.0 * math.pi * r_med ** 3
+    big = np.bincount(lab.ravel()) >= min_grains * v_grain
     big[0] = False
+    if big.any():
+        inside = np.ones(norm.shape, bool) if outside is None else ~np.asarray(outside, bool)
+        depth = int(math.ceil(r_med + 2.0 * smooth)) + 1
+        deep = binary_erosion(inside, iterations=depth, border_value=0)
+        big &= np.bincount(lab[deep], minlength=n + 1) >= 0.25 * v_grain
+        del deep, inside
     if not big.any():
         bad[...] = False
         return bad
