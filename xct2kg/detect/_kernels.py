@@ -305,6 +305,48 @@ def _update_model_kernel(S, old, new, rad, s, sub, add, nslab, tab, inv_step):
                          tab, inv_step, 1.0)
 
 
+@njit(cache=True, inline='always')
+def _iso_row_d(Sf, o, JRf, Jsf, oj, xb, n, tab0):
+    """One row of :func:`_add_one` with derivatives, isotropic table ``tab0`` (m, 5): adds
+    P, dP/dR, dP/ds at the table coordinates ``xb[:n]`` (r / step; -1 in the core, P = 1)
+    to ``Sf[o:o + n]``, ``JRf[oj:oj + n]``, ``Jsf[oj:oj + n]`` (flat arrays). Unsigned
+    indices: no negative-index wraparound in the loop."""
+    mq = tab0.shape[0] - 2
+    for u in range(np.uint64(n)):
+        x = xb[u]
+        if x < 0.0:
+            Sf[o + u] += 1.0
+            JRf[oj + u] += 0.0
+            Jsf[oj + u] += 0.0
+            continue
+        q = min(int(x), mq)  # r < ext <= the table's end
+        f = x - q
+        g = 1.0 - f
+        qa = np.uint64(q)
+        qb = qa + np.uint64(1)
+        Sf[o + u] += g * tab0[qa, 0] + f * tab0[qb, 0]
+        JRf[oj + u] += g * tab0[qa, 2] + f * tab0[qb, 2]
+        Jsf[oj + u] += g * tab0[qa, 3] + f * tab0[qb, 3]
+
+
+@njit(cache=True, inline='always')
+def _iso_row(Sf, o, xb, n, tab0, w):
+    """One row of :func:`_add_one` without derivatives (weight ``w``): see
+    :func:`_iso_row_d`."""
+    mq = tab0.shape[0] - 2
+    for u in range(np.uint64(n)):
+        x = xb[u]
+        if x < 0.0:
+            Sf[o + u] += w * 1.0
+            continue
+        q = min(int(x), mq)
+        f = x - q
+        g = 1.0 - f
+        qa = np.uint64(q)
+        qb = qa + np.uint64(1)
+        Sf[o + u] += w * (g * tab0[qa, 0] + f * tab0[qb, 0])
+
+
 @njit(cache=True)
 def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
     """Add one sphere's profile to rows z0..z1-1 of S (and dP/dR, dP/ds to the slab
@@ -317,7 +359,6 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
     inner2 = inner * inner if inner > 0.0 else -1.0
     aniso = tab.shape[0] > 1
     iso = tab.shape[0] == 1 and tab.shape[1] > 0
-    m = tab.shape[1]
     k0, k1 = _span(cz, ext, n0)
     if k0 < z0:
         k0 = z0
@@ -326,6 +367,13 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
     if k0 > k1:
         return
     j0, j1 = _span(cy, ext, n1)
+    # row buffer of the table coordinate r / step (isotropic path)
+    xb = np.empty(int(2.0 * ext) + 3 if iso else 0)
+    tab0 = tab[0]
+    # flat views, unsigned offsets: no negative-index wraparound in the row loops
+    Sf = S.reshape(S.size)
+    JRf = JR.reshape(JR.size)
+    Jsf = Js.reshape(Js.size)
     for k in range(k0, k1 + 1):
         dz2 = (k - cz) * (k - cz)
         for j in range(j0, j1 + 1):
@@ -335,21 +383,19 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
             h = math.sqrt(ext2 - d2)
             i0, i1 = _span(cx, h, n2)
             if iso:
-                # isotropic table: the same sums from a branch-free row loop (~25 % faster)
-                for i in range(i0, i1 + 1):
-                    r2 = d2 + (i - cx) * (i - cx)
-                    x = math.sqrt(r2) * inv_step
-                    q = min(int(x), m - 2)  # r < ext <= the table's end
-                    f = x - q
-                    g = 1.0 - f
-                    core = r2 < inner2
-                    pv = 1.0 if core else g * tab[0, q, 0] + f * tab[0, q + 1, 0]
-                    if deriv:
-                        S[k, j, i] += pv
-                        JR[k - z0, j, i] += 0.0 if core else g * tab[0, q, 2] + f * tab[0, q + 1, 2]
-                        Js[k - z0, j, i] += 0.0 if core else g * tab[0, q, 3] + f * tab[0, q + 1, 3]
-                    else:
-                        S[k, j, i] += w * pv
+                # isotropic table: the square roots first, in a loop without loads (LLVM
+                # vectorises it; elementwise, so the same bits), -1 marks the core
+                n = i1 - i0 + 1
+                for v in range(n):
+                    dx = (i0 + v) - cx
+                    r2 = d2 + dx * dx
+                    xb[v] = math.sqrt(r2) * inv_step if r2 >= inner2 else -1.0
+                o = np.uint64((k * n1 + j) * n2 + i0)
+                if deriv:
+                    oj = np.uint64(((k - z0) * n1 + j) * n2 + i0)
+                    _iso_row_d(Sf, o, JRf, Jsf, oj, xb, n, tab0)
+                else:
+                    _iso_row(Sf, o, xb, n, tab0, w)
                 continue
             for i in range(i0, i1 + 1):
                 r2 = d2 + (i - cx) * (i - cx)
@@ -370,40 +416,70 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
 @njit(cache=True)
 def _slab_sums(img, S, JR, Js, wmask, z0, z1, b, D, use_mask):
     """The 16 sums of :func:`_model_sums_kernel` over rows z0..z1-1 (``JR``, ``Js`` indexed
-    from z0); masked voxels weigh 0. Serial order, no ``fastmath``: reassociated (SIMD)
-    sums were ~3x faster here, but numba's freshly compiled and cache-loaded copies of
-    them rounded differently, so a run in a dask worker or a second CLI process (cache
-    loaded) and the first run (compiled) differed in the last bits -- the bit-identical
-    chunked results across schedulers and after ``--resume`` need them serial."""
+    from z0); masked voxels weigh 0.
+
+    No ``fastmath`` (numba's freshly compiled and cache-loaded copies of reassociated sums
+    rounded differently, so a dask worker or a second CLI process and the first run
+    differed in the last bits: the bit-identical chunked results across schedulers and
+    after ``--resume`` need a fixed order). The sums are blocked instead: ``_LANES``
+    partial sums per quantity by the voxel's x modulo ``_LANES``, updated elementwise
+    (LLVM vectorises that without reassociating anything), then added in lane order.
+    """
     n0, n1, n2 = img.shape
-    t0 = t1 = t2 = t3 = t4 = t5 = t6 = t7 = t8 = t9 = 0.0
-    t10 = t11 = t12 = t13 = t14 = t15 = 0.0
+    acc = np.zeros(16 * _LANES)
+    imf = img.reshape(img.size)
+    sf = S.reshape(S.size)
+    rf = JR.reshape(JR.size)
+    jf = Js.reshape(Js.size)
+    wf = wmask.reshape(wmask.size)
     for k in range(z0, z1):
         for j in range(n1):
-            for i in range(n2):
-                w = float(wmask[k, j, i]) if use_mask else 1.0
-                sv = float(S[k, j, i]) * w
-                iv = float(img[k, j, i]) * w
-                jr = float(JR[k - z0, j, i]) * w
-                js = float(Js[k - z0, j, i]) * w
-                e = iv - (b + D * sv) * w
-                t0 += w
-                t1 += sv
-                t2 += sv * sv
-                t3 += iv
-                t4 += iv * sv
-                t5 += iv * iv
-                t6 += e * jr
-                t7 += e * js
-                t8 += jr * jr
-                t9 += js * js
-                t10 += jr * js
-                t11 += sv * jr
-                t12 += sv * js
-                t13 += jr
-                t14 += js
-                t15 += e * e
-    return (t0, t1, t2, t3, t4, t5, t6, t7, t8, t9, t10, t11, t12, t13, t14, t15)
+            o = np.uint64((k * n1 + j) * n2)
+            oj = np.uint64(((k - z0) * n1 + j) * n2)
+            for c0 in range(0, n2, _LANES):
+                nl = np.uint64(min(_LANES, n2 - c0))
+                cu = np.uint64(c0)
+                if use_mask:
+                    for lu in range(nl):
+                        v = o + cu + lu
+                        vj = oj + cu + lu
+                        _sum16(acc, lu, float(wf[v]), float(sf[v]), float(imf[v]),
+                               float(rf[vj]), float(jf[vj]), b, D)
+                else:
+                    for lu in range(nl):
+                        v = o + cu + lu
+                        vj = oj + cu + lu
+                        _sum16(acc, lu, 1.0, float(sf[v]), float(imf[v]), float(rf[vj]),
+                               float(jf[vj]), b, D)
+    t = _lane_total(acc, 16)
+    return (t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11], t[12],
+            t[13], t[14], t[15])
+
+
+@njit(cache=True, inline='always')
+def _sum16(acc, lu, w, s0, i0, r0, j0, b, D):
+    """Add one voxel's 16 terms of :func:`_slab_sums` to lane ``lu`` of ``acc``."""
+    sv = s0 * w
+    iv = i0 * w
+    jr = r0 * w
+    js = j0 * w
+    e = iv - (b + D * sv) * w
+    acc[lu] += w
+    acc[lu + np.uint64(1 * _LANES)] += sv
+    acc[lu + np.uint64(2 * _LANES)] += sv * sv
+    acc[lu + np.uint64(3 * _LANES)] += iv
+    acc[lu + np.uint64(4 * _LANES)] += iv * sv
+    acc[lu + np.uint64(5 * _LANES)] += iv * iv
+    acc[lu + np.uint64(6 * _LANES)] += e * jr
+    acc[lu + np.uint64(7 * _LANES)] += e * js
+    acc[lu + np.uint64(8 * _LANES)] += jr * jr
+    acc[lu + np.uint64(9 * _LANES)] += js * js
+    acc[lu + np.uint64(10 * _LANES)] += jr * js
+    acc[lu + np.uint64(11 * _LANES)] += sv * jr
+    acc[lu + np.uint64(12 * _LANES)] += sv * js
+    acc[lu + np.uint64(13 * _LANES)] += jr
+    acc[lu + np.uint64(14 * _LANES)] += js
+    acc[lu + np.uint64(15 * _LANES)] += e * e
 
 
 @njit(cache=True, parallel=True)
@@ -440,63 +516,108 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmas
     return S, acc.sum(axis=0)
 
 
+_LANES = 16  # partial sums per quantity in the blocked sums (fixed: the rounding is fixed)
+
+
 @njit(cache=True)
-def _gn_row(img, S, wmask, k, j, d2, cx, dz, dy, i0, i1, tab, inv_step, b, D, inner2, outer2,
-            use_mask):
-    """Centre sums (H 3x3 upper, g) of one row i0..i1 of a grain's shell: the isotropic
-    fast path of :func:`_gn_kernel`. Branch-free and without a conditional load; serial
-    sums (no ``fastmath``: see :func:`_slab_sums`); voxels outside the shell or masked
-    weigh 0."""
-    m = tab.shape[1]
-    h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
-    if use_mask:
-        for i in range(i0, i1 + 1):
-            dx = i - cx
-            r2 = d2 + dx * dx
-            wv = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
-            wv *= wmask[k, j, i]
-            e = float(img[k, j, i]) - b - D * float(S[k, j, i])
-            r = math.sqrt(r2)
-            x = r * inv_step
-            q = min(int(x), m - 2)  # r < R + 3 s: inside the table
-            f = x - q
-            fr = -D * ((1.0 - f) * tab[0, q, 1] + f * tab[0, q + 1, 1]) / max(r, 1e-6) * wv
-            jz = fr * dz
-            jy = fr * dy
-            jx = fr * dx
-            h00 += jz * jz
-            h01 += jz * jy
-            h02 += jz * jx
-            h11 += jy * jy
-            h12 += jy * jx
-            h22 += jx * jx
-            g0 += jz * e
-            g1 += jy * e
-            g2 += jx * e
-    else:
-        for i in range(i0, i1 + 1):
-            dx = i - cx
-            r2 = d2 + dx * dx
-            wv = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
-            e = float(img[k, j, i]) - b - D * float(S[k, j, i])
-            r = math.sqrt(r2)
-            x = r * inv_step
-            q = min(int(x), m - 2)
-            f = x - q
-            fr = -D * ((1.0 - f) * tab[0, q, 1] + f * tab[0, q + 1, 1]) / max(r, 1e-6) * wv
-            jz = fr * dz
-            jy = fr * dy
-            jx = fr * dx
-            h00 += jz * jz
-            h01 += jz * jy
-            h02 += jz * jx
-            h11 += jy * jy
-            h12 += jy * jx
-            h22 += jx * jx
-            g0 += jz * e
-            g1 += jy * e
-            g2 += jx * e
-    return h00, h01, h02, h11, h12, h22, g0, g1, g2
+def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0, k1, j0, j1,
+                   tab, inv_step, b, D):
+    """Centre sums (H 3x3 upper, g) of one grain's shell: the isotropic fast path of
+    :func:`_gn_kernel` (centre columns only, no residuals); voxels outside the shell or
+    masked weigh 0.
+
+    Deterministic SIMD without ``fastmath`` (reassociated sums rounded differently in
+    numba's freshly compiled and cache-loaded copies, which broke the bit-identical
+    chunked results across processes): each row in three loops -- the radii (no loads),
+    the table reads (scalar: the table could alias the buffers), and the sums, which go
+    to ``_LANES`` partial sums per quantity by the voxel's position in its row (``l %
+    _LANES``), elementwise, so LLVM vectorises them and the rounding is that of the source
+    order; the partial sums are added in a fixed order at the end.
+    """
+    n0, n1, n2 = img.shape
+    mq = tab.shape[1] - 2
+    tab0 = tab[0]
+    nmax = int(math.sqrt(max(ext2, 0.0)) * 2.0) + 3
+    xb = np.empty(nmax)
+    rb = np.empty(nmax)
+    fb = np.empty(nmax)
+    acc = np.zeros(9 * _LANES)
+    imf = img.reshape(img.size)
+    sf = S.reshape(S.size)
+    wf = wmask.reshape(wmask.size)
+    nD = -D
+    for k in range(k0, k1 + 1):
+        dz = k - cz
+        for j in range(j0, j1 + 1):
+            dy = j - cy
+            d2 = dz * dz + dy * dy
+            if d2 >= ext2:
+                continue
+            h = math.sqrt(ext2 - d2)
+            i0, i1 = _span(cx, h, n2)
+            n = i1 - i0 + 1
+            # 1: table coordinate and shell weight / r (no loads: vectorised)
+            for v in range(n):
+                dx = (i0 + v) - cx
+                r2 = d2 + dx * dx
+                r = math.sqrt(r2)
+                xb[v] = r * inv_step
+                rb[v] = (1.0 if (r2 >= inner2 and r2 < outer2) else 0.0) / max(r, 1e-6)
+            # 2: -D dP/dr / r from the table (scalar gathers)
+            for v in range(n):
+                x = xb[v]
+                q = min(int(x), mq)  # r < R + 3 s: inside the table
+                f = x - q
+                qa = np.uint64(q)
+                fb[v] = nD * ((1.0 - f) * tab0[qa, 1] + f * tab0[qa + np.uint64(1), 1]) * rb[v]
+            # 3: the sums, blocked by lanes (vectorised)
+            o = np.uint64((k * n1 + j) * n2 + i0)
+            for c0 in range(0, n, _LANES):
+                nl = min(_LANES, n - c0)
+                cu = np.uint64(c0)
+                for lu in range(np.uint64(nl)):
+                    v = o + cu + lu
+                    fr = fb[cu + lu] * (float(wf[v]) if use_mask else 1.0)
+                    e = float(imf[v]) - b - D * float(sf[v])
+                    dx = float((i0 + c0) + np.int64(lu)) - cx
+                    jz = fr * dz
+                    jy = fr * dy
+                    jx = fr * dx
+                    acc[lu] += jz * jz
+                    acc[lu + np.uint64(1 * _LANES)] += jz * jy
+                    acc[lu + np.uint64(2 * _LANES)] += jz * jx
+                    acc[lu + np.uint64(3 * _LANES)] += jy * jy
+                    acc[lu + np.uint64(4 * _LANES)] += jy * jx
+                    acc[lu + np.uint64(5 * _LANES)] += jx * jx
+                    acc[lu + np.uint64(6 * _LANES)] += jz * e
+                    acc[lu + np.uint64(7 * _LANES)] += jy * e
+                    acc[lu + np.uint64(8 * _LANES)] += jx * e
+    return _lane_total(acc, 9)
+
+
+@njit(cache=True)
+def _lane_total(acc, nq):
+    """Totals of ``nq`` quantities of ``_LANES`` partial sums each, added in lane order."""
+    out = np.zeros(nq)
+    for u in range(nq):
+        t = 0.0
+        for v in range(_LANES):
+            t += acc[u * _LANES + v]
+        out[u] = t
+    return out
+
+
+@njit(cache=True)
+def _tile_order(cen, side):
+    """Grains ordered by tiles of ``side`` voxels in (z, y), then x: consecutive grains'
+    windows overlap, so they share cache lines (the order changes no result)."""
+    n = cen.shape[0]
+    key = np.empty(n, np.float64)
+    for p in range(n):
+        tz = math.floor(cen[p, 0] / side)
+        ty = math.floor(cen[p, 1] / side)
+        key[p] = (tz * 4096.0 + ty) * 65536.0 + cen[p, 2]
+    return np.argsort(key)
 
 
 @njit(cache=True, parallel=True)
@@ -523,9 +644,9 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
     Q = np.zeros((npart, 3))
     use_mask = wmask.shape[0] == n0
     D = a - b
-    # grains in z order: neighbouring windows share cache lines (each grain's sums are its
-    # own, so the order changes no result); ~25 % faster than the detection order
-    order = np.argsort(cen[:, 0])
+    # grains in tiles of (z, y): neighbouring windows share cache lines (each grain's sums
+    # are its own, so the order changes no result)
+    order = _tile_order(cen, 2.0 * (float(rad.max()) if npart else 1.0))
     # isotropic table, centre columns only, no residuals (every iteration of a common-radius
     # fit): a branch-free row loop without the direction terms (dP/dw = 0)
     fast = tab.shape[0] == 1 and tab.shape[1] > 0 and not want_res and not with_r
@@ -553,6 +674,12 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
         e2 = 0.0
         ne = 0.0
         nm = 0.0
+        if fast:
+            t = _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0,
+                               k1, j0, j1, tab, inv_step, b, D)
+            h00, h01, h02, h11, h12, h22, g0, g1, g2 = (t[0], t[1], t[2], t[3], t[4], t[5],
+                                                        t[6], t[7], t[8])
+            k1 = k0 - 1  # done: no row loop below
         for k in range(k0, k1 + 1):
             dz = k - cz
             for j in range(j0, j1 + 1):
@@ -562,19 +689,6 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
                     continue
                 h = math.sqrt(ext2 - d2)
                 i0, i1 = _span(cx, h, n2)
-                if fast:
-                    t = _gn_row(img, S, wmask, k, j, d2, cx, dz, dy, i0, i1, tab, inv_step,
-                                b, D, inner2, outer2, use_mask)
-                    h00 += t[0]
-                    h01 += t[1]
-                    h02 += t[2]
-                    h11 += t[3]
-                    h12 += t[4]
-                    h22 += t[5]
-                    g0 += t[6]
-                    g1 += t[7]
-                    g2 += t[8]
-                    continue
                 for i in range(i0, i1 + 1):
                     dx = i - cx
                     r2 = d2 + dx * dx
