@@ -114,3 +114,25 @@ def test_fit_without_quality_pass_has_the_same_parameters(spheres):
     b = D.refine(img, cen, 5.0, blur=1.0, tol=1e-3, quality=False)
     assert np.array_equal(a.centres, b.centres) and a.s == b.s and a.n_iter == b.n_iter
     assert np.isfinite(a.noise) and np.isnan(b.noise) and np.isnan(b.centre_std).all()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_clear_of_mask_equals_erosion_and_kdtree(seed):
+    """The fit's grains clear of an excluded set (a parallel scan of each ball) against
+    the construction it replaced: the set's edge by erosion, a k-d tree of the edge voxels,
+    and the centre voxel's own flag (centres inside, outside and beyond the volume)."""
+    from scipy.ndimage import binary_dilation, binary_erosion
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    shape = (40, 46, 52)
+    ex = binary_dilation(rng.random(shape) < 2e-4, iterations=3)  # blobs
+    ex[:, :, :4] = True  # and a wall at a face
+    cen = rng.uniform(-6.0, np.array(shape) + 6.0, size=(600, 3))
+    r0 = 7.3
+    edge = np.argwhere(ex & ~binary_erosion(ex, border_value=1))
+    d, _ = cKDTree(edge).query(cen, distance_upper_bound=r0)
+    idx = np.clip(np.rint(cen).astype(np.int64), 0, np.array(shape) - 1)
+    ref = ~np.isfinite(d) & ~ex[tuple(idx.T)]
+    assert 50 < ref.sum() < 550  # both outcomes are well represented
+    assert np.array_equal(K._clear_of(ex, cen, r0), ref)

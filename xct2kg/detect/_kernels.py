@@ -273,6 +273,14 @@ def _span(c, ext, n):
     return lo, hi
 
 
+@njit(cache=True, inline='always')
+def _misses(cz, R, s, tab, inv_step, z0, z1):
+    """True when a sphere at height ``cz`` cannot reach rows z0..z1-1 (a bound on the
+    reach of :func:`_add_one`, tested before the call: most grains miss most slabs)."""
+    ext = max(R + _NSIG * s, _support(tab, inv_step, R, s))
+    return cz + ext < z0 - 1.0 or cz - ext > z1
+
+
 @njit(cache=True, parallel=True)
 def _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step):
     out = np.zeros((n0, n1, n2), np.float32)
@@ -281,7 +289,7 @@ def _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step):
         z0 = (n0 * sl) // nslab
         z1 = (n0 * (sl + 1)) // nslab
         for p in range(npart):
-            if not alive[p]:
+            if not alive[p] or _misses(cen[p, 0], rad[p], s, tab, inv_step, z0, z1):
                 continue
             _add_one(out, out, out, z0, z1, cen[p, 0], cen[p, 1], cen[p, 2], rad[p], s, False,
                      tab, inv_step)
@@ -297,10 +305,10 @@ def _update_model_kernel(S, old, new, rad, s, sub, add, nslab, tab, inv_step):
         z0 = (n0 * sl) // nslab
         z1 = (n0 * (sl + 1)) // nslab
         for p in range(npart):
-            if sub[p]:
+            if sub[p] and not _misses(old[p, 0], rad[p], s, tab, inv_step, z0, z1):
                 _add_one(S, S, S, z0, z1, old[p, 0], old[p, 1], old[p, 2], rad[p], s, False,
                          tab, inv_step, -1.0)
-            if add[p]:
+            if add[p] and not _misses(new[p, 0], rad[p], s, tab, inv_step, z0, z1):
                 _add_one(S, S, S, z0, z1, new[p, 0], new[p, 1], new[p, 2], rad[p], s, False,
                          tab, inv_step, 1.0)
 
@@ -506,7 +514,7 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmas
         JR = np.zeros((z1 - z0, n1, n2), np.float32)
         Js = np.zeros((z1 - z0, n1, n2), np.float32)
         for p in range(npart):
-            if not alive[p]:
+            if not alive[p] or _misses(cen[p, 0], rad[p], s, tab, inv_step, z0, z1):
                 continue
             _add_one(S, JR, Js, z0, z1, cen[p, 0], cen[p, 1], cen[p, 2], rad[p], s, gmask[p],
                      tab, inv_step)
@@ -751,6 +759,53 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
         Q[p, 2] = nm
     return H, g, Q
 
+
+
+@njit(cache=True, parallel=True)
+def _clear_of(ex, cen, r0):
+    """True for the centres (N, 3) whose rounded voxel (clipped to the volume) is not in
+    ``ex`` and that have no edge voxel of ``ex`` closer than ``r0`` (voxels). An edge voxel
+    is in ``ex`` with a 6-neighbour inside the volume that is not (``ex & ~binary_erosion(
+    ex, border_value=1)``); for a centre outside ``ex`` the nearest voxel of ``ex`` is one.
+    Scans each centre's ball of radius ``r0`` (parallel over centres, early exit)."""
+    n0, n1, n2 = ex.shape
+    npart = cen.shape[0]
+    out = np.zeros(npart, np.bool_)
+    r02 = r0 * r0
+    for p in prange(npart):
+        cz = cen[p, 0]
+        cy = cen[p, 1]
+        cx = cen[p, 2]
+        iz = min(max(int(np.rint(cz)), 0), n0 - 1)
+        iy = min(max(int(np.rint(cy)), 0), n1 - 1)
+        ix = min(max(int(np.rint(cx)), 0), n2 - 1)
+        if ex[iz, iy, ix]:
+            continue
+        found = False
+        k0, k1 = _span(cz, r0, n0)
+        j0, j1 = _span(cy, r0, n1)
+        i0, i1 = _span(cx, r0, n2)
+        for k in range(k0, k1 + 1):
+            for j in range(j0, j1 + 1):
+                d2 = (k - cz) * (k - cz) + (j - cy) * (j - cy)
+                if d2 >= r02:
+                    continue
+                for i in range(i0, i1 + 1):
+                    if not ex[k, j, i] or d2 + (i - cx) * (i - cx) >= r02:
+                        continue
+                    if ((k > 0 and not ex[k - 1, j, i]) or (k < n0 - 1 and not ex[k + 1, j, i])
+                            or (j > 0 and not ex[k, j - 1, i])
+                            or (j < n1 - 1 and not ex[k, j + 1, i])
+                            or (i > 0 and not ex[k, j, i - 1])
+                            or (i < n2 - 1 and not ex[k, j, i + 1])):
+                        found = True
+                        break
+                if found:
+                    break
+            if found:
+                break
+        out[p] = not found
+    return out
 
 
 def _table_for(radii, s, psf=None):
