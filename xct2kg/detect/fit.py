@@ -299,12 +299,16 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         else:
             S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
                                          wmask, gmask)
-        H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive & active, res_ext, tab,
-                             inv_step, False, fit_radius, wmask)
+        # first iteration: the grey levels only (linear least squares, exact); the grain
+        # normal equations would go unused
+        first = it == 1 and levels_first
+        if first:
+            H, g = np.zeros((npart, 4, 4)), np.zeros((npart, 4))
+        else:
+            H, g, _ = _gn_kernel(img, S, cen, rad, s, a, b, alive & active, res_ext, tab,
+                                 inv_step, False, fit_radius, wmask)
         if not frozen:
             S = None
-        # first iteration: the grey levels only (linear least squares, exact)
-        first = it == 1 and levels_first
         step, dglob, names = _joint_step(H, g, gsum, a, b, alive & active, fit_radius,
                                          fit_global and not first, fit_blur)
         if frozen:
