@@ -238,6 +238,18 @@ class _PeakRSS:
         self.peak = max(self.peak, self.rss())
 
 
+def _threading_layer():
+    """numba's threading layer after the warm-up (``omp`` is GNU OpenMP here: its idle
+    worker threads spin for a while after each parallel kernel unless
+    ``OMP_WAIT_POLICY=PASSIVE``, which the CPU-s of short kernels show)."""
+    import numba
+
+    try:
+        return numba.threading_layer()
+    except ValueError:  # no parallel kernel has run yet
+        return None
+
+
 class _Nothing:
     def __enter__(self):
         return self
@@ -297,7 +309,9 @@ def main(argv=None):
         cpu_det = time.process_time() - c0
     res = {
         "shape": list(vol.shape), "diameter": args.diameter, "blur": args.blur, "snr": args.snr,
-        "threads": fft.default_threads(), "render_s": t_render, "detect_s": t_det,
+        "threads": fft.default_threads(), "numba_threading_layer": _threading_layer(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "render_s": t_render, "detect_s": t_det,
         "detect_cpu_s": cpu_det, "load_average_1min": os.getloadavg()[0],
         "fft_backend": backend, "fft_fwd_inv_s": fft_times,
         "ratio_detect_to_fft": t_det / fft_times[backend],
