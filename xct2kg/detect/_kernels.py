@@ -10,6 +10,13 @@ equally spaced in ``[0, 1]`` (bilinear interpolation in ``(w, r)``). ``nw = 1`` 
 isotropic profile (``dP/dw = 0``); ``m = 0`` means the exact isotropic Gaussian profile
 (per-grain radii). Tables for an anisotropic or learned point spread come from
 :class:`~xct2kg.detect.psf.PointSpread`.
+
+Every kernel releases the GIL (``nogil``): threads (dask's threaded scheduler) run them at
+once. None uses ``fastmath``: numba's freshly compiled and cache-loaded copies of
+reassociated sums rounded differently (the bit-identical chunked results across processes
+need one rounding). The SIMD comes from loops LLVM vectorises without reassociating
+anything: elementwise row loops, and sums kept as ``_LANES`` partial sums per quantity
+(by the voxel's position modulo ``_LANES``) added in a fixed order at the end.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ _TAB_STEP = 1.0 / 128.0  # radial table spacing, voxels (linear interpolation er
 
 # =========================================================================== the profile
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _prof(r, R, s):
     """Blurred-ball profile P(r; R, s) (value in [0, 1])."""
     if r < 1e-6:
@@ -41,7 +48,7 @@ def _prof(r, R, s):
     return 0.5 * (math.erf(u) + math.erf(v)) + c * (math.exp(-v * v) - math.exp(-u * u))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _prof_d(r, R, s):
     """P and its derivatives dP/dr, dP/dR, dP/ds."""
     if r < 1e-6:
@@ -62,7 +69,7 @@ def _prof_d(r, R, s):
     return p, dr, dR, ds
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _make_table(R, s, step):
     """Isotropic rows (P, dP/dr, dP/dR, dP/ds, 0) at r = 0, step, ... past R + _NSIG s,
     shape (1, m, 5)."""
@@ -77,7 +84,7 @@ def _make_table(R, s, step):
     return tab
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _make_table_aniso(R, s, ratio, nw, step, xg, wg):
     """Rows for a ball blurred by a Gaussian of width ``s`` in-plane and ``ratio * s`` along
     z, at ``nw`` directions ``w = cos^2(theta)`` in [0, 1]; shape (nw, m, 5).
@@ -159,14 +166,14 @@ def _make_table_aniso(R, s, ratio, nw, step, xg, wg):
     return tab
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bil(tab, q, k, c, c00, c01, c10, c11):
     """Bilinear combination of column c at rows (q, k), (q, k + 1), (q + 1, k), (q + 1, k + 1)."""
     return (c00 * tab[q, k, c] + c01 * tab[q, k + 1, c] + c10 * tab[q + 1, k, c]
             + c11 * tab[q + 1, k + 1, c])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lookup(tab, inv_step, r, w, R, s):
     """P, dP/dr, dP/dR, dP/ds, dP/dw at (r, w): interpolated from ``tab`` or, if it is
     empty, the exact isotropic profile."""
@@ -202,7 +209,7 @@ def _lookup(tab, inv_step, r, w, R, s):
     return o0, o1, o2, o3, o4
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lookup_dr(tab, inv_step, r, w, R, s):
     """dP/dr and dP/dw at (r, w) (interpolated, or exact for an empty table)."""
     m = tab.shape[1]
@@ -230,7 +237,7 @@ def _lookup_dr(tab, inv_step, r, w, R, s):
     return o1, o4
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lookup_p(tab, inv_step, r, w, R, s):
     m = tab.shape[1]
     if m == 0:
@@ -252,7 +259,7 @@ def _lookup_p(tab, inv_step, r, w, R, s):
             + (1.0 - f) * h * tab[q + 1, k, 0] + f * h * tab[q + 1, k + 1, 0])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _support(tab, inv_step, R, s):
     """Outer radius of the profile: the table's end, or R + _NSIG s for the exact profile."""
     if tab.shape[1] == 0:
@@ -262,7 +269,7 @@ def _support(tab, inv_step, R, s):
 
 # =========================================================================== model and fit sums
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _span(c, ext, n):
     lo = int(math.ceil(c - ext))
     hi = int(math.floor(c + ext))
@@ -281,7 +288,7 @@ def _misses(cz, R, s, tab, inv_step, z0, z1):
     return cz + ext < z0 - 1.0 or cz - ext > z1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step):
     out = np.zeros((n0, n1, n2), np.float32)
     npart = cen.shape[0]
@@ -296,7 +303,7 @@ def _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _update_model_kernel(S, old, new, rad, s, sub, add, nslab, tab, inv_step):
     """In place: S -= P(old_p) where sub[p], S += P(new_p) where add[p] (slab-parallel)."""
     n0 = S.shape[0]
@@ -355,7 +362,7 @@ def _iso_row(Sf, o, xb, n, tab0, w):
         Sf[o + u] += w * (g * tab0[qa, 0] + f * tab0[qb, 0])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
     """Add one sphere's profile to rows z0..z1-1 of S (and dP/dR, dP/ds to the slab
     buffers JR, Js, indexed from z0, when ``deriv``)."""
@@ -421,7 +428,7 @@ def _add_one(S, JR, Js, z0, z1, cz, cy, cx, R, s, deriv, tab, inv_step, w=1.0):
                     S[k, j, i] += w * _lookup_p(tab, inv_step, math.sqrt(r2), wz, R, s)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _slab_sums(img, S, JR, Js, wmask, z0, z1, b, D, use_mask):
     """The 16 sums of :func:`_model_sums_kernel` over rows z0..z1-1 (``JR``, ``Js`` indexed
     from z0); masked voxels weigh 0.
@@ -490,7 +497,7 @@ def _sum16(acc, lu, w, s0, i0, r0, j0, b, D):
     acc[lu + np.uint64(15 * _LANES)] += e * e
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmask,
                        gmask):
     """Model S = sum_i P_i and the exact normal-equation sums of the global parameters.
@@ -527,7 +534,7 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmas
 _LANES = 16  # partial sums per quantity in the blocked sums (fixed: the rounding is fixed)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0, k1, j0, j1,
                    tab, inv_step, b, D):
     """Centre sums (H 3x3 upper, g) of one grain's shell: the isotropic fast path of
@@ -603,7 +610,7 @@ def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0
     return _lane_total(acc, 9)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lane_total(acc, nq):
     """Totals of ``nq`` quantities of ``_LANES`` partial sums each, added in lane order."""
     out = np.zeros(nq)
@@ -615,7 +622,7 @@ def _lane_total(acc, nq):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tile_order(cen, side):
     """Grains ordered by tiles of ``side`` voxels in (z, y), then x: consecutive grains'
     windows overlap, so they share cache lines (the order changes no result)."""
@@ -628,7 +635,7 @@ def _tile_order(cen, side):
     return np.argsort(key)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_res,
                with_r, wmask):
     """Per-grain Gauss-Newton normal equations against the full-model residual.
@@ -761,7 +768,7 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
 
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _clear_of(ex, cen, r0):
     """True for the centres (N, 3) whose rounded voxel (clipped to the volume) is not in
     ``ex`` and that have no edge voxel of ``ex`` closer than ``r0`` (voxels). An edge voxel
@@ -833,7 +840,7 @@ def _nslab(n0):
 
 # =========================================================================== correlation
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _template_ft(q, R, Rout, alpha, s):
     """Fourier transform of P(.; R) - alpha P(.; Rout) (both blurred by s) at |q|."""
     gauss = math.exp(-0.5 * q * q * s * s)
@@ -846,7 +853,7 @@ def _template_ft(q, R, Rout, alpha, s):
     return (t1 - alpha * t2) * gauss
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _apply_template(spec, n0, n1, n2, R, Rout, alpha, s):
     """Multiply an rfftn spectrum (of an ``(n0, n1, n2)`` array) in place by the Fourier
     transform of ``P(.; R) - alpha P(.; Rout)`` (the template is symmetric, so correlation
@@ -876,7 +883,7 @@ def _apply_template(spec, n0, n1, n2, R, Rout, alpha, s):
 
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _divide_visible(score, fz, fy, fx, fmin):
     for k in prange(score.shape[0]):
         for j in range(score.shape[1]):
@@ -890,7 +897,7 @@ def _divide_visible(score, fz, fy, fx, fmin):
 
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _local_max_mask(score, h, floor):
     """True where ``score > floor`` and no value in the cube of half-width ``h`` around the
     voxel (clipped to the array) is larger: ``score == maximum_filter(score, 2 h + 1,
@@ -929,7 +936,7 @@ def _local_max_mask(score, h, floor):
 
 # =========================================================================== learned profile
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _profile_sums_kernel(img, S, cen, rad, s, alive, a, b, tab, inv_step, wmask, t0, dt, nt,
                          nbins, nchunk):
     """Binned sums of each grain's own profile ``y = (I - b) / (a - b) - (S - P_p)`` by
