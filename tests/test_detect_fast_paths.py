@@ -117,10 +117,11 @@ def test_fit_without_quality_pass_has_the_same_parameters(spheres):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_clear_of_mask_equals_erosion_and_kdtree(seed):
-    """The fit's grains clear of an excluded set (a parallel scan of each ball) against
-    the construction it replaced: the set's edge by erosion, a k-d tree of the edge voxels,
-    and the centre voxel's own flag (centres inside, outside and beyond the volume)."""
+def test_edge_distance_equals_erosion_and_kdtree(seed):
+    """The bounded distance to an excluded set's edge (a parallel scan of each ball: the
+    fit's grains clear of the mask, the field-of-view distances) against the construction
+    it replaced: the set's edge by erosion and a k-d tree of the edge voxels (centres
+    inside, outside and beyond the volume)."""
     from scipy.ndimage import binary_dilation, binary_erosion
     from scipy.spatial import cKDTree
 
@@ -135,4 +136,9 @@ def test_clear_of_mask_equals_erosion_and_kdtree(seed):
     idx = np.clip(np.rint(cen).astype(np.int64), 0, np.array(shape) - 1)
     ref = ~np.isfinite(d) & ~ex[tuple(idx.T)]
     assert 50 < ref.sum() < 550  # both outcomes are well represented
-    assert np.array_equal(K._clear_of(ex, cen, r0), ref)
+    got = K._edge_distance(ex, cen, r0)
+    assert np.array_equal(np.isfinite(got), np.isfinite(d))
+    # the same nearest edge voxel: distances to rounding
+    assert np.allclose(got[np.isfinite(d)], d[np.isfinite(d)], rtol=1e-14, atol=0)
+    clear = ~np.isfinite(got) & ~ex[tuple(idx.T)]
+    assert np.array_equal(clear, ref)

@@ -769,49 +769,46 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _clear_of(ex, cen, r0):
-    """True for the centres (N, 3) whose rounded voxel (clipped to the volume) is not in
-    ``ex`` and that have no edge voxel of ``ex`` closer than ``r0`` (voxels). An edge voxel
-    is in ``ex`` with a 6-neighbour inside the volume that is not (``ex & ~binary_erosion(
-    ex, border_value=1)``); for a centre outside ``ex`` the nearest voxel of ``ex`` is one.
-    Scans each centre's ball of radius ``r0`` (parallel over centres, early exit)."""
+def _edge_distance(ex, cen, bound):
+    """Distance (voxels) from each centre (N, 3) to the nearest edge voxel of ``ex`` closer
+    than ``bound`` (finite), inf when there is none: the bounded nearest-neighbour query of
+    a k-d tree of ``argwhere(ex & ~binary_erosion(ex, border_value=1))`` (an edge voxel is
+    in ``ex`` with a 6-neighbour inside the volume that is not), without building the edge
+    list or the tree. Scans each centre's ball of radius ``bound`` (parallel over centres).
+    """
     n0, n1, n2 = ex.shape
     npart = cen.shape[0]
-    out = np.zeros(npart, np.bool_)
-    r02 = r0 * r0
+    out = np.full(npart, np.inf)
+    b2 = bound * bound
     for p in prange(npart):
         cz = cen[p, 0]
         cy = cen[p, 1]
         cx = cen[p, 2]
-        iz = min(max(int(np.rint(cz)), 0), n0 - 1)
-        iy = min(max(int(np.rint(cy)), 0), n1 - 1)
-        ix = min(max(int(np.rint(cx)), 0), n2 - 1)
-        if ex[iz, iy, ix]:
-            continue
+        best = b2
         found = False
-        k0, k1 = _span(cz, r0, n0)
-        j0, j1 = _span(cy, r0, n1)
-        i0, i1 = _span(cx, r0, n2)
+        k0, k1 = _span(cz, bound, n0)
+        j0, j1 = _span(cy, bound, n1)
+        i0, i1 = _span(cx, bound, n2)
         for k in range(k0, k1 + 1):
             for j in range(j0, j1 + 1):
                 d2 = (k - cz) * (k - cz) + (j - cy) * (j - cy)
-                if d2 >= r02:
+                if d2 >= best:
                     continue
                 for i in range(i0, i1 + 1):
-                    if not ex[k, j, i] or d2 + (i - cx) * (i - cx) >= r02:
+                    if not ex[k, j, i]:
+                        continue
+                    r2 = d2 + (i - cx) * (i - cx)
+                    if r2 >= best:
                         continue
                     if ((k > 0 and not ex[k - 1, j, i]) or (k < n0 - 1 and not ex[k + 1, j, i])
                             or (j > 0 and not ex[k, j - 1, i])
                             or (j < n1 - 1 and not ex[k, j + 1, i])
                             or (i > 0 and not ex[k, j, i - 1])
                             or (i < n2 - 1 and not ex[k, j, i + 1])):
+                        best = r2
                         found = True
-                        break
-                if found:
-                    break
-            if found:
-                break
-        out[p] = not found
+        if found:
+            out[p] = math.sqrt(best)
     return out
 
 

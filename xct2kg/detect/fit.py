@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import (_NSIG, _TAB_STEP, _clear_of, _gn_kernel, _model_kernel,
+from ._kernels import (_NSIG, _TAB_STEP, _edge_distance, _gn_kernel, _model_kernel,
                        _model_sums_kernel, _nslab, _table_for, _update_model_kernel)
 from .model import model_width, psf_sigma
 
@@ -251,12 +251,14 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     gmask = np.ones(npart0, np.bool_)
     if exclude is not None:
         # the common radius and blur from grains clear of the masked voxels only: a mask
-        # chosen from the residual would bias the ones it cuts (no edge voxel of the mask
-        # within r0 of the centre: a parallel kernel, not an erosion and a k-d tree)
+        # chosen from the residual would bias the ones it cuts
         ex = np.ascontiguousarray(exclude, dtype=bool)
         c0 = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
         r0 = float(np.max(radius)) + _NSIG * model_width(blur) + 1
-        clear = _clear_of(ex, c0, r0)
+        # distance to the excluded set = distance to its boundary for centres outside it
+        d = _edge_distance(ex, c0, r0)
+        idx = np.clip(np.rint(c0).astype(np.int64), 0, np.array(ex.shape) - 1)
+        clear = ~np.isfinite(d) & ~ex[tuple(idx.T)]
         if clear.sum() >= 20:
             gmask = clear
     cen = np.array(centres, dtype=np.float64).reshape(-1, 3)

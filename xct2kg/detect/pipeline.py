@@ -155,8 +155,13 @@ def _fov_distance(outside, centres, bound=np.inf):
     c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
     if outside is None or not outside.any() or not len(c):
         return np.full(len(c), np.inf)
-    edge = np.argwhere(outside & ~binary_erosion(outside, border_value=1))
-    d, _ = cKDTree(edge).query(c, distance_upper_bound=bound)
+    if np.isfinite(bound):  # a scan of each centre's ball (parallel), no edge list or tree
+        from ._kernels import _edge_distance
+
+        d = _edge_distance(np.ascontiguousarray(outside, dtype=bool), c, float(bound))
+    else:
+        edge = np.argwhere(outside & ~binary_erosion(outside, border_value=1))
+        d, _ = cKDTree(edge).query(c, distance_upper_bound=bound)
     idx = np.clip(np.rint(c).astype(np.int64), 0, np.array(outside.shape) - 1)
     idx_in = np.all((c >= -0.5) & (c <= np.array(outside.shape) - 0.5), axis=1)
     neg = np.zeros(len(c), bool)
