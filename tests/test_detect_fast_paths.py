@@ -68,25 +68,33 @@ def test_fast_model_and_sums_equal_the_general_path(spheres):
     assert np.array_equal(M, S_fast)
 
 
+@pytest.mark.parametrize("final", [False, True])
 @pytest.mark.parametrize("masked", [False, True])
-def test_fast_grain_normal_equations_equal_the_general_path(spheres, masked):
+def test_fast_grain_normal_equations_equal_the_general_path(spheres, masked, final):
+    # final: the quality pass's fast path (radius column and residual sums too)
     img, cen, rad, s, wmask = spheres
     wm = wmask if masked else np.zeros((0, 0, 0), np.uint8)
     tab = K._table_for(rad, s)
     inv = 1.0 / K._TAB_STEP
     alive = np.ones(len(cen), bool)
     S = K._model_kernel(*img.shape, cen, rad, s, alive, K._nslab(img.shape[0]), tab, inv)
-    H1, g1, _ = K._gn_kernel(img, S, cen, rad, s, 0.9, 0.05, alive, 2.0, tab, inv, False,
-                             False, wm)
-    H2, g2, _ = K._gn_kernel(img, S, cen, rad, s, 0.9, 0.05, alive, 2.0, EXACT, inv, False,
-                             False, wm)
+    H1, g1, Q1 = K._gn_kernel(img, S, cen, rad, s, 0.9, 0.05, alive, 2.0, tab, inv, final,
+                              final, wm)
+    H2, g2, Q2 = K._gn_kernel(img, S, cen, rad, s, 0.9, 0.05, alive, 2.0, EXACT, inv, final,
+                              final, wm)
     scale_h, scale_g = np.abs(H2).max(), np.abs(g2).max()
     assert scale_h > 0 and scale_g > 0
     assert np.abs(H1 - H2).max() <= TOL_TABLE_SUMS * scale_h
     assert np.abs(g1 - g2).max() <= TOL_TABLE_SUMS * scale_g
+    if final:  # the radius column is there, and the residual sums agree
+        assert np.abs(H2[:, 3, 3]).min() > 0
+        assert np.array_equal(Q1[:, 1:], Q2[:, 1:])  # voxel counts: exact
+        assert np.abs(Q1[:, 0] - Q2[:, 0]).max() <= TOL_TABLE_SUMS * np.abs(Q2[:, 0]).max()
+        if masked:
+            assert Q2[:, 2].max() > 0
     if masked:  # the mask matters here (else the check could not fail on it)
-        H0, _, _ = K._gn_kernel(img, S, cen, rad, s, 0.9, 0.05, alive, 2.0, tab, inv, False,
-                                False, np.zeros((0, 0, 0), np.uint8))
+        H0, _, _ = K._gn_kernel(img, S, cen, rad, s, 0.9, 0.05, alive, 2.0, tab, inv, final,
+                                final, np.zeros((0, 0, 0), np.uint8))
         assert np.abs(H0 - H1).max() > 100 * TOL_TABLE_SUMS * scale_h
 
 

@@ -611,6 +611,92 @@ def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0
 
 
 @njit(cache=True, nogil=True)
+def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0, k1,
+                    j0, j1, tab, inv_step, b, D):
+    """Centre and radius sums (H 4x4 upper, g) and the residual sums (sum e^2, voxel and
+    masked-voxel counts within ``rq2``) of one grain: the isotropic fast path of
+    :func:`_gn_kernel` with ``want_res`` and ``with_r`` (the quality pass). The same
+    per-voxel terms as the general path, in the loops and lane sums of
+    :func:`_gn_grain_fast`."""
+    n0, n1, n2 = img.shape
+    mq = tab.shape[1] - 2
+    tab0 = tab[0]
+    nmax = int(math.sqrt(max(ext2, 0.0)) * 2.0) + 3
+    xb = np.empty(nmax)
+    rb = np.empty(nmax)
+    qb = np.empty(nmax)
+    fb = np.empty(nmax)
+    gb = np.empty(nmax)
+    acc = np.zeros(17 * _LANES)
+    imf = img.reshape(img.size)
+    sf = S.reshape(S.size)
+    wf = wmask.reshape(wmask.size)
+    nD = -D
+    for k in range(k0, k1 + 1):
+        dz = k - cz
+        for j in range(j0, j1 + 1):
+            dy = j - cy
+            d2 = dz * dz + dy * dy
+            if d2 >= ext2:
+                continue
+            h = math.sqrt(ext2 - d2)
+            i0, i1 = _span(cx, h, n2)
+            n = i1 - i0 + 1
+            # 1: table coordinate, shell weight / r, residual weight (no loads: vectorised)
+            for v in range(n):
+                dx = (i0 + v) - cx
+                r2 = d2 + dx * dx
+                r = math.sqrt(r2)
+                xb[v] = r * inv_step
+                shell = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
+                rb[v] = shell / max(r, 1e-6)
+                qb[v] = shell + (2.0 if r2 < rq2 else 0.0)
+            # 2: -D dP/dr / r and D dP/dR from the table (scalar gathers)
+            for v in range(n):
+                x = xb[v]
+                q = min(int(x), mq)  # r < R + 3 s: inside the table
+                f = x - q
+                qa = np.uint64(q)
+                qc = qa + np.uint64(1)
+                fb[v] = nD * ((1.0 - f) * tab0[qa, 1] + f * tab0[qc, 1]) * rb[v]
+                gb[v] = D * ((1.0 - f) * tab0[qa, 2] + f * tab0[qc, 2]) * (qb[v] % 2.0)
+            # 3: the sums, blocked by lanes (vectorised)
+            o = np.uint64((k * n1 + j) * n2 + i0)
+            for c0 in range(0, n, _LANES):
+                nl = min(_LANES, n - c0)
+                cu = np.uint64(c0)
+                for lu in range(np.uint64(nl)):
+                    v = o + cu + lu
+                    w = float(wf[v]) if use_mask else 1.0
+                    fr = fb[cu + lu] * w
+                    jR = gb[cu + lu] * w
+                    rw = 1.0 if qb[cu + lu] >= 2.0 else 0.0
+                    e = float(imf[v]) - b - D * float(sf[v])
+                    dx = float((i0 + c0) + np.int64(lu)) - cx
+                    jz = fr * dz
+                    jy = fr * dy
+                    jx = fr * dx
+                    acc[lu] += jz * jz
+                    acc[lu + np.uint64(1 * _LANES)] += jz * jy
+                    acc[lu + np.uint64(2 * _LANES)] += jz * jx
+                    acc[lu + np.uint64(3 * _LANES)] += jz * jR
+                    acc[lu + np.uint64(4 * _LANES)] += jy * jy
+                    acc[lu + np.uint64(5 * _LANES)] += jy * jx
+                    acc[lu + np.uint64(6 * _LANES)] += jy * jR
+                    acc[lu + np.uint64(7 * _LANES)] += jx * jx
+                    acc[lu + np.uint64(8 * _LANES)] += jx * jR
+                    acc[lu + np.uint64(9 * _LANES)] += jR * jR
+                    acc[lu + np.uint64(10 * _LANES)] += jz * e
+                    acc[lu + np.uint64(11 * _LANES)] += jy * e
+                    acc[lu + np.uint64(12 * _LANES)] += jx * e
+                    acc[lu + np.uint64(13 * _LANES)] += jR * e
+                    acc[lu + np.uint64(14 * _LANES)] += (rw * w) * (e * e)
+                    acc[lu + np.uint64(15 * _LANES)] += rw * w
+                    acc[lu + np.uint64(16 * _LANES)] += rw * (1.0 - w)
+    return _lane_total(acc, 17)
+
+
+@njit(cache=True, nogil=True)
 def _lane_total(acc, nq):
     """Totals of ``nq`` quantities of ``_LANES`` partial sums each, added in lane order."""
     out = np.zeros(nq)
@@ -665,6 +751,8 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
     # isotropic table, centre columns only, no residuals (every iteration of a common-radius
     # fit): a branch-free row loop without the direction terms (dP/dw = 0)
     fast = tab.shape[0] == 1 and tab.shape[1] > 0 and not want_res and not with_r
+    # the same with the radius column and the residuals (the quality pass)
+    fast_final = tab.shape[0] == 1 and tab.shape[1] > 0 and want_res and with_r
     for q in prange(npart):
         p = order[q]
         if not alive[p]:
@@ -695,6 +783,13 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
             h00, h01, h02, h11, h12, h22, g0, g1, g2 = (t[0], t[1], t[2], t[3], t[4], t[5],
                                                         t[6], t[7], t[8])
             k1 = k0 - 1  # done: no row loop below
+        elif fast_final:
+            t = _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2,
+                                rq2, k0, k1, j0, j1, tab, inv_step, b, D)
+            (h00, h01, h02, h03, h11, h12, h13, h22, h23, h33, g0, g1, g2, g3, e2, ne,
+             nm) = (t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11],
+                    t[12], t[13], t[14], t[15], t[16])
+            k1 = k0 - 1
         for k in range(k0, k1 + 1):
             dz = k - cz
             for j in range(j0, j1 + 1):
