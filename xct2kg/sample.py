@@ -117,9 +117,15 @@ def free_surface_height(packing: Packing, diameter: float, *, bin_d: float = 0.0
     zc, rr = pos[inner, 2], r[inner]
     width = bin_d * d
     edges = np.arange(zc.min() - rr.max() - width, zc.max() + rr.max() + 2 * width, width)
-    t = np.clip(edges[None, :] - zc[:, None], -rr[:, None], rr[:, None])
+    # each sphere adds to the ~2 r / width bins it spans only (a dense beads x bins table was
+    # 4.5 GB for the 150,000-bead run); exact volume between consecutive edges, summed per bin
+    span = int(np.ceil(2.0 * rr.max() / width)) + 2
+    first = np.floor((zc - rr - edges[0]) / width).astype(np.int64)
+    idx = np.minimum(first[:, None] + np.arange(span + 1), len(edges) - 1)
+    t = np.clip(edges[idx] - zc[:, None], -rr[:, None], rr[:, None])
     cum = np.pi * (rr[:, None] ** 2 * t - t**3 / 3.0)
-    solid = np.diff(cum, axis=1).sum(axis=0)
+    solid = np.bincount(idx[:, :-1].ravel(), weights=np.diff(cum, axis=1).ravel(),
+                        minlength=len(edges))[:len(edges) - 1]
     phi = solid / (area * width)
     nk = max(1, round(0.5 / bin_d))
     phi_s = np.convolve(phi, np.ones(nk) / nk, mode="same")
