@@ -534,12 +534,13 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmas
 _LANES = 16  # partial sums per quantity in the blocked sums (fixed: the rounding is fixed)
 
 
-@njit(cache=True, nogil=True)
-def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0, k1, j0, j1,
-                   tab, inv_step, b, D):
-    """Centre sums (H 3x3 upper, g) of one grain's shell: the isotropic fast path of
-    :func:`_gn_kernel` (centre columns only, no residuals); voxels outside the shell or
-    masked weigh 0.
+@njit(cache=True, inline='always')
+def _gn_grain_rows(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0, k1,
+                   j0, j1, tab, inv_step, b, D, final):
+    """Lane sums of one grain's window: the body of :func:`_gn_grain_fast` (``final`` False:
+    9 centre sums) and :func:`_gn_grain_final` (``final`` True: 17 sums with the radius
+    column and the residuals). ``final`` is a constant in each caller (inlined: LLVM drops
+    the other path), so each keeps its own loops.
 
     Deterministic SIMD without ``fastmath`` (reassociated sums rounded differently in
     numba's freshly compiled and cache-loaded copies, which broke the bit-identical
@@ -548,86 +549,22 @@ def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0
     to ``_LANES`` partial sums per quantity by the voxel's position in its row (``l %
     _LANES``), elementwise, so LLVM vectorises them and the rounding is that of the source
     order; the partial sums are added in a fixed order at the end.
+
+    Sum layout (``_LANES`` lanes each): 0-8 the centre sums zz, zy, zx, yy, yx, xx, ze,
+    ye, xe; with ``final`` 9-13 zR, yR, xR, RR, Re and 14-16 sum e^2, voxel count and
+    masked-voxel count within ``rq2``.
     """
     n0, n1, n2 = img.shape
     mq = tab.shape[1] - 2
     tab0 = tab[0]
     nmax = int(math.sqrt(max(ext2, 0.0)) * 2.0) + 3
+    nq = 17 if final else 9
     xb = np.empty(nmax)
     rb = np.empty(nmax)
     fb = np.empty(nmax)
-    acc = np.zeros(9 * _LANES)
-    imf = img.reshape(img.size)
-    sf = S.reshape(S.size)
-    wf = wmask.reshape(wmask.size)
-    nD = -D
-    for k in range(k0, k1 + 1):
-        dz = k - cz
-        for j in range(j0, j1 + 1):
-            dy = j - cy
-            d2 = dz * dz + dy * dy
-            if d2 >= ext2:
-                continue
-            h = math.sqrt(ext2 - d2)
-            i0, i1 = _span(cx, h, n2)
-            n = i1 - i0 + 1
-            # 1: table coordinate and shell weight / r (no loads: vectorised)
-            for v in range(n):
-                dx = (i0 + v) - cx
-                r2 = d2 + dx * dx
-                r = math.sqrt(r2)
-                xb[v] = r * inv_step
-                rb[v] = (1.0 if (r2 >= inner2 and r2 < outer2) else 0.0) / max(r, 1e-6)
-            # 2: -D dP/dr / r from the table (scalar gathers)
-            for v in range(n):
-                x = xb[v]
-                q = min(int(x), mq)  # r < R + 3 s: inside the table
-                f = x - q
-                qa = np.uint64(q)
-                fb[v] = nD * ((1.0 - f) * tab0[qa, 1] + f * tab0[qa + np.uint64(1), 1]) * rb[v]
-            # 3: the sums, blocked by lanes (vectorised)
-            o = np.uint64((k * n1 + j) * n2 + i0)
-            for c0 in range(0, n, _LANES):
-                nl = min(_LANES, n - c0)
-                cu = np.uint64(c0)
-                for lu in range(np.uint64(nl)):
-                    v = o + cu + lu
-                    fr = fb[cu + lu] * (float(wf[v]) if use_mask else 1.0)
-                    e = float(imf[v]) - b - D * float(sf[v])
-                    dx = float((i0 + c0) + np.int64(lu)) - cx
-                    jz = fr * dz
-                    jy = fr * dy
-                    jx = fr * dx
-                    acc[lu] += jz * jz
-                    acc[lu + np.uint64(1 * _LANES)] += jz * jy
-                    acc[lu + np.uint64(2 * _LANES)] += jz * jx
-                    acc[lu + np.uint64(3 * _LANES)] += jy * jy
-                    acc[lu + np.uint64(4 * _LANES)] += jy * jx
-                    acc[lu + np.uint64(5 * _LANES)] += jx * jx
-                    acc[lu + np.uint64(6 * _LANES)] += jz * e
-                    acc[lu + np.uint64(7 * _LANES)] += jy * e
-                    acc[lu + np.uint64(8 * _LANES)] += jx * e
-    return _lane_total(acc, 9)
-
-
-@njit(cache=True, nogil=True)
-def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0, k1,
-                    j0, j1, tab, inv_step, b, D):
-    """Centre and radius sums (H 4x4 upper, g) and the residual sums (sum e^2, voxel and
-    masked-voxel counts within ``rq2``) of one grain: the isotropic fast path of
-    :func:`_gn_kernel` with ``want_res`` and ``with_r`` (the quality pass). The same
-    per-voxel terms as the general path, in the loops and lane sums of
-    :func:`_gn_grain_fast`."""
-    n0, n1, n2 = img.shape
-    mq = tab.shape[1] - 2
-    tab0 = tab[0]
-    nmax = int(math.sqrt(max(ext2, 0.0)) * 2.0) + 3
-    xb = np.empty(nmax)
-    rb = np.empty(nmax)
-    qb = np.empty(nmax)
-    fb = np.empty(nmax)
-    gb = np.empty(nmax)
-    acc = np.zeros(17 * _LANES)
+    qb = np.empty(nmax if final else 0)
+    gb = np.empty(nmax if final else 0)
+    acc = np.zeros(nq * _LANES)
     imf = img.reshape(img.size)
     sf = S.reshape(S.size)
     wf = wmask.reshape(wmask.size)
@@ -650,8 +587,9 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                 xb[v] = r * inv_step
                 shell = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
                 rb[v] = shell / max(r, 1e-6)
-                qb[v] = shell + (2.0 if r2 < rq2 else 0.0)
-            # 2: -D dP/dr / r and D dP/dR from the table (scalar gathers)
+                if final:
+                    qb[v] = shell + (2.0 if r2 < rq2 else 0.0)
+            # 2: -D dP/dr / r (and D dP/dR) from the table (scalar gathers)
             for v in range(n):
                 x = xb[v]
                 q = min(int(x), mq)  # r < R + 3 s: inside the table
@@ -659,7 +597,8 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                 qa = np.uint64(q)
                 qc = qa + np.uint64(1)
                 fb[v] = nD * ((1.0 - f) * tab0[qa, 1] + f * tab0[qc, 1]) * rb[v]
-                gb[v] = D * ((1.0 - f) * tab0[qa, 2] + f * tab0[qc, 2]) * (qb[v] % 2.0)
+                if final:
+                    gb[v] = D * ((1.0 - f) * tab0[qa, 2] + f * tab0[qc, 2]) * (qb[v] % 2.0)
             # 3: the sums, blocked by lanes (vectorised)
             o = np.uint64((k * n1 + j) * n2 + i0)
             for c0 in range(0, n, _LANES):
@@ -669,8 +608,6 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                     v = o + cu + lu
                     w = float(wf[v]) if use_mask else 1.0
                     fr = fb[cu + lu] * w
-                    jR = gb[cu + lu] * w
-                    rw = 1.0 if qb[cu + lu] >= 2.0 else 0.0
                     e = float(imf[v]) - b - D * float(sf[v])
                     dx = float((i0 + c0) + np.int64(lu)) - cx
                     jz = fr * dz
@@ -679,21 +616,47 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                     acc[lu] += jz * jz
                     acc[lu + np.uint64(1 * _LANES)] += jz * jy
                     acc[lu + np.uint64(2 * _LANES)] += jz * jx
-                    acc[lu + np.uint64(3 * _LANES)] += jz * jR
-                    acc[lu + np.uint64(4 * _LANES)] += jy * jy
-                    acc[lu + np.uint64(5 * _LANES)] += jy * jx
-                    acc[lu + np.uint64(6 * _LANES)] += jy * jR
-                    acc[lu + np.uint64(7 * _LANES)] += jx * jx
-                    acc[lu + np.uint64(8 * _LANES)] += jx * jR
-                    acc[lu + np.uint64(9 * _LANES)] += jR * jR
-                    acc[lu + np.uint64(10 * _LANES)] += jz * e
-                    acc[lu + np.uint64(11 * _LANES)] += jy * e
-                    acc[lu + np.uint64(12 * _LANES)] += jx * e
-                    acc[lu + np.uint64(13 * _LANES)] += jR * e
-                    acc[lu + np.uint64(14 * _LANES)] += (rw * w) * (e * e)
-                    acc[lu + np.uint64(15 * _LANES)] += rw * w
-                    acc[lu + np.uint64(16 * _LANES)] += rw * (1.0 - w)
-    return _lane_total(acc, 17)
+                    acc[lu + np.uint64(3 * _LANES)] += jy * jy
+                    acc[lu + np.uint64(4 * _LANES)] += jy * jx
+                    acc[lu + np.uint64(5 * _LANES)] += jx * jx
+                    acc[lu + np.uint64(6 * _LANES)] += jz * e
+                    acc[lu + np.uint64(7 * _LANES)] += jy * e
+                    acc[lu + np.uint64(8 * _LANES)] += jx * e
+                    if final:
+                        jR = gb[cu + lu] * w
+                        rw = 1.0 if qb[cu + lu] >= 2.0 else 0.0
+                        acc[lu + np.uint64(9 * _LANES)] += jz * jR
+                        acc[lu + np.uint64(10 * _LANES)] += jy * jR
+                        acc[lu + np.uint64(11 * _LANES)] += jx * jR
+                        acc[lu + np.uint64(12 * _LANES)] += jR * jR
+                        acc[lu + np.uint64(13 * _LANES)] += jR * e
+                        acc[lu + np.uint64(14 * _LANES)] += (rw * w) * (e * e)
+                        acc[lu + np.uint64(15 * _LANES)] += rw * w
+                        acc[lu + np.uint64(16 * _LANES)] += rw * (1.0 - w)
+    return _lane_total(acc, nq)
+
+
+@njit(cache=True, nogil=True)
+def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0, k1, j0, j1,
+                   tab, inv_step, b, D):
+    """Centre sums (H 3x3 upper, g: zz, zy, zx, yy, yx, xx, ze, ye, xe) of one grain's
+    shell: the isotropic fast path of :func:`_gn_kernel` (centre columns only, no
+    residuals); voxels outside the shell or masked weigh 0. Loops: :func:`_gn_grain_rows`.
+    """
+    return _gn_grain_rows(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, 0.0, k0,
+                          k1, j0, j1, tab, inv_step, b, D, False)
+
+
+@njit(cache=True, nogil=True)
+def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0, k1,
+                    j0, j1, tab, inv_step, b, D):
+    """Centre and radius sums (H 4x4 upper, g) and the residual sums (sum e^2, voxel and
+    masked-voxel counts within ``rq2``) of one grain: the isotropic fast path of
+    :func:`_gn_kernel` with ``want_res`` and ``with_r`` (the quality pass). The same
+    per-voxel terms as the general path; order of the 17 sums and loops:
+    :func:`_gn_grain_rows`."""
+    return _gn_grain_rows(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0,
+                          k1, j0, j1, tab, inv_step, b, D, True)
 
 
 @njit(cache=True, nogil=True)
@@ -786,7 +749,7 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
         elif fast_final:
             t = _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2,
                                 rq2, k0, k1, j0, j1, tab, inv_step, b, D)
-            (h00, h01, h02, h03, h11, h12, h13, h22, h23, h33, g0, g1, g2, g3, e2, ne,
+            (h00, h01, h02, h11, h12, h22, g0, g1, g2, h03, h13, h23, h33, g3, e2, ne,
              nm) = (t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11],
                     t[12], t[13], t[14], t[15], t[16])
             k1 = k0 - 1
