@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import InputError
 from .model import render_model
+from .sample_stats import SampleStats
 
 __all__ = ["validate_volume", "field_of_view", "normalise", "unmodelled_mask", "level_field",
            "apply_level_field"]
@@ -178,19 +179,22 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
     if levels is None:
         inside = None if outside is None else ~outside
         step = max(1, int(((vol.size if inside is None else inside.sum()) / sample) ** (1 / 3)))
-        sub = np.asarray(vol[::step, ::step, ::step], dtype=np.float64)
+        sub = vol[::step, ::step, ::step]
         if inside is not None:
             sub = sub[inside[::step, ::step, ::step]]
-        sub = sub.ravel()
-        if sub.size < 64:
+        # the sample's statistics as numpy gives them on it as float64 (integer volumes:
+        # from the counts of its values, without the float64 copy)
+        st = SampleStats(sub)
+        del sub
+        if st.size < 64:
             raise InputError("too few voxels inside the field of view for a histogram")
-        lo, hi = np.percentile(sub, [0.1, 99.9])
+        lo, hi = st.percentile([0.1, 99.9])
         if not hi > lo:
             raise InputError("the volume is constant (no contrast between grains and void)")
         from skimage.filters import threshold_otsu
 
         nb = 256
-        hist, edges = np.histogram(sub, bins=nb, range=(lo, hi))
+        hist, edges = st.histogram(nb, (lo, hi))
         if np.count_nonzero(hist) < 2:  # e.g. a handful of voxels: nothing for Otsu to split
             raise InputError("no two-phase histogram: cannot tell grains from void")
         centres_h = 0.5 * (edges[1:] + edges[:-1])
@@ -208,7 +212,7 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
             if n_side == 0 and i == idx[-1]:
                 # no void peak (small, blurred pores): the 1st percentile, refined later by
                 # the fit of the grey levels
-                out.append(float(np.percentile(sub, 1.0)))
+                out.append(float(st.percentile(1.0)))
                 continue
             off = 0.0
             if 0 < i < nb - 1:  # parabolic refinement of the mode
@@ -221,8 +225,8 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
         if not grain - void > 0.2 * (hi - lo):
             # the modes do not stand apart (small beads: partial volume fills the histogram
             # between them): the medians of the two Otsu classes, refined by the fit
-            void = float(np.median(sub[sub < t]))
-            grain = float(np.median(sub[sub >= t]))
+            void = st.median_where(t)
+            grain = st.median_where(t, above=True)
         if not grain > void:
             raise InputError("no two-phase histogram: cannot tell grains from void")
     else:
