@@ -43,7 +43,8 @@ class SampleStats:
                     off = a - a.dtype.type(lo) if lo else a  # stays in [0, hi - lo]
                 else:
                     off = a.astype(np.int64) - lo
-                c = np.bincount(off, minlength=hi - lo + 1)
+                # (bincount converts to intp first: faster done once, explicitly)
+                c = np.bincount(off.astype(np.intp, copy=False), minlength=hi - lo + 1)
                 keep = np.flatnonzero(c)
                 self.vals = (keep + lo).astype(np.float64)
                 self.counts = c[keep].astype(np.int64)
