@@ -1055,3 +1055,50 @@ def _profile_sums_kernel(img, S, cen, rad, s, alive, a, b, tab, inv_step, wmask,
                             acc[ch, q, u + 1] += f * y
                             cnt[ch, q, u + 1] += f
     return acc.sum(axis=0), cnt.sum(axis=0)
+
+
+# =========================================================================== field of view
+
+@njit(cache=True, nogil=True)
+def _flood_sweep(const, out, k, j, i, n0, n1, n2):
+    """Mark voxel (k, j, i) of ``const`` when a 6-neighbour is marked; True if it changed."""
+    if not const[k, j, i] or out[k, j, i]:
+        return False
+    if ((i > 0 and out[k, j, i - 1]) or (i < n2 - 1 and out[k, j, i + 1])
+            or (j > 0 and out[k, j - 1, i]) or (j < n1 - 1 and out[k, j + 1, i])
+            or (k > 0 and out[k - 1, j, i]) or (k < n0 - 1 and out[k + 1, j, i])):
+        out[k, j, i] = True
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _face_flood(const):
+    """True on the voxels of ``const`` 6-connected (through ``const``) to a voxel of it on a
+    face of the volume: the components of ``scipy.ndimage.label(const)`` that touch a face
+    (labelling the whole volume cost 0.8 CPU-s on 15.8 Mvoxel). Seeds: ``const`` on the
+    faces; then raster sweeps, forward and backward, mark every ``const`` voxel next to a
+    marked one until a pair of sweeps marks none (a sweep carries the mark along any path
+    that runs with it, so the outside of a reconstruction circle takes 2-3 pairs)."""
+    n0, n1, n2 = const.shape
+    out = np.zeros((n0, n1, n2), np.bool_)
+    for k in range(n0):
+        for j in range(n1):
+            for i in range(n2):
+                if const[k, j, i] and (k == 0 or k == n0 - 1 or j == 0 or j == n1 - 1
+                                       or i == 0 or i == n2 - 1):
+                    out[k, j, i] = True
+    changed = True
+    while changed:
+        changed = False
+        for k in range(n0):
+            for j in range(n1):
+                for i in range(n2):
+                    if _flood_sweep(const, out, k, j, i, n0, n1, n2):
+                        changed = True
+        for k in range(n0 - 1, -1, -1):
+            for j in range(n1 - 1, -1, -1):
+                for i in range(n2 - 1, -1, -1):
+                    if _flood_sweep(const, out, k, j, i, n0, n1, n2):
+                        changed = True
+    return out

@@ -107,7 +107,7 @@ def field_of_view(volume, *, min_fraction: float = 0.002, max_fraction: float = 
     outside : (nz, ny, nx) bool or None
         True outside the field of view; None when there is no such region.
     """
-    from scipy.ndimage import label
+    from ._kernels import _face_flood
 
     vol = volume
     faces = np.concatenate([np.asarray(f).ravel() for f in (
@@ -121,13 +121,9 @@ def field_of_view(volume, *, min_fraction: float = 0.002, max_fraction: float = 
         np.equal(vol[z0:z1], v0, out=const[z0:z1])
     if const.mean() < min_fraction:
         return None
-    lab, n = label(const)
-    border = np.zeros(n + 1, bool)
-    for f in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
-        border[np.unique(f)] = True
-    border[0] = False
-    outside = border[lab]
-    del lab
+    # the components of label(const) that touch a face, by a flood fill from the faces
+    outside = _face_flood(const)
+    del const
     frac = float(outside.mean())
     if frac < min_fraction:
         return None
