@@ -1102,3 +1102,37 @@ def _face_flood(const):
                     if _flood_sweep(const, out, k, j, i, n0, n1, n2):
                         changed = True
     return out
+
+
+# =========================================================================== level drift
+
+@njit(cache=True, parallel=True, nogil=True)
+def _level_row_sums(norm, model, keep, suspect, ez):
+    """The z sums of :func:`~xct2kg.detect.levels.level_field`'s block regressions:
+    (nbz, 6, ny, nx) of ``w``, ``w S``, ``w S^2``, ``w I``, ``w I S`` (``w`` = ``keep``, 1
+    where it has shape (0, 0, 0)) and the count of ``suspect`` voxels (0 where it has shape
+    (0, 0, 0)) over the rows ``ez[kz]:ez[kz + 1]`` of each z block. Float64, added in z order
+    as numpy's ``arr.sum(axis=0)`` of the float64 slab products does (the same bits, one
+    pass instead of a float64 copy and a product array per sum); parallel over z blocks."""
+    nbz = ez.shape[0] - 1
+    n0, n1, n2 = norm.shape
+    use_keep = keep.shape[0] == n0
+    use_sus = suspect.shape[0] == n0
+    out = np.zeros((nbz, 6, n1, n2))
+    for kz in prange(nbz):
+        for k in range(ez[kz], ez[kz + 1]):
+            for j in range(n1):
+                for i in range(n2):
+                    w = 1.0
+                    if use_keep:
+                        w = 1.0 if keep[k, j, i] else 0.0
+                    S = float(model[k, j, i])
+                    img = float(norm[k, j, i])
+                    out[kz, 0, j, i] += w
+                    out[kz, 1, j, i] += w * S
+                    out[kz, 2, j, i] += w * S * S
+                    out[kz, 3, j, i] += w * img
+                    out[kz, 4, j, i] += w * img * S
+                    if use_sus:
+                        out[kz, 5, j, i] += 1.0 if suspect[k, j, i] else 0.0
+    return out

@@ -351,6 +351,35 @@ def _interp_matrix(n, edges):
     return W
 
 
+#: z blocks of :func:`level_field` summed at once (parallel; each holds 6 float64 planes)
+_LEVEL_GROUP = 4
+
+
+def _level_block_sums(norm, model, exclude, suspect, edges):
+    """(6, nbz, nby, nbx) block sums of :func:`level_field`: ``w``, ``w S``, ``w S^2``,
+    ``w I``, ``w I S`` (``w`` = not ``exclude``) and the ``suspect`` count, float64, in the
+    order (and bits) of numpy's sums of the float64 slabs (z, then y, then x)."""
+    from ._kernels import _level_row_sums
+
+    iz, iy, ix = (e[:-1] for e in edges)
+    sums = np.zeros((6, iz.size, iy.size, ix.size))
+    none = np.zeros((0, 0, 0), np.bool_)
+    keep = none if exclude is None else ~np.asarray(exclude, bool)
+    sus = none if suspect is None else np.ascontiguousarray(suspect, dtype=bool)
+    # the z sums of w, w S, w S^2, w I, w I S and the suspect count per z block (one pass,
+    # _LEVEL_GROUP z blocks at a time: bounded memory), then the blocks in y and x
+    norm32 = np.ascontiguousarray(norm, dtype=np.float32)
+    model32 = np.ascontiguousarray(model, dtype=np.float32)
+    ez = np.ascontiguousarray(edges[0], dtype=np.int64)
+    for g0 in range(0, iz.size, _LEVEL_GROUP):
+        rows = _level_row_sums(norm32, model32, keep, sus, ez[g0:g0 + _LEVEL_GROUP + 1])
+        for kz in range(rows.shape[0]):
+            for q in range(6 if suspect is not None else 5):
+                sums[q, g0 + kz] = np.add.reduceat(np.add.reduceat(rows[kz, q], iy, 0), ix, 1)
+        del rows
+    return sums
+
+
 def level_field(norm, model, exclude=None, *, suspect=None, block: float = 24.0,
                 smooth: float = 0.6, min_spread: float = 0.02, max_suspect: float = 0.03):
     """Slowly varying grey levels (cupping, radial and z drifts) on a coarse grid.
@@ -389,20 +418,8 @@ def level_field(norm, model, exclude=None, *, suspect=None, block: float = 24.0,
     """
     from scipy.ndimage import gaussian_filter
 
-    nz, ny, nx = norm.shape
     edges = [_block_edges(n, block) for n in norm.shape]
-    iz, iy, ix = (e[:-1] for e in edges)
-    sums = np.zeros((6, iz.size, iy.size, ix.size))
-    for kz in range(iz.size):
-        z0, z1 = edges[0][kz], edges[0][kz + 1]
-        img = norm[z0:z1].astype(np.float64)
-        S = model[z0:z1].astype(np.float64)
-        w = np.ones_like(img) if exclude is None else (~exclude[z0:z1]).astype(np.float64)
-        for q, arr in enumerate((w, w * S, w * S * S, w * img, w * img * S)):
-            sums[q, kz] = np.add.reduceat(np.add.reduceat(arr.sum(axis=0), iy, 0), ix, 1)
-        if suspect is not None:
-            sus = suspect[z0:z1].sum(axis=0, dtype=np.float64)
-            sums[5, kz] = np.add.reduceat(np.add.reduceat(sus, iy, 0), ix, 1)
+    sums = _level_block_sums(norm, model, exclude, suspect, edges)
     n, sS, sSS, sI, sIS, nsus = sums
     var = sSS - sS**2 / np.maximum(n, 1)
     ok = (n > 0.05 * block**3) & (var > min_spread * np.maximum(n, 1)) & \

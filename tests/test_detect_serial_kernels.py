@@ -1,0 +1,77 @@
+"""Serial numpy stages of the detector moved into numba kernels (issue 15) give what the numpy
+code gave: the field of view's face flood fill equals the components of
+``scipy.ndimage.label`` that touch a face (random masks near the percolation threshold: many
+components, long winding ones; a reconstruction circle), and the level drift's block sums
+are those of the float64 slab code, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import label
+
+from xct2kg.detect._kernels import _face_flood
+from xct2kg.detect.levels import _block_edges, _level_block_sums, field_of_view, level_field
+
+
+def _by_label(const):
+    lab, n = label(const)
+    border = np.zeros(n + 1, bool)
+    for f in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
+        border[np.unique(f)] = True
+    border[0] = False
+    return border[lab]
+
+
+@pytest.mark.parametrize("p", [0.2, 0.3, 0.32, 0.4, 0.7])
+@pytest.mark.parametrize("shape", [(1, 1, 1), (3, 1, 5), (17, 23, 29), (40, 41, 9)])
+def test_flood_equals_label(p, shape):
+    rng = np.random.default_rng(int(p * 100) + sum(shape))
+    const = rng.random(shape) < p
+    np.testing.assert_array_equal(_face_flood(const), _by_label(const))
+
+
+def test_field_of_view_circle_with_inner_constant_pocket():
+    """Outside a circle the reconstruction is 0; a pocket of 0 inside the volume (not
+    connected to a face) is no part of the outside."""
+    n = (20, 48, 48)
+    z, y, x = np.meshgrid(*[np.arange(m) for m in n], indexing="ij")
+    vol = (1000 + (7 * x + 13 * y + 3 * z) % 50).astype(np.uint16)
+    r2 = (y - 23.5) ** 2 + (x - 23.5) ** 2
+    vol[:, r2[0] > 22.0 ** 2] = 0
+    vol[8:11, 20:24, 20:24] = 0  # an inner pocket
+    out = field_of_view(vol)
+    np.testing.assert_array_equal(out, _by_label(vol == 0))
+    assert out.sum() == n[0] * int((r2[0] > 22.0 ** 2).sum())
+
+
+def _level_sums_numpy(norm, model, exclude, suspect, block):
+    """The block sums as level_field computed them before (float64 slabs, numpy)."""
+    edges = [_block_edges(n, block) for n in norm.shape]
+    iz, iy, ix = (e[:-1] for e in edges)
+    sums = np.zeros((6, iz.size, iy.size, ix.size))
+    for kz in range(iz.size):
+        z0, z1 = edges[0][kz], edges[0][kz + 1]
+        img = norm[z0:z1].astype(np.float64)
+        S = model[z0:z1].astype(np.float64)
+        w = np.ones_like(img) if exclude is None else (~exclude[z0:z1]).astype(np.float64)
+        for q, arr in enumerate((w, w * S, w * S * S, w * img, w * img * S)):
+            sums[q, kz] = np.add.reduceat(np.add.reduceat(arr.sum(axis=0), iy, 0), ix, 1)
+        if suspect is not None:
+            sus = suspect[z0:z1].sum(axis=0, dtype=np.float64)
+            sums[5, kz] = np.add.reduceat(np.add.reduceat(sus, iy, 0), ix, 1)
+    return sums
+
+
+@pytest.mark.parametrize("masks", ["none", "exclude", "both", "suspect"])
+def test_level_field_block_sums_bit_identical(masks):
+    rng = np.random.default_rng(11)
+    shape = (61, 47, 53)  # 8 z blocks: two kernel calls of 4 (_LEVEL_GROUP)
+    norm = rng.normal(0.5, 0.3, shape).astype(np.float32)
+    model = rng.random(shape).astype(np.float32)
+    ex = rng.random(shape) < 0.2 if masks in ("exclude", "both") else None
+    sus = rng.random(shape) < 0.01 if masks in ("both", "suspect") else None
+    edges = [_block_edges(n, 8.0) for n in shape]
+    np.testing.assert_array_equal(_level_block_sums(norm, model, ex, sus, edges),
+                                  _level_sums_numpy(norm, model, ex, sus, 8.0))
+    assert level_field(norm, model, ex, suspect=sus, block=8.0) is not None
