@@ -75,3 +75,16 @@ def test_level_field_block_sums_bit_identical(masks):
     np.testing.assert_array_equal(_level_block_sums(norm, model, ex, sus, edges),
                                   _level_sums_numpy(norm, model, ex, sus, 8.0))
     assert level_field(norm, model, ex, suspect=sus, block=8.0) is not None
+
+
+@pytest.mark.parametrize("p", [0.0005, 0.02, 0.3])
+@pytest.mark.parametrize("it", [1, 2, 3])
+def test_dilate_cross_equals_scipy(p, it):
+    from scipy.ndimage import binary_dilation
+
+    from xct2kg.detect._kernels import _dilate_cross
+
+    rng = np.random.default_rng(int(1e4 * p) + it)
+    mask = rng.random((23, 31, 19)) < p
+    mask[0, 0, 0] = mask[-1, 5, -1] = True  # corners and faces: the border is 0
+    np.testing.assert_array_equal(_dilate_cross(mask, it), binary_dilation(mask, iterations=it))

@@ -1136,3 +1136,27 @@ def _level_row_sums(norm, model, keep, suspect, ez):
                     if use_sus:
                         out[kz, 5, j, i] += 1.0 if suspect[k, j, i] else 0.0
     return out
+
+
+@njit(cache=True, nogil=True)
+def _dilate_cross(mask, iterations):
+    """``scipy.ndimage.binary_dilation(mask, iterations=iterations)`` (the 6-neighbour
+    cross, border 0): True within city-block distance ``iterations`` of a True voxel (the
+    box is convex, so the repeated dilation's paths stay inside it). Each True voxel sets
+    its city-block ball: the cost is the True voxels', not ``iterations`` passes over the
+    volume."""
+    n0, n1, n2 = mask.shape
+    out = np.zeros((n0, n1, n2), np.bool_)
+    r = iterations
+    for k in range(n0):
+        for j in range(n1):
+            for i in range(n2):
+                if not mask[k, j, i]:
+                    continue
+                for kk in range(max(k - r, 0), min(k + r, n0 - 1) + 1):
+                    rk = r - abs(kk - k)
+                    for jj in range(max(j - rk, 0), min(j + rk, n1 - 1) + 1):
+                        rj = rk - abs(jj - j)
+                        for ii in range(max(i - rj, 0), min(i + rj, n2 - 1) + 1):
+                            out[kk, jj, ii] = True
+    return out

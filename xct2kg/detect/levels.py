@@ -246,6 +246,19 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
     return norm, void, grain
 
 
+def _grow(mask, grow: int):
+    """``binary_dilation(mask, iterations=grow)`` (numba for ``grow >= 1``: the cost of the
+    True voxels instead of ``grow`` passes over the volume; scipy's repeat-until-stable for
+    ``grow < 1``)."""
+    if grow >= 1:
+        from ._kernels import _dilate_cross
+
+        return _dilate_cross(np.ascontiguousarray(mask, dtype=bool), int(grow))
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask, iterations=grow)
+
+
 def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
                     min_fraction: float = 0.02, min_grains: float = 1.0, outside=None):
     """Voxels the sphere model cannot explain (a container wall or floor, debris).
@@ -282,7 +295,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         0.0013 -> 0.0009 d at d = 20) but, being chosen from the residual, biases the radii
         by +0.1 to +0.4 %.
     """
-    from scipy.ndimage import binary_dilation, binary_erosion, gaussian_filter, label
+    from scipy.ndimage import binary_erosion, gaussian_filter, label
 
     nz = norm.shape[0]
     cen = fit.centres[fit.alive]
@@ -306,7 +319,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
         del r
     if bad.mean() >= min_fraction:
-        return binary_dilation(bad, iterations=grow)
+        return _grow(bad, grow)
     if not bad.any():
         return bad
     lab, n = label(bad)
@@ -325,7 +338,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         return bad
     keep = big[lab]
     del lab
-    return binary_dilation(keep, iterations=grow)
+    return _grow(keep, grow)
 
 
 
