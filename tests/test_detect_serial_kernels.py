@@ -88,3 +88,18 @@ def test_dilate_cross_equals_scipy(p, it):
     mask = rng.random((23, 31, 19)) < p
     mask[0, 0, 0] = mask[-1, 5, -1] = True  # corners and faces: the border is 0
     np.testing.assert_array_equal(_dilate_cross(mask, it), binary_dilation(mask, iterations=it))
+
+
+@pytest.mark.parametrize("sigma", [0.6, 1.5, 2.3])
+@pytest.mark.parametrize("shape", [(1, 4, 3), (7, 5, 30), (33, 29, 31)])
+def test_gaussian_nearest_bit_identical_to_scipy(sigma, shape):
+    from scipy.ndimage import gaussian_filter
+
+    from xct2kg.detect.levels import _gaussian_nearest
+
+    rng = np.random.default_rng(int(10 * sigma) + shape[0])
+    a = (rng.normal(size=shape) * 3.0 + 1.0).astype(np.float32)
+    ref = gaussian_filter(a.copy(), sigma, output=None, mode="nearest")
+    got = a.copy()
+    _gaussian_nearest(got, sigma)
+    np.testing.assert_array_equal(got, ref)

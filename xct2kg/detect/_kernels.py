@@ -1160,3 +1160,77 @@ def _dilate_cross(mask, iterations):
                         for ii in range(max(i - rj, 0), min(i + rj, n2 - 1) + 1):
                             out[kk, jj, ii] = True
     return out
+
+
+@njit(cache=True, inline='always')
+def _gauss_line(buf, h, fw, n, out_row):
+    """Symmetric correlation of the padded double line ``buf`` (``h`` edge values each
+    side) with the half weights ``fw`` (``fw[0]`` the centre), into ``out_row[:n]``
+    (float32): scipy's ``NI_Correlate1D`` for a symmetric filter, in its order
+    (``o = x[0] w[0]``, then ``o += (x[-d] + x[d]) w[d]`` for d = h ... 1)."""
+    for ll in range(n):
+        c = ll + h
+        o = buf[c] * fw[0]
+        for d in range(h, 0, -1):
+            o += (buf[c - d] + buf[c + d]) * fw[d]
+        out_row[ll] = np.float32(o)
+
+
+@njit(cache=True, inline='always')
+def _gauss_cols(buf, h, fw, n, m, acc):
+    """:func:`_gauss_line` along the first axis of the padded double plane ``buf``
+    (``n + 2 h``, ``m``) for all ``m`` columns at once (elementwise over them: vectorised;
+    each value's sums in the same order); row ``l`` of the result in ``acc[l]``."""
+    for ll in range(n):
+        c = ll + h
+        for i in range(m):
+            acc[ll, i] = buf[c, i] * fw[0]
+        for d in range(h, 0, -1):
+            w = fw[d]
+            for i in range(m):
+                acc[ll, i] += (buf[c - d, i] + buf[c + d, i]) * w
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _gauss_nearest_f32(a, fw):
+    """In place: ``scipy.ndimage.gaussian_filter(a, sigma, output=a, mode="nearest")`` of a
+    float32 volume, the half weights ``fw`` (centre first) from
+    :func:`~xct2kg.detect.levels._gauss_weights`: the axes in order z, y, x, each line in
+    double from the float32 values, rounded to float32 after each axis, sums in scipy's
+    order (the same bits; parallel over planes)."""
+    n0, n1, n2 = a.shape
+    h = fw.shape[0] - 1
+    # z: per y plane, the (z, x) plane padded along z
+    for j in prange(n1):
+        buf = np.empty((n0 + 2 * h, n2))
+        acc = np.empty((n0, n2))
+        for k in range(n0 + 2 * h):
+            kk = min(max(k - h, 0), n0 - 1)
+            for i in range(n2):
+                buf[k, i] = a[kk, j, i]
+        _gauss_cols(buf, h, fw, n0, n2, acc)
+        for k in range(n0):
+            for i in range(n2):
+                a[k, j, i] = np.float32(acc[k, i])
+    # y, then x: per z plane
+    for k in prange(n0):
+        buf = np.empty((n1 + 2 * h, n2))
+        acc = np.empty((n1, n2))
+        for j in range(n1 + 2 * h):
+            jj = min(max(j - h, 0), n1 - 1)
+            for i in range(n2):
+                buf[j, i] = a[k, jj, i]
+        _gauss_cols(buf, h, fw, n1, n2, acc)
+        for j in range(n1):
+            for i in range(n2):
+                a[k, j, i] = np.float32(acc[j, i])
+        line = np.empty(n2 + 2 * h)
+        row = np.empty(n2, np.float32)
+        for j in range(n1):
+            for i in range(n2 + 2 * h):
+                ii = min(max(i - h, 0), n2 - 1)
+                line[i] = a[k, j, ii]
+            _gauss_line(line, h, fw, n2, row)
+            for i in range(n2):
+                a[k, j, i] = row[i]
+    return a

@@ -246,6 +246,32 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
     return norm, void, grain
 
 
+def _gauss_weights(sigma: float, truncate: float = 4.0):
+    """Half weights (centre first) of ``scipy.ndimage.gaussian_filter``'s kernel for
+    ``sigma`` (its own formula: the same bits), or None when scipy would not take the
+    symmetric path (never for a Gaussian)."""
+    radius = int(truncate * float(sigma) + 0.5)
+    x = np.arange(-radius, radius + 1)
+    phi = np.exp(-0.5 / (float(sigma) * float(sigma)) * x ** 2)
+    phi = (phi / phi.sum())[::-1]
+    if not np.array_equal(phi[radius:], phi[radius::-1]):
+        return None
+    return np.ascontiguousarray(phi[radius:])
+
+
+def _gaussian_nearest(r, sigma: float):
+    """In place ``gaussian_filter(r, sigma, output=r, mode="nearest")`` of a float32 array:
+    numba, parallel, the same bits (tests/test_detect_serial_kernels.py)."""
+    fw = _gauss_weights(sigma)
+    if fw is None or r.dtype != np.float32 or not r.flags.c_contiguous or float(sigma) <= 0:
+        from scipy.ndimage import gaussian_filter
+
+        return gaussian_filter(r, sigma, output=r, mode="nearest")
+    from ._kernels import _gauss_nearest_f32
+
+    return _gauss_nearest_f32(r, fw)
+
+
 def _grow(mask, grow: int):
     """``binary_dilation(mask, iterations=grow)`` (numba for ``grow >= 1``: the cost of the
     True voxels instead of ``grow`` passes over the volume; scipy's repeat-until-stable for
@@ -295,7 +321,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         0.0013 -> 0.0009 d at d = 20) but, being chosen from the residual, biases the radii
         by +0.1 to +0.4 %.
     """
-    from scipy.ndimage import binary_erosion, gaussian_filter, label
+    from scipy.ndimage import binary_erosion, label
 
     nz = norm.shape[0]
     cen = fit.centres[fit.alive]
@@ -315,7 +341,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         r *= inv
         if outside is not None:
             r[outside[a0:a1]] = 0.0
-        gaussian_filter(r, smooth, output=r, mode="nearest")
+        _gaussian_nearest(r, smooth)
         bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
         del r
     if bad.mean() >= min_fraction:
