@@ -103,3 +103,31 @@ def test_gaussian_nearest_bit_identical_to_scipy(sigma, shape):
     got = a.copy()
     _gaussian_nearest(got, sigma)
     np.testing.assert_array_equal(got, ref)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_residual_autocorrelation_direct_and_in_place(masked):
+    """rho from the FFTs equals the direct mean of lagged products over the pairs of used
+    voxels (TOL 1e-5: float32 transforms), and overwriting the residual gives the same
+    bits as copying it."""
+    from xct2kg.detect.noise import residual_autocorrelation
+
+    rng = np.random.default_rng(8)
+    shape, L = (12, 13, 14), 2
+    r = rng.normal(size=shape).astype(np.float32)
+    r = (r + np.roll(r, 1, axis=2)).astype(np.float32)  # some correlation along x
+    use = rng.random(shape) > 0.3 if masked else None
+    rho = residual_autocorrelation(r, use, L)
+    rho2 = residual_autocorrelation(r.copy(), use, L, overwrite=True)
+    np.testing.assert_array_equal(rho, rho2)
+    u = np.ones(shape, bool) if use is None else use
+    e = np.where(u, r.astype(np.float64) - r[u].astype(np.float64).mean(), 0.0)
+    cov = np.empty((2 * L + 1,) * 3)
+    for dz in range(-L, L + 1):
+        for dy in range(-L, L + 1):
+            for dx in range(-L, L + 1):
+                sl0 = tuple(slice(max(0, -d), n - max(0, d)) for d, n in zip((dz, dy, dx), shape))
+                sl1 = tuple(slice(max(0, d), n - max(0, -d)) for d, n in zip((dz, dy, dx), shape))
+                pair = u[sl0] & u[sl1]
+                cov[dz + L, dy + L, dx + L] = (e[sl0] * e[sl1])[pair].mean()
+    np.testing.assert_allclose(rho, cov / cov[L, L, L], atol=1e-5)

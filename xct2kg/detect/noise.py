@@ -45,7 +45,7 @@ MAX_CORR_VOXELS = 2 ** 24
 CORR_RANGE = 3.0
 
 
-def residual_autocorrelation(resid, use, max_lag: int) -> np.ndarray:
+def residual_autocorrelation(resid, use, max_lag: int, *, overwrite: bool = False) -> np.ndarray:
     """Autocorrelation ``rho(D)`` of a residual field over the voxels ``use``, lags
     ``|D_k| <= max_lag`` per axis.
 
@@ -57,6 +57,8 @@ def residual_autocorrelation(resid, use, max_lag: int) -> np.ndarray:
         Voxels that take part (None: all).
     max_lag : int
         Largest lag per axis, voxels.
+    overwrite : bool
+        ``resid`` (float32, C-contiguous) may be overwritten: no copy of the volume.
 
     Returns
     -------
@@ -67,10 +69,26 @@ def residual_autocorrelation(resid, use, max_lag: int) -> np.ndarray:
     from scipy import fft as sfft
 
     L = int(max_lag)
-    m = np.ones(resid.shape, np.float32) if use is None else np.asarray(use, np.float32)
-    e = np.where(m > 0, np.asarray(resid, np.float32), np.float32(0.0))
-    e -= np.float32(e.sum(dtype=np.float64) / max(float(m.sum(dtype=np.float64)), 1.0)) * m
-    shape = [sfft.next_fast_len(n + L, real=(k == 2)) for k, n in enumerate(e.shape)]
+    shape = [sfft.next_fast_len(n + L, real=(k == 2)) for k, n in enumerate(resid.shape)]
+    # the mask as float32, zero padded to the transform's shape (what rfftn(s=shape) pads
+    # it to: the same transform, one volume-size array less)
+    m = np.zeros(shape, np.float32)
+    core = tuple(slice(0, n) for n in resid.shape)
+    m[core] = 1.0 if use is None else use
+    # e = resid on the voxels used, 0 elsewhere, minus its mean on them (in place when
+    # allowed: fresh volume-size arrays cost page faults, more than the arithmetic)
+    own = overwrite and isinstance(resid, np.ndarray) and resid.dtype == np.float32 and \
+        resid.flags.c_contiguous
+    e = resid if own else np.array(resid, dtype=np.float32, order="C")
+    if use is not None:
+        off = ~np.asarray(use, bool)
+        np.copyto(e, np.float32(0.0), where=off)
+    c = np.float32(e.sum(dtype=np.float64) / max(float(m.sum(dtype=np.float64)), 1.0))
+    if use is None:
+        e -= c
+    else:
+        np.subtract(e, c, out=e, where=~off)
+        del off
 
     def acorr(a):
         f = sfft.rfftn(a, s=shape, workers=-1)
@@ -167,7 +185,7 @@ def centre_std_inflation(norm, fit, exclude=None, *, psf=None,
     zhi = nzs - edge if z1 == nz else nzs
     face[max(zlo, 0):max(zhi, 0), edge:ny - edge, edge:nx - edge] = False
     use = ~face if exclude is None else ~(face | np.asarray(exclude[z0:z1], bool))
-    rho = residual_autocorrelation(model, use, L)
+    rho = residual_autocorrelation(model, use, L, overwrite=True)
     del model
     A = derivative_autocorrelation(R, fit.s, L)
     g = np.arange(-L, L + 1, dtype=np.float64)

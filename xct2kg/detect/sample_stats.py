@@ -19,6 +19,8 @@ __all__ = ["SampleStats"]
 
 #: integer samples spanning more distinct values than this are kept as float64 arrays
 MAX_COUNT_RANGE = 1 << 22
+#: values counted at a time (bounded temporaries)
+_CHUNK = 1 << 20
 
 
 class SampleStats:
@@ -43,8 +45,12 @@ class SampleStats:
                     off = a - a.dtype.type(lo) if lo else a  # stays in [0, hi - lo]
                 else:
                     off = a.astype(np.int64) - lo
-                # (bincount converts to intp first: faster done once, explicitly)
-                c = np.bincount(off.astype(np.intp, copy=False), minlength=hi - lo + 1)
+                # bincount converts to intp (slow inside numpy): explicitly, in chunks
+                # (a volume-size intp copy cost its page faults)
+                c = np.zeros(hi - lo + 1, np.int64)
+                for i0 in range(0, off.size, _CHUNK):
+                    c += np.bincount(off[i0:i0 + _CHUNK].astype(np.intp, copy=False),
+                                     minlength=hi - lo + 1)
                 keep = np.flatnonzero(c)
                 self.vals = (keep + lo).astype(np.float64)
                 self.counts = c[keep].astype(np.int64)
