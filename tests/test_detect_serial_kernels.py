@@ -131,3 +131,21 @@ def test_residual_autocorrelation_direct_and_in_place(masked):
                 pair = u[sl0] & u[sl1]
                 cov[dz + L, dy + L, dx + L] = (e[sl0] * e[sl1])[pair].mean()
     np.testing.assert_allclose(rho, cov / cov[L, L, L], atol=1e-5)
+
+
+def test_apply_level_field_bit_identical():
+    """The numba flattening equals the numpy loop (taken for non-contiguous input)."""
+    from xct2kg.detect.levels import apply_level_field
+
+    rng = np.random.default_rng(9)
+    shape = (50, 37, 41)
+    norm = rng.normal(0.5, 0.3, shape).astype(np.float32)
+    model = (rng.random(shape) > 0.5).astype(np.float32)
+    field = level_field(norm, model, block=8.0)
+    field["grain"] = field["grain"] + 0.1 * rng.random(field["grain"].shape)
+    field["grain"].flat[0] = field["void"].flat[0]  # a contrast below 1e-3: the floor
+    a = apply_level_field(norm.copy(), field)
+    big = np.zeros(shape + (2,), np.float32)
+    big[..., 0] = norm
+    b = apply_level_field(big[..., 0], field)  # strided: the numpy loop
+    np.testing.assert_array_equal(a, b)

@@ -1234,3 +1234,30 @@ def _gauss_nearest_f32(a, fw):
             for i in range(n2):
                 a[k, j, i] = row[i]
     return a
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _apply_levels(norm, Wz, tb, ta):
+    """In place, per z: ``norm[z] = (norm[z] - b_z) * float32(1 / max(a_z - b_z, 1e-3))``
+    with ``b_z = sum_j Wz[z, j] tb[j]`` (and ``a_z`` from ``ta``) over the j where ``Wz[z, j]
+    != 0``, in j order, float64, rounded to float32 as
+    :func:`~xct2kg.detect.levels.apply_level_field`'s numpy loop did (the same bits);
+    parallel over z."""
+    n0, n1, n2 = norm.shape
+    nb = Wz.shape[1]
+    for k in prange(n0):
+        for j in range(n1):
+            for i in range(n2):
+                bz = 0.0
+                az = 0.0
+                for q in range(nb):
+                    w = Wz[k, q]
+                    if w != 0.0:
+                        bz = bz + w * tb[q, j, i]
+                        az = az + w * ta[q, j, i]
+                d = az - bz
+                if not (d >= 1e-3 or d != d):  # np.maximum(d, 1e-3): NaN stays NaN
+                    d = 1e-3
+                inv = np.float32(1.0 / d)
+                norm[k, j, i] = (norm[k, j, i] - np.float32(bz)) * inv
+    return norm

@@ -511,14 +511,20 @@ def apply_level_field(norm, field, outside=None):
     # contract y and x first: (Bz, ny, nx)
     tb = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["void"])
     ta = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["grain"])
-    for z in range(nz):
-        # linear interpolation: at most two blocks weigh in (a dense dot costs ~10x more)
-        nzw = np.flatnonzero(Wz[z])
-        bz = sum(Wz[z, j] * tb[j] for j in nzw)
-        az = sum(Wz[z, j] * ta[j] for j in nzw)
-        inv = (1.0 / np.maximum(az - bz, 1e-3)).astype(np.float32)
-        norm[z] -= bz.astype(np.float32)
-        norm[z] *= inv
+    # per z: linear interpolation, at most two blocks weigh in (numba, parallel over z)
+    if norm.dtype == np.float32 and norm.flags.c_contiguous:
+        from ._kernels import _apply_levels
+
+        _apply_levels(norm, np.ascontiguousarray(Wz), np.ascontiguousarray(tb),
+                      np.ascontiguousarray(ta))
+    else:
+        for z in range(nz):
+            nzw = np.flatnonzero(Wz[z])
+            bz = sum(Wz[z, j] * tb[j] for j in nzw)
+            az = sum(Wz[z, j] * ta[j] for j in nzw)
+            inv = (1.0 / np.maximum(az - bz, 1e-3)).astype(np.float32)
+            norm[z] -= bz.astype(np.float32)
+            norm[z] *= inv
     if outside is not None and outside.any():
         norm[outside] = np.float32(norm[~outside].mean(dtype=np.float64))
     return norm
