@@ -534,12 +534,13 @@ def _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step, wmas
 _LANES = 16  # partial sums per quantity in the blocked sums (fixed: the rounding is fixed)
 
 
-@njit(cache=True, nogil=True)
-def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0, k1, j0, j1,
-                   tab, inv_step, b, D):
-    """Centre sums (H 3x3 upper, g) of one grain's shell: the isotropic fast path of
-    :func:`_gn_kernel` (centre columns only, no residuals); voxels outside the shell or
-    masked weigh 0.
+@njit(cache=True, inline='always')
+def _gn_grain_rows(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0, k1,
+                   j0, j1, tab, inv_step, b, D, final):
+    """Lane sums of one grain's window: the body of :func:`_gn_grain_fast` (``final`` False:
+    9 centre sums) and :func:`_gn_grain_final` (``final`` True: 17 sums with the radius
+    column and the residuals). ``final`` is a constant in each caller (inlined: LLVM drops
+    the other path), so each keeps its own loops.
 
     Deterministic SIMD without ``fastmath`` (reassociated sums rounded differently in
     numba's freshly compiled and cache-loaded copies, which broke the bit-identical
@@ -548,86 +549,22 @@ def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0
     to ``_LANES`` partial sums per quantity by the voxel's position in its row (``l %
     _LANES``), elementwise, so LLVM vectorises them and the rounding is that of the source
     order; the partial sums are added in a fixed order at the end.
+
+    Sum layout (``_LANES`` lanes each): 0-8 the centre sums zz, zy, zx, yy, yx, xx, ze,
+    ye, xe; with ``final`` 9-13 zR, yR, xR, RR, Re and 14-16 sum e^2, voxel count and
+    masked-voxel count within ``rq2``.
     """
     n0, n1, n2 = img.shape
     mq = tab.shape[1] - 2
     tab0 = tab[0]
     nmax = int(math.sqrt(max(ext2, 0.0)) * 2.0) + 3
+    nq = 17 if final else 9
     xb = np.empty(nmax)
     rb = np.empty(nmax)
     fb = np.empty(nmax)
-    acc = np.zeros(9 * _LANES)
-    imf = img.reshape(img.size)
-    sf = S.reshape(S.size)
-    wf = wmask.reshape(wmask.size)
-    nD = -D
-    for k in range(k0, k1 + 1):
-        dz = k - cz
-        for j in range(j0, j1 + 1):
-            dy = j - cy
-            d2 = dz * dz + dy * dy
-            if d2 >= ext2:
-                continue
-            h = math.sqrt(ext2 - d2)
-            i0, i1 = _span(cx, h, n2)
-            n = i1 - i0 + 1
-            # 1: table coordinate and shell weight / r (no loads: vectorised)
-            for v in range(n):
-                dx = (i0 + v) - cx
-                r2 = d2 + dx * dx
-                r = math.sqrt(r2)
-                xb[v] = r * inv_step
-                rb[v] = (1.0 if (r2 >= inner2 and r2 < outer2) else 0.0) / max(r, 1e-6)
-            # 2: -D dP/dr / r from the table (scalar gathers)
-            for v in range(n):
-                x = xb[v]
-                q = min(int(x), mq)  # r < R + 3 s: inside the table
-                f = x - q
-                qa = np.uint64(q)
-                fb[v] = nD * ((1.0 - f) * tab0[qa, 1] + f * tab0[qa + np.uint64(1), 1]) * rb[v]
-            # 3: the sums, blocked by lanes (vectorised)
-            o = np.uint64((k * n1 + j) * n2 + i0)
-            for c0 in range(0, n, _LANES):
-                nl = min(_LANES, n - c0)
-                cu = np.uint64(c0)
-                for lu in range(np.uint64(nl)):
-                    v = o + cu + lu
-                    fr = fb[cu + lu] * (float(wf[v]) if use_mask else 1.0)
-                    e = float(imf[v]) - b - D * float(sf[v])
-                    dx = float((i0 + c0) + np.int64(lu)) - cx
-                    jz = fr * dz
-                    jy = fr * dy
-                    jx = fr * dx
-                    acc[lu] += jz * jz
-                    acc[lu + np.uint64(1 * _LANES)] += jz * jy
-                    acc[lu + np.uint64(2 * _LANES)] += jz * jx
-                    acc[lu + np.uint64(3 * _LANES)] += jy * jy
-                    acc[lu + np.uint64(4 * _LANES)] += jy * jx
-                    acc[lu + np.uint64(5 * _LANES)] += jx * jx
-                    acc[lu + np.uint64(6 * _LANES)] += jz * e
-                    acc[lu + np.uint64(7 * _LANES)] += jy * e
-                    acc[lu + np.uint64(8 * _LANES)] += jx * e
-    return _lane_total(acc, 9)
-
-
-@njit(cache=True, nogil=True)
-def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0, k1,
-                    j0, j1, tab, inv_step, b, D):
-    """Centre and radius sums (H 4x4 upper, g) and the residual sums (sum e^2, voxel and
-    masked-voxel counts within ``rq2``) of one grain: the isotropic fast path of
-    :func:`_gn_kernel` with ``want_res`` and ``with_r`` (the quality pass). The same
-    per-voxel terms as the general path, in the loops and lane sums of
-    :func:`_gn_grain_fast`."""
-    n0, n1, n2 = img.shape
-    mq = tab.shape[1] - 2
-    tab0 = tab[0]
-    nmax = int(math.sqrt(max(ext2, 0.0)) * 2.0) + 3
-    xb = np.empty(nmax)
-    rb = np.empty(nmax)
-    qb = np.empty(nmax)
-    fb = np.empty(nmax)
-    gb = np.empty(nmax)
-    acc = np.zeros(17 * _LANES)
+    qb = np.empty(nmax if final else 0)
+    gb = np.empty(nmax if final else 0)
+    acc = np.zeros(nq * _LANES)
     imf = img.reshape(img.size)
     sf = S.reshape(S.size)
     wf = wmask.reshape(wmask.size)
@@ -650,8 +587,9 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                 xb[v] = r * inv_step
                 shell = 1.0 if (r2 >= inner2 and r2 < outer2) else 0.0
                 rb[v] = shell / max(r, 1e-6)
-                qb[v] = shell + (2.0 if r2 < rq2 else 0.0)
-            # 2: -D dP/dr / r and D dP/dR from the table (scalar gathers)
+                if final:
+                    qb[v] = shell + (2.0 if r2 < rq2 else 0.0)
+            # 2: -D dP/dr / r (and D dP/dR) from the table (scalar gathers)
             for v in range(n):
                 x = xb[v]
                 q = min(int(x), mq)  # r < R + 3 s: inside the table
@@ -659,7 +597,8 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                 qa = np.uint64(q)
                 qc = qa + np.uint64(1)
                 fb[v] = nD * ((1.0 - f) * tab0[qa, 1] + f * tab0[qc, 1]) * rb[v]
-                gb[v] = D * ((1.0 - f) * tab0[qa, 2] + f * tab0[qc, 2]) * (qb[v] % 2.0)
+                if final:
+                    gb[v] = D * ((1.0 - f) * tab0[qa, 2] + f * tab0[qc, 2]) * (qb[v] % 2.0)
             # 3: the sums, blocked by lanes (vectorised)
             o = np.uint64((k * n1 + j) * n2 + i0)
             for c0 in range(0, n, _LANES):
@@ -669,8 +608,6 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                     v = o + cu + lu
                     w = float(wf[v]) if use_mask else 1.0
                     fr = fb[cu + lu] * w
-                    jR = gb[cu + lu] * w
-                    rw = 1.0 if qb[cu + lu] >= 2.0 else 0.0
                     e = float(imf[v]) - b - D * float(sf[v])
                     dx = float((i0 + c0) + np.int64(lu)) - cx
                     jz = fr * dz
@@ -679,21 +616,47 @@ def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, r
                     acc[lu] += jz * jz
                     acc[lu + np.uint64(1 * _LANES)] += jz * jy
                     acc[lu + np.uint64(2 * _LANES)] += jz * jx
-                    acc[lu + np.uint64(3 * _LANES)] += jz * jR
-                    acc[lu + np.uint64(4 * _LANES)] += jy * jy
-                    acc[lu + np.uint64(5 * _LANES)] += jy * jx
-                    acc[lu + np.uint64(6 * _LANES)] += jy * jR
-                    acc[lu + np.uint64(7 * _LANES)] += jx * jx
-                    acc[lu + np.uint64(8 * _LANES)] += jx * jR
-                    acc[lu + np.uint64(9 * _LANES)] += jR * jR
-                    acc[lu + np.uint64(10 * _LANES)] += jz * e
-                    acc[lu + np.uint64(11 * _LANES)] += jy * e
-                    acc[lu + np.uint64(12 * _LANES)] += jx * e
-                    acc[lu + np.uint64(13 * _LANES)] += jR * e
-                    acc[lu + np.uint64(14 * _LANES)] += (rw * w) * (e * e)
-                    acc[lu + np.uint64(15 * _LANES)] += rw * w
-                    acc[lu + np.uint64(16 * _LANES)] += rw * (1.0 - w)
-    return _lane_total(acc, 17)
+                    acc[lu + np.uint64(3 * _LANES)] += jy * jy
+                    acc[lu + np.uint64(4 * _LANES)] += jy * jx
+                    acc[lu + np.uint64(5 * _LANES)] += jx * jx
+                    acc[lu + np.uint64(6 * _LANES)] += jz * e
+                    acc[lu + np.uint64(7 * _LANES)] += jy * e
+                    acc[lu + np.uint64(8 * _LANES)] += jx * e
+                    if final:
+                        jR = gb[cu + lu] * w
+                        rw = 1.0 if qb[cu + lu] >= 2.0 else 0.0
+                        acc[lu + np.uint64(9 * _LANES)] += jz * jR
+                        acc[lu + np.uint64(10 * _LANES)] += jy * jR
+                        acc[lu + np.uint64(11 * _LANES)] += jx * jR
+                        acc[lu + np.uint64(12 * _LANES)] += jR * jR
+                        acc[lu + np.uint64(13 * _LANES)] += jR * e
+                        acc[lu + np.uint64(14 * _LANES)] += (rw * w) * (e * e)
+                        acc[lu + np.uint64(15 * _LANES)] += rw * w
+                        acc[lu + np.uint64(16 * _LANES)] += rw * (1.0 - w)
+    return _lane_total(acc, nq)
+
+
+@njit(cache=True, nogil=True)
+def _gn_grain_fast(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, k0, k1, j0, j1,
+                   tab, inv_step, b, D):
+    """Centre sums (H 3x3 upper, g: zz, zy, zx, yy, yx, xx, ze, ye, xe) of one grain's
+    shell: the isotropic fast path of :func:`_gn_kernel` (centre columns only, no
+    residuals); voxels outside the shell or masked weigh 0. Loops: :func:`_gn_grain_rows`.
+    """
+    return _gn_grain_rows(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, 0.0, k0,
+                          k1, j0, j1, tab, inv_step, b, D, False)
+
+
+@njit(cache=True, nogil=True)
+def _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0, k1,
+                    j0, j1, tab, inv_step, b, D):
+    """Centre and radius sums (H 4x4 upper, g) and the residual sums (sum e^2, voxel and
+    masked-voxel counts within ``rq2``) of one grain: the isotropic fast path of
+    :func:`_gn_kernel` with ``want_res`` and ``with_r`` (the quality pass). The same
+    per-voxel terms as the general path; order of the 17 sums and loops:
+    :func:`_gn_grain_rows`."""
+    return _gn_grain_rows(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2, rq2, k0,
+                          k1, j0, j1, tab, inv_step, b, D, True)
 
 
 @njit(cache=True, nogil=True)
@@ -786,7 +749,7 @@ def _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, want_re
         elif fast_final:
             t = _gn_grain_final(img, S, wmask, use_mask, cz, cy, cx, ext2, inner2, outer2,
                                 rq2, k0, k1, j0, j1, tab, inv_step, b, D)
-            (h00, h01, h02, h03, h11, h12, h13, h22, h23, h33, g0, g1, g2, g3, e2, ne,
+            (h00, h01, h02, h11, h12, h22, g0, g1, g2, h03, h13, h23, h33, g3, e2, ne,
              nm) = (t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11],
                     t[12], t[13], t[14], t[15], t[16])
             k1 = k0 - 1
@@ -1092,3 +1055,209 @@ def _profile_sums_kernel(img, S, cen, rad, s, alive, a, b, tab, inv_step, wmask,
                             acc[ch, q, u + 1] += f * y
                             cnt[ch, q, u + 1] += f
     return acc.sum(axis=0), cnt.sum(axis=0)
+
+
+# =========================================================================== field of view
+
+@njit(cache=True, nogil=True)
+def _flood_sweep(const, out, k, j, i, n0, n1, n2):
+    """Mark voxel (k, j, i) of ``const`` when a 6-neighbour is marked; True if it changed."""
+    if not const[k, j, i] or out[k, j, i]:
+        return False
+    if ((i > 0 and out[k, j, i - 1]) or (i < n2 - 1 and out[k, j, i + 1])
+            or (j > 0 and out[k, j - 1, i]) or (j < n1 - 1 and out[k, j + 1, i])
+            or (k > 0 and out[k - 1, j, i]) or (k < n0 - 1 and out[k + 1, j, i])):
+        out[k, j, i] = True
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _face_flood(const):
+    """True on the voxels of ``const`` 6-connected (through ``const``) to a voxel of it on a
+    face of the volume: the components of ``scipy.ndimage.label(const)`` that touch a face
+    (labelling the whole volume cost 0.8 CPU-s on 15.8 Mvoxel). Seeds: ``const`` on the
+    faces; then raster sweeps, forward and backward, mark every ``const`` voxel next to a
+    marked one until a pair of sweeps marks none (a sweep carries the mark along any path
+    that runs with it, so the outside of a reconstruction circle takes 2-3 pairs)."""
+    n0, n1, n2 = const.shape
+    out = np.zeros((n0, n1, n2), np.bool_)
+    for k in range(n0):
+        for j in range(n1):
+            for i in range(n2):
+                if const[k, j, i] and (k == 0 or k == n0 - 1 or j == 0 or j == n1 - 1
+                                       or i == 0 or i == n2 - 1):
+                    out[k, j, i] = True
+    changed = True
+    while changed:
+        changed = False
+        for k in range(n0):
+            for j in range(n1):
+                for i in range(n2):
+                    if _flood_sweep(const, out, k, j, i, n0, n1, n2):
+                        changed = True
+        for k in range(n0 - 1, -1, -1):
+            for j in range(n1 - 1, -1, -1):
+                for i in range(n2 - 1, -1, -1):
+                    if _flood_sweep(const, out, k, j, i, n0, n1, n2):
+                        changed = True
+    return out
+
+
+# =========================================================================== level drift
+
+@njit(cache=True, parallel=True, nogil=True)
+def _level_row_sums(norm, model, keep, suspect, ez):
+    """The z sums of :func:`~xct2kg.detect.levels.level_field`'s block regressions:
+    (nbz, 6, ny, nx) of ``w``, ``w S``, ``w S^2``, ``w I``, ``w I S`` (``w`` = ``keep``, 1
+    where it has shape (0, 0, 0)) and the count of ``suspect`` voxels (0 where it has shape
+    (0, 0, 0)) over the rows ``ez[kz]:ez[kz + 1]`` of each z block. Float64, added in z order
+    as numpy's ``arr.sum(axis=0)`` of the float64 slab products does (the same bits, one
+    pass instead of a float64 copy and a product array per sum); parallel over z blocks."""
+    nbz = ez.shape[0] - 1
+    n0, n1, n2 = norm.shape
+    use_keep = keep.shape[0] == n0
+    use_sus = suspect.shape[0] == n0
+    out = np.zeros((nbz, 6, n1, n2))
+    for kz in prange(nbz):
+        for k in range(ez[kz], ez[kz + 1]):
+            for j in range(n1):
+                for i in range(n2):
+                    w = 1.0
+                    if use_keep:
+                        w = 1.0 if keep[k, j, i] else 0.0
+                    S = float(model[k, j, i])
+                    img = float(norm[k, j, i])
+                    out[kz, 0, j, i] += w
+                    out[kz, 1, j, i] += w * S
+                    out[kz, 2, j, i] += w * S * S
+                    out[kz, 3, j, i] += w * img
+                    out[kz, 4, j, i] += w * img * S
+                    if use_sus:
+                        out[kz, 5, j, i] += 1.0 if suspect[k, j, i] else 0.0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _dilate_cross(mask, iterations):
+    """``scipy.ndimage.binary_dilation(mask, iterations=iterations)`` (the 6-neighbour
+    cross, border 0): True within city-block distance ``iterations`` of a True voxel (the
+    box is convex, so the repeated dilation's paths stay inside it). Each True voxel sets
+    its city-block ball: the cost is the True voxels', not ``iterations`` passes over the
+    volume."""
+    n0, n1, n2 = mask.shape
+    out = np.zeros((n0, n1, n2), np.bool_)
+    r = iterations
+    for k in range(n0):
+        for j in range(n1):
+            for i in range(n2):
+                if not mask[k, j, i]:
+                    continue
+                for kk in range(max(k - r, 0), min(k + r, n0 - 1) + 1):
+                    rk = r - abs(kk - k)
+                    for jj in range(max(j - rk, 0), min(j + rk, n1 - 1) + 1):
+                        rj = rk - abs(jj - j)
+                        for ii in range(max(i - rj, 0), min(i + rj, n2 - 1) + 1):
+                            out[kk, jj, ii] = True
+    return out
+
+
+@njit(cache=True, inline='always')
+def _gauss_line(buf, h, fw, n, out_row):
+    """Symmetric correlation of the padded double line ``buf`` (``h`` edge values each
+    side) with the half weights ``fw`` (``fw[0]`` the centre), into ``out_row[:n]``
+    (float32): scipy's ``NI_Correlate1D`` for a symmetric filter, in its order
+    (``o = x[0] w[0]``, then ``o += (x[-d] + x[d]) w[d]`` for d = h ... 1)."""
+    for ll in range(n):
+        c = ll + h
+        o = buf[c] * fw[0]
+        for d in range(h, 0, -1):
+            o += (buf[c - d] + buf[c + d]) * fw[d]
+        out_row[ll] = np.float32(o)
+
+
+@njit(cache=True, inline='always')
+def _gauss_cols(buf, h, fw, n, m, acc):
+    """:func:`_gauss_line` along the first axis of the padded double plane ``buf``
+    (``n + 2 h``, ``m``) for all ``m`` columns at once (elementwise over them: vectorised;
+    each value's sums in the same order); row ``l`` of the result in ``acc[l]``."""
+    for ll in range(n):
+        c = ll + h
+        for i in range(m):
+            acc[ll, i] = buf[c, i] * fw[0]
+        for d in range(h, 0, -1):
+            w = fw[d]
+            for i in range(m):
+                acc[ll, i] += (buf[c - d, i] + buf[c + d, i]) * w
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _gauss_nearest_f32(a, fw):
+    """In place: ``scipy.ndimage.gaussian_filter(a, sigma, output=a, mode="nearest")`` of a
+    float32 volume, the half weights ``fw`` (centre first) from
+    :func:`~xct2kg.detect.levels._gauss_weights`: the axes in order z, y, x, each line in
+    double from the float32 values, rounded to float32 after each axis, sums in scipy's
+    order (the same bits; parallel over planes)."""
+    n0, n1, n2 = a.shape
+    h = fw.shape[0] - 1
+    # z: per y plane, the (z, x) plane padded along z
+    for j in prange(n1):
+        buf = np.empty((n0 + 2 * h, n2))
+        acc = np.empty((n0, n2))
+        for k in range(n0 + 2 * h):
+            kk = min(max(k - h, 0), n0 - 1)
+            for i in range(n2):
+                buf[k, i] = a[kk, j, i]
+        _gauss_cols(buf, h, fw, n0, n2, acc)
+        for k in range(n0):
+            for i in range(n2):
+                a[k, j, i] = np.float32(acc[k, i])
+    # y, then x: per z plane
+    for k in prange(n0):
+        buf = np.empty((n1 + 2 * h, n2))
+        acc = np.empty((n1, n2))
+        for j in range(n1 + 2 * h):
+            jj = min(max(j - h, 0), n1 - 1)
+            for i in range(n2):
+                buf[j, i] = a[k, jj, i]
+        _gauss_cols(buf, h, fw, n1, n2, acc)
+        for j in range(n1):
+            for i in range(n2):
+                a[k, j, i] = np.float32(acc[j, i])
+        line = np.empty(n2 + 2 * h)
+        row = np.empty(n2, np.float32)
+        for j in range(n1):
+            for i in range(n2 + 2 * h):
+                ii = min(max(i - h, 0), n2 - 1)
+                line[i] = a[k, j, ii]
+            _gauss_line(line, h, fw, n2, row)
+            for i in range(n2):
+                a[k, j, i] = row[i]
+    return a
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _apply_levels(norm, Wz, tb, ta):
+    """In place, per z: ``norm[z] = (norm[z] - b_z) * float32(1 / max(a_z - b_z, 1e-3))``
+    with ``b_z = sum_j Wz[z, j] tb[j]`` (and ``a_z`` from ``ta``) over the j where ``Wz[z, j]
+    != 0``, in j order, float64, rounded to float32 as
+    :func:`~xct2kg.detect.levels.apply_level_field`'s numpy loop did (the same bits);
+    parallel over z."""
+    n0, n1, n2 = norm.shape
+    nb = Wz.shape[1]
+    for k in prange(n0):
+        for j in range(n1):
+            for i in range(n2):
+                bz = 0.0
+                az = 0.0
+                for q in range(nb):
+                    w = Wz[k, q]
+                    if w != 0.0:
+                        bz = bz + w * tb[q, j, i]
+                        az = az + w * ta[q, j, i]
+                d = az - bz
+                if not (d >= 1e-3 or d != d):  # np.maximum(d, 1e-3): NaN stays NaN
+                    d = 1e-3
+                inv = np.float32(1.0 / d)
+                norm[k, j, i] = (norm[k, j, i] - np.float32(bz)) * inv
+    return norm

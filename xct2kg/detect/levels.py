@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import InputError
 from .model import render_model
+from .sample_stats import SampleStats
 
 __all__ = ["validate_volume", "field_of_view", "normalise", "unmodelled_mask", "level_field",
            "apply_level_field"]
@@ -106,7 +107,7 @@ def field_of_view(volume, *, min_fraction: float = 0.002, max_fraction: float = 
     outside : (nz, ny, nx) bool or None
         True outside the field of view; None when there is no such region.
     """
-    from scipy.ndimage import label
+    from ._kernels import _face_flood
 
     vol = volume
     faces = np.concatenate([np.asarray(f).ravel() for f in (
@@ -120,13 +121,9 @@ def field_of_view(volume, *, min_fraction: float = 0.002, max_fraction: float = 
         np.equal(vol[z0:z1], v0, out=const[z0:z1])
     if const.mean() < min_fraction:
         return None
-    lab, n = label(const)
-    border = np.zeros(n + 1, bool)
-    for f in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
-        border[np.unique(f)] = True
-    border[0] = False
-    outside = border[lab]
-    del lab
+    # the components of label(const) that touch a face, by a flood fill from the faces
+    outside = _face_flood(const)
+    del const
     frac = float(outside.mean())
     if frac < min_fraction:
         return None
@@ -178,19 +175,22 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
     if levels is None:
         inside = None if outside is None else ~outside
         step = max(1, int(((vol.size if inside is None else inside.sum()) / sample) ** (1 / 3)))
-        sub = np.asarray(vol[::step, ::step, ::step], dtype=np.float64)
+        sub = vol[::step, ::step, ::step]
         if inside is not None:
             sub = sub[inside[::step, ::step, ::step]]
-        sub = sub.ravel()
-        if sub.size < 64:
+        # the sample's statistics as numpy gives them on it as float64 (integer volumes:
+        # from the counts of its values, without the float64 copy)
+        st = SampleStats(sub)
+        del sub
+        if st.size < 64:
             raise InputError("too few voxels inside the field of view for a histogram")
-        lo, hi = np.percentile(sub, [0.1, 99.9])
+        lo, hi = st.percentile([0.1, 99.9])
         if not hi > lo:
             raise InputError("the volume is constant (no contrast between grains and void)")
         from skimage.filters import threshold_otsu
 
         nb = 256
-        hist, edges = np.histogram(sub, bins=nb, range=(lo, hi))
+        hist, edges = st.histogram(nb, (lo, hi))
         if np.count_nonzero(hist) < 2:  # e.g. a handful of voxels: nothing for Otsu to split
             raise InputError("no two-phase histogram: cannot tell grains from void")
         centres_h = 0.5 * (edges[1:] + edges[:-1])
@@ -208,7 +208,7 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
             if n_side == 0 and i == idx[-1]:
                 # no void peak (small, blurred pores): the 1st percentile, refined later by
                 # the fit of the grey levels
-                out.append(float(np.percentile(sub, 1.0)))
+                out.append(float(st.percentile(1.0)))
                 continue
             off = 0.0
             if 0 < i < nb - 1:  # parabolic refinement of the mode
@@ -221,8 +221,8 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
         if not grain - void > 0.2 * (hi - lo):
             # the modes do not stand apart (small beads: partial volume fills the histogram
             # between them): the medians of the two Otsu classes, refined by the fit
-            void = float(np.median(sub[sub < t]))
-            grain = float(np.median(sub[sub >= t]))
+            void = st.median_where(t)
+            grain = st.median_where(t, above=True)
         if not grain > void:
             raise InputError("no two-phase histogram: cannot tell grains from void")
     else:
@@ -244,6 +244,45 @@ def normalise(volume, *, levels=None, sample: int = 2_000_000, outside=None):
         fill = float(norm[~outside].mean(dtype=np.float64))
         norm[outside] = np.float32(fill)
     return norm, void, grain
+
+
+def _gauss_weights(sigma: float, truncate: float = 4.0):
+    """Half weights (centre first) of ``scipy.ndimage.gaussian_filter``'s kernel for
+    ``sigma`` (its own formula: the same bits), or None when scipy would not take the
+    symmetric path (never for a Gaussian)."""
+    radius = int(truncate * float(sigma) + 0.5)
+    x = np.arange(-radius, radius + 1)
+    phi = np.exp(-0.5 / (float(sigma) * float(sigma)) * x ** 2)
+    phi = (phi / phi.sum())[::-1]
+    if not np.array_equal(phi[radius:], phi[radius::-1]):
+        return None
+    return np.ascontiguousarray(phi[radius:])
+
+
+def _gaussian_nearest(r, sigma: float):
+    """In place ``gaussian_filter(r, sigma, output=r, mode="nearest")`` of a float32 array:
+    numba, parallel, the same bits (tests/test_detect_serial_kernels.py)."""
+    fw = _gauss_weights(sigma)
+    if fw is None or r.dtype != np.float32 or not r.flags.c_contiguous or float(sigma) <= 0:
+        from scipy.ndimage import gaussian_filter
+
+        return gaussian_filter(r, sigma, output=r, mode="nearest")
+    from ._kernels import _gauss_nearest_f32
+
+    return _gauss_nearest_f32(r, fw)
+
+
+def _grow(mask, grow: int):
+    """``binary_dilation(mask, iterations=grow)`` (numba for ``grow >= 1``: the cost of the
+    True voxels instead of ``grow`` passes over the volume; scipy's repeat-until-stable for
+    ``grow < 1``)."""
+    if grow >= 1:
+        from ._kernels import _dilate_cross
+
+        return _dilate_cross(np.ascontiguousarray(mask, dtype=bool), int(grow))
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask, iterations=grow)
 
 
 def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
@@ -282,7 +321,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         0.0013 -> 0.0009 d at d = 20) but, being chosen from the residual, biases the radii
         by +0.1 to +0.4 %.
     """
-    from scipy.ndimage import binary_dilation, binary_erosion, gaussian_filter, label
+    from scipy.ndimage import binary_erosion, label
 
     nz = norm.shape[0]
     cen = fit.centres[fit.alive]
@@ -302,11 +341,11 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         r *= inv
         if outside is not None:
             r[outside[a0:a1]] = 0.0
-        gaussian_filter(r, smooth, output=r, mode="nearest")
+        _gaussian_nearest(r, smooth)
         bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
         del r
     if bad.mean() >= min_fraction:
-        return binary_dilation(bad, iterations=grow)
+        return _grow(bad, grow)
     if not bad.any():
         return bad
     lab, n = label(bad)
@@ -325,7 +364,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         return bad
     keep = big[lab]
     del lab
-    return binary_dilation(keep, iterations=grow)
+    return _grow(keep, grow)
 
 
 
@@ -349,6 +388,35 @@ def _interp_matrix(n, edges):
     W[np.arange(n), k] = 1.0 - f
     W[np.arange(n), k + 1] = f
     return W
+
+
+#: z blocks of :func:`level_field` summed at once (parallel; each holds 6 float64 planes)
+_LEVEL_GROUP = 4
+
+
+def _level_block_sums(norm, model, exclude, suspect, edges):
+    """(6, nbz, nby, nbx) block sums of :func:`level_field`: ``w``, ``w S``, ``w S^2``,
+    ``w I``, ``w I S`` (``w`` = not ``exclude``) and the ``suspect`` count, float64, in the
+    order (and bits) of numpy's sums of the float64 slabs (z, then y, then x)."""
+    from ._kernels import _level_row_sums
+
+    iz, iy, ix = (e[:-1] for e in edges)
+    sums = np.zeros((6, iz.size, iy.size, ix.size))
+    none = np.zeros((0, 0, 0), np.bool_)
+    keep = none if exclude is None else ~np.asarray(exclude, bool)
+    sus = none if suspect is None else np.ascontiguousarray(suspect, dtype=bool)
+    # the z sums of w, w S, w S^2, w I, w I S and the suspect count per z block (one pass,
+    # _LEVEL_GROUP z blocks at a time: bounded memory), then the blocks in y and x
+    norm32 = np.ascontiguousarray(norm, dtype=np.float32)
+    model32 = np.ascontiguousarray(model, dtype=np.float32)
+    ez = np.ascontiguousarray(edges[0], dtype=np.int64)
+    for g0 in range(0, iz.size, _LEVEL_GROUP):
+        rows = _level_row_sums(norm32, model32, keep, sus, ez[g0:g0 + _LEVEL_GROUP + 1])
+        for kz in range(rows.shape[0]):
+            for q in range(6 if suspect is not None else 5):
+                sums[q, g0 + kz] = np.add.reduceat(np.add.reduceat(rows[kz, q], iy, 0), ix, 1)
+        del rows
+    return sums
 
 
 def level_field(norm, model, exclude=None, *, suspect=None, block: float = 24.0,
@@ -389,20 +457,8 @@ def level_field(norm, model, exclude=None, *, suspect=None, block: float = 24.0,
     """
     from scipy.ndimage import gaussian_filter
 
-    nz, ny, nx = norm.shape
     edges = [_block_edges(n, block) for n in norm.shape]
-    iz, iy, ix = (e[:-1] for e in edges)
-    sums = np.zeros((6, iz.size, iy.size, ix.size))
-    for kz in range(iz.size):
-        z0, z1 = edges[0][kz], edges[0][kz + 1]
-        img = norm[z0:z1].astype(np.float64)
-        S = model[z0:z1].astype(np.float64)
-        w = np.ones_like(img) if exclude is None else (~exclude[z0:z1]).astype(np.float64)
-        for q, arr in enumerate((w, w * S, w * S * S, w * img, w * img * S)):
-            sums[q, kz] = np.add.reduceat(np.add.reduceat(arr.sum(axis=0), iy, 0), ix, 1)
-        if suspect is not None:
-            sus = suspect[z0:z1].sum(axis=0, dtype=np.float64)
-            sums[5, kz] = np.add.reduceat(np.add.reduceat(sus, iy, 0), ix, 1)
+    sums = _level_block_sums(norm, model, exclude, suspect, edges)
     n, sS, sSS, sI, sIS, nsus = sums
     var = sSS - sS**2 / np.maximum(n, 1)
     ok = (n > 0.05 * block**3) & (var > min_spread * np.maximum(n, 1)) & \
@@ -455,14 +511,20 @@ def apply_level_field(norm, field, outside=None):
     # contract y and x first: (Bz, ny, nx)
     tb = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["void"])
     ta = np.einsum("yj,xk,ijk->iyx", Wy, Wx, field["grain"])
-    for z in range(nz):
-        # linear interpolation: at most two blocks weigh in (a dense dot costs ~10x more)
-        nzw = np.flatnonzero(Wz[z])
-        bz = sum(Wz[z, j] * tb[j] for j in nzw)
-        az = sum(Wz[z, j] * ta[j] for j in nzw)
-        inv = (1.0 / np.maximum(az - bz, 1e-3)).astype(np.float32)
-        norm[z] -= bz.astype(np.float32)
-        norm[z] *= inv
+    # per z: linear interpolation, at most two blocks weigh in (numba, parallel over z)
+    if norm.dtype == np.float32 and norm.flags.c_contiguous:
+        from ._kernels import _apply_levels
+
+        _apply_levels(norm, np.ascontiguousarray(Wz), np.ascontiguousarray(tb),
+                      np.ascontiguousarray(ta))
+    else:
+        for z in range(nz):
+            nzw = np.flatnonzero(Wz[z])
+            bz = sum(Wz[z, j] * tb[j] for j in nzw)
+            az = sum(Wz[z, j] * ta[j] for j in nzw)
+            inv = (1.0 / np.maximum(az - bz, 1e-3)).astype(np.float32)
+            norm[z] -= bz.astype(np.float32)
+            norm[z] *= inv
     if outside is not None and outside.any():
         norm[outside] = np.float32(norm[~outside].mean(dtype=np.float64))
     return norm
