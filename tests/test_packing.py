@@ -132,3 +132,48 @@ def test_centre_on_the_boundary_within_rounding_is_inside():
     out[0, :2] += 2e-5 * np.array([np.cos(ang), np.sin(ang)])
     with pytest.raises(InputError, match="lies outside"):
         Packing(out, np.full(3, 0.5), cyl, diameter=1.0).check()
+
+
+def test_duplicate_check_finds_pairs_across_the_periodic_boundary():
+    # two centres 1e-9 apart through the periodic face x = 0 / x = 4, among random others
+    rng = np.random.default_rng(5)
+    pos = np.vstack([rng.random((200, 3)) * 4, [[1e-10, 2, 2], [4 - 9e-10, 2, 2]]])
+    with pytest.raises(InputError, match="duplicate"):
+        Packing(pos, 0.5, PeriodicBox((4, 4, 4)), diameter=1.0).check()
+    Packing(pos[:-1], 0.5, PeriodicBox((4, 4, 4)), diameter=1.0).check()
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+def test_cell_list_close_pairs_equal_kdtree_pairs(periodic):
+    # The numba cell-list search against scipy's k-d tree on the same points: the smallest
+    # distance within r (radii from far below to above the spacing; flat and thin boxes),
+    # and the Laguerre "centre outside its own cell" pairs.
+    from scipy.spatial import cKDTree
+
+    from xct2kg._close_pairs import centre_outside_cell, min_distance_within
+
+    rng = np.random.default_rng(2)
+    for n, L in ((2, (3.0, 3.0, 3.0)), (400, (5.0, 5.0, 5.0)), (400, (9.0, 2.0, 0.3)),
+                 (1500, (0.02, 0.02, 9.0))):
+        L = np.array(L)
+        p = rng.random((n, 3)) * L
+        for r in (1e-6, 0.05, 0.4, 3.0):
+            tree = cKDTree(p, boxsize=L) if periodic else cKDTree(p)
+            pr = tree.query_pairs(r, output_type="ndarray")
+            d = p[pr[:, 0]] - p[pr[:, 1]]
+            if periodic:
+                d -= L * np.round(d / L)
+            expect = np.sqrt((d * d).sum(axis=1)).min() if len(pr) else np.inf
+            got = min_distance_within(p, r, L if periodic else None)
+            assert got == pytest.approx(expect, rel=1e-15)  # the same sums, to round-off
+        if not periodic:
+            rad = 0.5 * rng.lognormal(0, 0.3, n)
+            reach = np.sqrt(rad.max() ** 2 - rad.min() ** 2)
+            pr = cKDTree(p).query_pairs(reach, output_type="ndarray")
+            a, b = pr[:, 0], pr[:, 1]
+            d2 = np.sum((p[a] - p[b]) ** 2, axis=1)
+            expect = np.zeros(n, bool)
+            expect[a[d2 < rad[b] ** 2 - rad[a] ** 2]] = True
+            expect[b[d2 < rad[a] ** 2 - rad[b] ** 2]] = True
+            assert expect.any() or n < 10
+            np.testing.assert_array_equal(centre_outside_cell(p, rad), expect)

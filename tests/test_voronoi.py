@@ -1,5 +1,7 @@
 """Voronoi / Laguerre cell volumes: invariants, known values, and independent checks."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -154,54 +156,16 @@ def test_parallel_slabs_equal_serial(reference, laguerre):
     assert np.array_equal(slabs.reason, serial.reason)
 
 
-@pytest.mark.parametrize("laguerre", [False, True])
-@pytest.mark.parametrize("domain_kind", ["cylinder", "box"])
-def test_boundary_reach_equals_voro_vertex_lists(domain_kind, laguerre):
-    # The numba cell rebuild (with its early decisions and the empty-ball prefilter) must flag
-    # exactly the cells whose voro++ vertices reach the boundary (random points: large empty
-    # regions, the hard case), serial and in slabs.
+@pytest.fixture(scope="module", params=[("cylinder", False), ("cylinder", True),
+                                        ("box", False), ("box", True)],
+                ids=["cylinder-voronoi", "cylinder-laguerre", "box-voronoi", "box-laguerre"])
+def random_sample(request):
+    """Random points in a cylinder or a box (large empty regions: the hard case for the
+    boundary reach) and which cells reach the boundary by voro++'s own vertex lists."""
     from xct2kg._voro_adapter import tessellate
 
+    domain_kind, laguerre = request.param
     rng = np.random.default_rng(7)
-    L = 14.0
-    pts = rng.random((2600, 3)) * L
-    radii = 0.5 * rng.lognormal(0, 0.1, len(pts))
-    dom = (Cylinder((L / 2, L / 2), L / 2, 0.0, L) if domain_kind == "cylinder"
-           else Box((0.0, 0.0, 0.0), (L, L, L)))
-    keep = dom.distance_to_boundary(pts) > 0
-    pts, radii = pts[keep], radii[keep]
-    ref = tessellate(pts, radii if laguerre else None, dom.bounds(), (False,) * 3,
-                     with_vertices=True)
-    vd = dom.distance_to_boundary(ref.vertices)
-    mind = np.full(len(pts), np.inf)
-    has = ref.block_counts > 0
-    mind[ref.block_ids[has]] = np.minimum.reduceat(vd, ref.block_starts[has])
-    expect = mind <= 1e-9 * L
-    assert 0.2 < expect.mean() < 0.8
-    pk = Packing(pts, radii, dom, diameter=1.0)
-    for workers in (1, 2):
-        cells = cell_volumes(pk, laguerre=laguerre, margin=0.0, workers=workers)
-        np.testing.assert_array_equal(cells.reason == "cell_reaches_boundary", expect)
-        np.testing.assert_allclose(cells.volume, ref.volume, rtol=1e-12, atol=0)
-
-
-#: Share of cells the sampled-boundary prefilter must settle on random points (measured
-#: 0.82-0.85 for 2049-2600 points; below 0.7 it would no longer pay for itself).
-MIN_SETTLED = 0.7
-
-
-@pytest.mark.parametrize("laguerre", [False, True])
-@pytest.mark.parametrize("domain_kind", ["cylinder", "box"])
-def test_reach_prefilter_is_sound_against_voro_vertex_lists(domain_kind, laguerre):
-    # The prefilter's "far" cells (certainly not reaching the boundary) and "sure" cells
-    # (certainly reaching it, from the boundary samples' nearest centres) are checked
-    # against the vertex lists of voro++ itself, and must settle most cells.
-    from scipy.spatial import cKDTree
-
-    from xct2kg._voro_adapter import tessellate
-    from xct2kg.voronoi import _cannot_reach
-
-    rng = np.random.default_rng(11)
     L = 14.0
     pts = rng.random((2600, 3)) * L
     radii = 0.5 * rng.lognormal(0, 0.1, len(pts))
@@ -215,10 +179,39 @@ def test_reach_prefilter_is_sound_against_voro_vertex_lists(domain_kind, laguerr
     mind = np.full(len(pts), np.inf)
     has = ref.block_counts > 0
     mind[ref.block_ids[has]] = np.minimum.reduceat(vd, ref.block_starts[has])
-    reaches = mind <= 1e-9 * L
-    far, sure = _cannot_reach(pts, rr, dom, 1e-9 * L, cKDTree(pts))
-    assert not np.any(far & reaches)
-    assert not np.any(sure & ~reaches)
+    return SimpleNamespace(pts=pts, radii=radii, rr=rr, dom=dom, L=L, laguerre=laguerre,
+                           volume=ref.volume, reaches=mind <= 1e-9 * L)
+
+
+def test_boundary_reach_equals_voro_vertex_lists(random_sample):
+    # The numba cell rebuild (with its early decisions and the empty-ball prefilter) must flag
+    # exactly the cells whose voro++ vertices reach the boundary, serial and in slabs.
+    s = random_sample
+    assert 0.2 < s.reaches.mean() < 0.8
+    pk = Packing(s.pts, s.radii, s.dom, diameter=1.0)
+    for workers in (1, 2):
+        cells = cell_volumes(pk, laguerre=s.laguerre, margin=0.0, workers=workers)
+        np.testing.assert_array_equal(cells.reason == "cell_reaches_boundary", s.reaches)
+        np.testing.assert_allclose(cells.volume, s.volume, rtol=1e-12, atol=0)
+
+
+#: Share of cells the sampled-boundary prefilter must settle on random points (measured
+#: 0.82-0.85 for 2049-2600 points; below 0.7 it would no longer pay for itself).
+MIN_SETTLED = 0.7
+
+
+def test_reach_prefilter_is_sound_against_voro_vertex_lists(random_sample):
+    # The prefilter's "far" cells (certainly not reaching the boundary) and "sure" cells
+    # (certainly reaching it, from the boundary samples' nearest centres) are checked
+    # against the vertex lists of voro++ itself, and must settle most cells.
+    from scipy.spatial import cKDTree
+
+    from xct2kg.voronoi import _cannot_reach
+
+    s = random_sample
+    far, sure = _cannot_reach(s.pts, s.rr, s.dom, 1e-9 * s.L, cKDTree(s.pts))
+    assert not np.any(far & s.reaches)
+    assert not np.any(sure & ~s.reaches)
     assert (far | sure).mean() >= MIN_SETTLED
 
 

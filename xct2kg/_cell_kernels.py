@@ -220,6 +220,43 @@ def _face_r2(fv, fc, fr2, nf):
         fr2[f] = r2
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _may_hold(points, radii, lag, seeds, i, xi, yi, zi, ux, uy, uz, pi_, slack):
+    """Whether cell ``i`` may hold a point within ``slack / 2`` of ``u``, as far as the
+    seeds listed in ``seeds`` tell (``-1`` entries and ``i`` itself skipped).
+
+    ``pi_`` is ``i``'s power distance at ``u``. The point may lie in the cell only if for
+    every listed ``j``, ``pi_i(u) - pi_j(u) <= slack |x_i - x_j|`` (``pi_i - pi_j`` is affine
+    with gradient ``2 |x_i - x_j|``); with ``slack = 0``: no listed seed is nearer to ``u``
+    in power distance.
+    """
+    for t in range(seeds.shape[0]):
+        j = seeds[t]
+        if j == i or j < 0:
+            continue
+        pj = (ux - points[j, 0]) ** 2 + (uy - points[j, 1]) ** 2 + (uz - points[j, 2]) ** 2
+        if lag:
+            pj -= radii[j] * radii[j]
+        if slack == 0.0:
+            if pj < pi_:
+                return False
+        else:
+            dij = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
+                          + (points[j, 2] - zi) ** 2)
+            if pi_ - pj > slack * dij:
+                return False
+    return True
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _boundary_distance(x, y, z, dist_kind, dpar):
+    """Signed distance of (x, y, z) to the domain's boundary (negative outside)."""
+    if dist_kind == 0:
+        return min(x - dpar[0], y - dpar[1], z - dpar[2], dpar[3] - x, dpar[4] - y,
+                   dpar[5] - z)
+    return min(dpar[2] - np.hypot(x - dpar[0], y - dpar[1]), z - dpar[3], dpar[4] - z)
+
+
 @njit(cache=True, error_model="numpy")
 def _nearest_boundary_point(x, y, z, dist_kind, dpar):
     """The point of the domain's boundary nearest to (x, y, z) (inside the domain)."""
@@ -330,18 +367,7 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
             # boundary has a vertex on or beyond it.
             ux, uy, uz = _nearest_boundary_point(xi, yi, zi, dist_kind, dpar)
             pi_ = (ux - xi) ** 2 + (uy - yi) ** 2 + (uz - zi) ** 2 - ri2
-            hit = True
-            for q in range(k):
-                j = nbr[c, q]
-                if j < 0:
-                    break
-                pj = (ux - points[j, 0]) ** 2 + (uy - points[j, 1]) ** 2 \
-                    + (uz - points[j, 2]) ** 2
-                if lag:
-                    pj -= radii[j] * radii[j]
-                if pj < pi_:
-                    hit = False
-                    break
+            hit = _may_hold(points, radii, lag, nbr[c], i, xi, yi, zi, ux, uy, uz, pi_, 0.0)
             if hit and nbr[c, k - 1] >= 0:
                 j = nbr[c, k - 1]
                 dk = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
@@ -418,12 +444,7 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
                 x = fv[f, e, 0] + xi
                 y = fv[f, e, 1] + yi
                 z = fv[f, e, 2] + zi
-                if dist_kind == 0:
-                    dv = min(x - dpar[0], y - dpar[1], z - dpar[2], dpar[3] - x, dpar[4] - y,
-                             dpar[5] - z)
-                else:
-                    dv = min(dpar[2] - np.hypot(x - dpar[0], y - dpar[1]), z - dpar[3],
-                             dpar[4] - z)
+                dv = _boundary_distance(x, y, z, dist_kind, dpar)
                 if dv < md:
                     md = dv
                 if z < z0:
@@ -486,7 +507,6 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
     """
     m = cand.shape[0]
     ns = samples.shape[0]
-    kn = snn.shape[1]
     out = np.zeros(m, np.bool_)
     if ns == 0 or m == 0:
         return out
@@ -562,21 +582,8 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
                         if snn[s, 0] == i:
                             found = True
                             break
-                        ok = True
-                        for t in range(kn):
-                            j = snn[s, t]
-                            if j == i or j < 0:
-                                continue
-                            pj = (ux - points[j, 0]) ** 2 + (uy - points[j, 1]) ** 2 \
-                                + (uz - points[j, 2]) ** 2
-                            if lag:
-                                pj -= radii[j] * radii[j]
-                            dij = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
-                                          + (points[j, 2] - zi) ** 2)
-                            if di2 - ri2 - pj > 2.0 * rho * dij:
-                                ok = False
-                                break
-                        if ok:
+                        if _may_hold(points, radii, lag, snn[s], i, xi, yi, zi, ux, uy, uz,
+                                     di2 - ri2, 2.0 * rho):
                             found = True
                             break
                     if found:

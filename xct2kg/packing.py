@@ -326,25 +326,17 @@ class Packing:
 
     def _min_close_pair(self, r: float) -> float:
         """Smallest centre distance below ``r`` (periodic images included), else ``inf``:
-        the pairs within ``r`` only, a fifth of the cost of :meth:`min_pair_distance`."""
-        from scipy.spatial import cKDTree
+        the pairs within ``r`` only, by a cell list (no k-d tree: ~5 ms at 117,661 beads
+        against 65 ms for a tree build and ``query_pairs``)."""
+        from ._close_pairs import min_distance_within
 
         pos = self.positions
-        if self.periodic:
-            lengths = np.asarray(self.domain.lengths)
-            pos = np.mod(pos, lengths)
-            pos = np.where(pos >= lengths, pos - lengths, pos)
-            tree = cKDTree(pos, boxsize=lengths)
-        else:
-            lengths = None
-            tree = cKDTree(pos)
-        pairs = tree.query_pairs(r, output_type="ndarray")
-        if not len(pairs):
-            return float("inf")
-        d = pos[pairs[:, 0]] - pos[pairs[:, 1]]
-        if lengths is not None:
-            d -= lengths * np.round(d / lengths)
-        return float(np.sqrt(np.sum(d * d, axis=1)).min())
+        if not self.periodic:
+            return min_distance_within(pos, r)
+        lengths = np.asarray(self.domain.lengths)
+        pos = np.mod(pos, lengths)
+        pos = np.where(pos >= lengths, pos - lengths, pos)
+        return min_distance_within(pos, r, lengths)
 
 
 # --------------------------------------------------------------------------- file formats

@@ -236,15 +236,9 @@ def _cannot_reach(points, radii, domain, tol, tree=None):
                          h / np.sqrt(2.0) + 4.0 * tol)
         far[cand[~near]] = True
     if radii is not None:
-        # |x_a - x_b|^2 < r_b^2 - r_a^2 needs |x_a - x_b| < sqrt(rmax^2 - rmin^2)
-        reach = float(np.sqrt(max(r2max - float(np.min(radii)) ** 2, 0.0)))
-        pairs = tree.query_pairs(reach, output_type="ndarray")
-        if len(pairs):
-            a, b = pairs[:, 0], pairs[:, 1]
-            d2 = np.sum((points[a] - points[b]) ** 2, axis=1)
-            r2a, r2b = radii[a] ** 2, radii[b] ** 2
-            far[a[d2 < r2b - r2a]] = False     # centre a may lie outside its cell
-            far[b[d2 < r2a - r2b]] = False
+        from ._close_pairs import centre_outside_cell
+
+        far[centre_outside_cell(points, radii)] = False   # the centre may miss its cell
     return far, sure
 
 
