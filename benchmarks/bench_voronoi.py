@@ -3,8 +3,10 @@
 Prints cells/s for 10^4 and 1.5x10^5 cells, periodic and cylinder, plain and Laguerre, and
 the ratio to freud (periodic, 2 threads, float32) measured in the same run, both in wall time
 and in CPU time (this process and its children: freud's threads, our slab processes), per
-cell. Machines here are noisy and shared, so only the ratios measured in one process mean
-anything, and on a loaded machine the CPU-time ratio is the one to read.
+cell. For the bounded (cylinder) cases a ``voro++ only`` row gives the floor: the bare
+tessellation call, without the input check and the boundary-reach flags. Machines here are
+noisy and shared, so only the ratios measured in one process mean anything, and on a loaded
+machine the CPU-time ratio is the one to read.
 
     python benchmarks/bench_voronoi.py [--sizes 10000 150000] [--repeat 2]
 """
@@ -17,6 +19,7 @@ import time
 
 import numpy as np
 
+from xct2kg._voro_adapter import tessellate
 from xct2kg.packing import Cylinder, Packing, PeriodicBox
 from xct2kg.voronoi import cell_volumes
 
@@ -53,7 +56,7 @@ def main():
     import freud
 
     freud.parallel.set_num_threads(2)
-    print(f"{'N':>8} {'case':<20} {'wall s':>7} {'cells/s':>9} {'freud s':>8} "
+    print(f"{'N':>8} {'case':<29} {'wall s':>7} {'cells/s':>9} {'freud s':>8} "
           f"{'wall ratio':>10} {'cpu s':>7} {'freud cpu':>9} {'cpu ratio':>9}")
     for n in args.sizes:
         pts, L = dense_points(n, seed=n)
@@ -75,10 +78,16 @@ def main():
         cases = [("periodic", periodic, False), ("periodic laguerre", periodic, True),
                  ("cylinder", cylinder, False), ("cylinder laguerre", cylinder, True)]
         for name, pk, lag in cases:
-            t, c = best_of(lambda: cell_volumes(pk, laguerre=lag), args.repeat)
-            tf, cf = t_freud * pk.n / n, c_freud * pk.n / n   # freud for the same cell count
-            print(f"{pk.n:>8} {name:<20} {t:7.2f} {pk.n / t:9.0f} {tf:8.2f} {t / tf:10.2f} "
-                  f"{c:7.2f} {cf:9.2f} {c / cf:9.2f}", flush=True)
+            runs = [(name, lambda: cell_volumes(pk, laguerre=lag))]
+            if not pk.periodic:
+                rr = pk.radii if lag else None
+                runs.append((name + " voro++ only", lambda: tessellate(
+                    pk.positions, rr, pk.domain.bounds(), (False,) * 3)))
+            for label, fn in runs:
+                t, c = best_of(fn, args.repeat)
+                tf, cf = t_freud * pk.n / n, c_freud * pk.n / n   # freud, same cell count
+                print(f"{pk.n:>8} {label:<29} {t:7.2f} {pk.n / t:9.0f} {tf:8.2f} "
+                      f"{t / tf:10.2f} {c:7.2f} {cf:9.2f} {c / cf:9.2f}", flush=True)
 
 
 if __name__ == "__main__":

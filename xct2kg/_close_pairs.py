@@ -1,10 +1,12 @@
 """Close pairs of points by a cell list (numba): the duplicate-centre check and the Laguerre
 "centre outside its own cell" test, without building a k-d tree.
 
-Points are bucketed into a grid of cells at least ``r`` wide (a counting sort, O(n)); a pair
-closer than ``r`` then lies in the same or adjacent cells. At 117,661 random points a
-k-d tree build plus ``query_pairs`` costs ~65 ms (duplicates at r = 1e-6) and ~80 ms
-(Laguerre reach pairs); the grid search a few ms.
+Points are bucketed into a grid of cells at least ``r`` wide (a counting sort, O(n), into a
+sorted copy so that the neighbour loops read memory in order); a pair closer than ``r`` then
+lies in the same or adjacent cells. At 117,661 random points in a cylinder (CPU time, loaded
+2-core machine): duplicates at r = 1e-6 d 24 ms against 65 ms for a k-d tree build plus
+``query_pairs``; the Laguerre pairs (r = 0.45 d) 30 ms against ~50 ms for ``query_pairs`` on
+an existing tree plus the numpy test.
 """
 
 from __future__ import annotations

@@ -11,15 +11,16 @@ walls (voro++: volumes only); whether a cell reaches the boundary is decided fro
 vertices, rebuilt in numba (:mod:`xct2kg._cell_kernels`) for the cells close enough to the
 boundary to possibly reach it -- the same planes, the same tolerance, and no Python vertex
 lists; a cell whose nearest boundary point is certainly in it is settled without building it,
-and one k-d tree serves the prefilter and the neighbour lists. The prefilter samples the
-boundary: a sample's nearest centre certainly reaches it, and a cell whose centre is farther
-(in power distance) than the sample's nearest centre from every sample near it, by more than
-the sample spacing allows, certainly does not; only the rest are built (117,661 random
-points in a cylinder: 5,432 cells built instead of 26,154). A cell enters the
+and one k-d tree serves the prefilter and the neighbour lists (the input check and the
+Laguerre test below search close pairs with a cell list, :mod:`xct2kg._close_pairs`). The
+prefilter samples the boundary: a sample's nearest centre certainly reaches it, and a cell
+whose centre is farther (in power distance) than the sample's nearest centre from every sample
+near it, by more than the sample spacing allows, certainly does not; only the rest are built
+(117,661 random points in a cylinder: 5,432 cells built instead of 26,154). A cell enters the
 statistics only if its bead is not a wall bead, its centre is at least ``margin`` (in bead
-diameters) from the domain boundary, and no vertex of its cell lies on or beyond the
-boundary -- such interior cells are exactly the cells of the unbounded
-tessellation, whatever the walls. Every other cell keeps its (clipped) volume and a reason.
+diameters) from the domain boundary, and no vertex of its cell lies on or beyond the boundary
+-- such interior cells are exactly the cells of the unbounded tessellation, whatever the
+walls. Every other cell keeps its (clipped) volume and a reason.
 """
 
 from __future__ import annotations
@@ -97,6 +98,15 @@ def _wrap(points, lengths):
     return np.where(w >= lengths, w - lengths, w)
 
 
+def _kdtree(points):
+    """The k-d tree of the centres for the prefilter's and the cell rebuild's queries
+    (unbalanced, not compacted: at 117,661 points build plus queries 73 ms instead of 86;
+    the queries are exact either way)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
 def _bounded_cells(points, radii, bounds, domain, exact=True):
     """Cells of ``points`` in the walled box ``bounds``.
 
@@ -118,9 +128,7 @@ def _bounded_cells(points, radii, bounds, domain, exact=True):
     tol = _REACH_TOL * max(b[1] - b[0] for b in bounds)
     tree = None
     if idx.size:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(points)
+        tree = _kdtree(points)
     if not exact and idx.size:
         # only cells whose centre lies within the largest empty-ball reach of the boundary
         # can reach it; the others keep their centre distance (> tol) as a stand-in
@@ -190,14 +198,13 @@ def _cannot_reach(points, radii, domain, tol, tree=None):
     a cylinder, of the 26,154 cells within the global bound (11,814 of which reach the
     boundary) 5,432 are left to build (Laguerre: 6,469 of 27,957).
     """
-    from scipy.spatial import cKDTree
 
     n = points.shape[0]
     lengths = [b[1] - b[0] for b in domain.bounds()]
     h = _SAMPLE_SPACING * (float(np.prod(lengths)) / max(n, 1)) ** (1.0 / 3.0)
     samples = _surface_samples(domain, h)
     if tree is None:
-        tree = cKDTree(points)
+        tree = _kdtree(points)
     kq = min(_SAMPLE_K_VORONOI if radii is None else _SAMPLE_K, n)
     dist, nn = tree.query(samples, k=kq)
     dist = dist.reshape(len(samples), kq)
@@ -250,8 +257,6 @@ def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24, tree=N
     With ``exact=False`` a cell is settled as soon as whether it reaches the boundary
     (``mind <= tol``) is certain; only that comparison is then meaningful.
     """
-    from scipy.spatial import cKDTree
-
     from ._cell_kernels import cell_extents
 
     pts = np.ascontiguousarray(points, dtype=np.float64)
@@ -266,7 +271,7 @@ def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24, tree=N
     rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
           else np.empty(0))
     if tree is None:
-        tree = cKDTree(pts)
+        tree = _kdtree(pts)
     cdist = np.ascontiguousarray(domain.distance_to_boundary(pts[idx]), dtype=np.float64)
     mind = np.full(idx.size, np.inf)
     zlo = np.full(idx.size, np.inf)
