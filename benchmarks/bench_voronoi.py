@@ -69,6 +69,7 @@ def main():
             return np.asarray(v.volumes)
 
         t_freud, c_freud = best_of(run_freud, args.repeat)
+        time.sleep(1.0)  # freud's TBB workers spin a while after it; their CPU time is ours
         rng = np.random.default_rng(1)
         radii = 0.5 * rng.lognormal(0, 0.05, n)
         periodic = Packing(pts, radii, PeriodicBox((L, L, L)), diameter=1.0)

@@ -64,3 +64,22 @@ def test_vertices_equal_public_api():
         # same vertex set (voro++ may list them in another order with other block grids)
         np.testing.assert_allclose(np.sort(mine, axis=0), np.sort(ref, axis=0), rtol=0,
                                    atol=1e-12 * L)
+
+
+@pytest.mark.parametrize("was_on", [True, False])
+def test_garbage_collector_state_is_restored(was_on):
+    # tessellate switches the cyclic collector off around voro++'s per-cell dicts; it must
+    # hand back the caller's setting, also when the call fails
+    import gc
+
+    pts = np.random.default_rng(0).random((50, 3))
+    (gc.enable if was_on else gc.disable)()
+    try:
+        assert tessellate(pts, None, ((0, 1),) * 3, (False,) * 3).volume.sum() == \
+            pytest.approx(1.0, rel=1e-12)   # cells tile the unit box (round-off)
+        assert gc.isenabled() is was_on
+        with pytest.raises(Exception):
+            tessellate(pts, np.ones(3), ((0, 1),) * 3, (False,) * 3)   # radii of wrong length
+        assert gc.isenabled() is was_on
+    finally:
+        gc.enable()

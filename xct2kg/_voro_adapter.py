@@ -14,6 +14,7 @@ an internal signature, so it is confined here:
 
 from __future__ import annotations
 
+import gc
 import itertools
 from operator import itemgetter
 
@@ -113,11 +114,27 @@ def tessellate(points, radii, bounds, periodic, *, with_vertices=False) -> Cells
     ids = np.arange(n, dtype=np.int32)
     opts = (bool(with_vertices), False, False)
     per = tuple(bool(p) for p in periodic)
-    if radii is None:
-        cells = core.compute_box_standard(pts, ids, bnds, blocks, per, 8, opts)
-    else:
-        rr = np.ascontiguousarray(radii, dtype=np.float64)
-        cells = core.compute_box_power(pts, ids, rr, bnds, blocks, per, 8, opts)
+    rr = None if radii is None else np.ascontiguousarray(radii, dtype=np.float64)
+    # voro++ hands back one dict per cell: with the cyclic garbage collector on, those
+    # allocations trigger full collections of the whole heap (117,661 cells: 0.3 of 2.6
+    # CPU-s). The dicts hold no cycles and are freed here by reference counting.
+    gc_was_on = gc.isenabled()
+    gc.disable()
+    cells = None
+    try:
+        if rr is None:
+            cells = core.compute_box_standard(pts, ids, bnds, blocks, per, 8, opts)
+        else:
+            cells = core.compute_box_power(pts, ids, rr, bnds, blocks, per, 8, opts)
+        return _arrays(cells, n, with_vertices)
+    finally:
+        del cells
+        if gc_was_on:
+            gc.enable()
+
+
+def _arrays(cells, n, with_vertices) -> Cells:
+    """:class:`Cells` from voro++'s per-cell dicts."""
     m = len(cells)
     cid = np.fromiter(map(itemgetter("id"), cells), np.int64, m)
     volume = np.zeros(n)
