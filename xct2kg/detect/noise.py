@@ -26,16 +26,24 @@ overlap of neighbouring grains' models (a few per cent). Lengths are voxels, arr
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
 from .model import render_model, sphere_profile
 
 __all__ = ["residual_autocorrelation", "derivative_autocorrelation", "centre_std_inflation",
-           "neighbour_coupling", "MAX_CORR_VOXELS", "CORR_RANGE"]
+           "neighbour_coupling", "sample_slabs", "MAX_CORR_VOXELS", "CORR_RANGE",
+           "SAMPLE_VOXELS", "SAMPLE_SLABS"]
 
-#: the autocorrelation is measured on at most this many voxels (a central z slab)
+#: the whole-volume estimate measures the autocorrelation on at most this many voxels (a
+#: central z slab)
 MAX_CORR_VOXELS = 2 ** 24
+#: volumes over twice this many voxels: the centre-error statistics from about this many
+#: voxels in SAMPLE_SLABS z slabs spread over the height (the quoted errors' factors move by
+#: ~1 %, issue 15), not the whole volume
+SAMPLE_VOXELS = 2 ** 22
+SAMPLE_SLABS = 4
 #: range of the residual's correlation that counts as noise, in model widths ``s``: the
 #: reconstruction's noise is correlated over the width of its point spread (FBP filter,
 #: detector blur, PSF). The residual of a CT scan is also correlated over a bead's size
@@ -66,6 +74,21 @@ def residual_autocorrelation(resid, use, max_lag: int, *, overwrite: bool = Fals
         ``rho`` with ``rho[L, L, L] = 1`` (the mean over the pairs of voxels both in ``use``
         at each lag, over the variance); NaN where no pair exists.
     """
+    num, den = _autocovariance_sums(resid, use, max_lag, overwrite=overwrite)
+    return _rho(num, den, int(max_lag))
+
+
+def _rho(num, den, L):
+    """``rho`` from the lag sums of :func:`_autocovariance_sums` (summed over samples)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cov = np.where(den > 0.5, num / den, np.nan)
+    return cov / cov[L, L, L]
+
+
+def _autocovariance_sums(resid, use, max_lag: int, *, overwrite: bool = False):
+    """Lag sums ``(sum_x e(x) e(x + D), number of pairs)`` of the residual over ``use``
+    (minus its mean there), lags ``|D_k| <= max_lag``: what :func:`residual_autocorrelation`
+    divides; sums of several samples (z slabs) pool them."""
     from scipy import fft as sfft
 
     L = int(max_lag)
@@ -99,9 +122,7 @@ def residual_autocorrelation(resid, use, max_lag: int, *, overwrite: bool = Fals
 
     num = acorr(e)
     den = acorr(m)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cov = np.where(den > 0.5, num / den, np.nan)
-    return cov / cov[L, L, L]
+    return num, den
 
 
 def derivative_autocorrelation(radius: float, s: float, max_lag: int) -> np.ndarray:
@@ -127,8 +148,61 @@ def derivative_autocorrelation(radius: float, s: float, max_lag: int) -> np.ndar
     return out
 
 
+def sample_slabs(shape, *, sample_voxels: int | None = SAMPLE_VOXELS,
+                 n_slabs: int = SAMPLE_SLABS, min_thickness: int = 1):
+    """The z slabs ``[(z0, z1), ...]`` on which :func:`centre_std_inflation` estimates its
+    statistics: None (the whole volume) up to ``2 sample_voxels`` voxels, else ``n_slabs``
+    slabs of equal thickness (at least ``min_thickness``), together about ``sample_voxels``
+    voxels, centred at ``(k + 1/2) nz / n_slabs`` (spread over the height: a pour's floor,
+    bulk and free surface). Deterministic."""
+    nz, ny, nx = (int(v) for v in shape)
+    if sample_voxels is None or nz * ny * nx <= 2 * sample_voxels:
+        return None
+    n = max(1, int(n_slabs))
+    t = max(int(min_thickness), int(math.ceil(sample_voxels / max(ny * nx, 1) / n)))
+    if n * t >= nz:
+        return None
+    out = []
+    for k in range(n):
+        z0 = int(round((k + 0.5) * nz / n - 0.5 * t))
+        z0 = min(max(z0, 0), nz - t)
+        out.append((z0, z0 + t))
+    return out
+
+
+def _slab_grains(fit, z0, z1, margin):
+    """The live grains within ``margin`` (voxels) of the z slab ``[z0, z1)`` and their
+    centres in the slab's frame."""
+    sel = fit.alive & (fit.centres[:, 0] > z0 - margin) & (fit.centres[:, 0] < z1 + margin)
+    return sel, fit.centres[sel] - np.array([z0, 0.0, 0.0])
+
+
+def pooled_edge_profile(norm, fit, slabs, *, psf=None, exclude=None) -> dict:
+    """:func:`~.psf.learn_profile` from the z slabs ``[(z0, z1), ...]`` only: every voxel
+    of a slab is a sample of the edge profile at its ``(t, direction)`` with every grain
+    that reaches it modelled, so the slabs' sums pool (a partition of the volume gives the
+    whole volume's profile, to rounding). Same dict as ``learn_profile``."""
+    from .psf import learn_profile
+
+    R = float(np.median(fit.radii[fit.alive]))
+    margin = R + 6.0 * float(fit.s)
+    acc = cnt = learned = None
+    for z0, z1 in slabs:
+        sel, cen = _slab_grains(fit, z0, z1, margin)
+        sub = SimpleNamespace(centres=cen, radii=fit.radii[sel], alive=np.ones(len(cen), bool),
+                              s=fit.s, grain=fit.grain, void=fit.void)
+        learned = learn_profile(norm[z0:z1], sub, psf=psf,
+                                exclude=None if exclude is None else exclude[z0:z1])
+        a_ = learned["profile"] * learned["count"]
+        acc = a_ if acc is None else acc + a_
+        cnt = learned["count"] if cnt is None else cnt + learned["count"]
+    return dict(learned, profile=acc / np.maximum(cnt, 1e-12), count=cnt)
+
+
 def centre_std_inflation(norm, fit, exclude=None, *, psf=None,
-                         max_voxels: int = MAX_CORR_VOXELS) -> dict:
+                         max_voxels: int = MAX_CORR_VOXELS,
+                         sample_voxels: int | None = SAMPLE_VOXELS,
+                         n_slabs: int = SAMPLE_SLABS, slabs=None) -> dict:
     """Per-axis factors ``f_z, f_y, f_x`` by which correlated residuals enlarge the
     white-noise centre errors of ``fit`` (module docstring).
 
@@ -142,28 +216,48 @@ def centre_std_inflation(norm, fit, exclude=None, *, psf=None,
     psf : :class:`~.psf.PointSpread`, optional
         The fit's point spread, when not the isotropic Gaussian.
     max_voxels : int
-        The residual is taken on a central z slab of at most this many voxels.
+        Whole-volume estimate: the residual is taken on a central z slab of at most this
+        many voxels (the edge profile on the whole volume).
+    sample_voxels, n_slabs : int
+        Volumes over ``2 sample_voxels`` voxels: both statistics (the residual's
+        autocorrelation and the grains' mean edge profile) from ``n_slabs`` z slabs of
+        together about ``sample_voxels`` voxels (:func:`sample_slabs`; None: the whole
+        volume). The factors move by ~1 % (measured on the CT scans of a pour, d = 12
+        and 20, two disjoint slab sets; see the note of issue 15).
+    slabs : list of (z0, z1), optional
+        These z slabs instead (a precision check: disjoint sets).
 
     Returns
     -------
     dict
         ``factor`` (3 floats, z, y, x; at least 0.5), ``max_lag`` (voxels),
-        ``rho_nearest`` (the autocorrelation at lag 1 along z, y, x) and ``n_voxels``.
+        ``rho_nearest`` (the autocorrelation at lag 1 along z, y, x), ``n_voxels`` and
+        ``slabs`` (the z slabs sampled; None: the whole-volume estimate).
     """
     alive = fit.alive
     nz, ny, nx = norm.shape
-    nzs = max(1, min(nz, int(max_voxels // max(ny * nx, 1))))
-    z0 = (nz - nzs) // 2
-    z1 = z0 + nzs
     R = float(np.median(fit.radii[alive]))
     # the lags over which the residual counts as correlated noise: the range of the point
     # spread, CORR_RANGE model widths (per axis: longer along z for an anisotropic one)
     ratio = 1.0 if psf is None else float(psf.ratio)
     reach = CORR_RANGE * float(fit.s) * np.array([ratio, 1.0, 1.0])
-    L = max(1, int(math.ceil(min(float(reach.max()), 0.25 * min(nzs, ny, nx)))))
-    sel = alive & (fit.centres[:, 0] > z0 - R - 6 * fit.s) & (fit.centres[:, 0] < z1 + R +
-                                                               6 * fit.s)
-    cen = fit.centres[sel] - np.array([z0, 0.0, 0.0])
+    if slabs is None:
+        slabs = sample_slabs(norm.shape, sample_voxels=sample_voxels, n_slabs=n_slabs,
+                             min_thickness=4 * int(math.ceil(float(reach.max()))))
+    if slabs is None:
+        nzs = max(1, min(nz, int(max_voxels // max(ny * nx, 1))))
+        z0 = (nz - nzs) // 2
+        rho_slabs, learn_slabs = [(z0, z0 + nzs)], [(0, nz)]
+        L = max(1, int(math.ceil(min(float(reach.max()), 0.25 * min(nzs, ny, nx)))))
+    else:
+        slabs = [(int(z0), int(z1)) for z0, z1 in slabs]
+        rho_slabs = learn_slabs = slabs
+        L = max(1, int(math.ceil(min(float(reach.max()), 0.25 * min(nz, ny, nx)))))
+    margin = R + 6.0 * fit.s
+
+    def grains(z0, z1):
+        return _slab_grains(fit, z0, z1, margin)
+
     # the grains' mean edge profile as the data show it: a mismatch of the model's edge
     # that every grain shares is symmetric about each centre and moves none, so it must
     # not count as correlated noise
@@ -172,21 +266,31 @@ def centre_std_inflation(norm, fit, exclude=None, *, psf=None,
     base = psf if psf is not None else PointSpread()
     if base.is_learned:
         mean_psf = base
+    elif learn_slabs == [(0, nz)]:
+        mean_psf = _clean(learn_profile(norm, fit, psf=base, exclude=exclude), base.ratio)
     else:
-        learned = learn_profile(norm, fit, psf=base, exclude=exclude)
+        learned = pooled_edge_profile(norm, fit, learn_slabs, psf=base, exclude=exclude)
         mean_psf = _clean(learned, base.ratio)
-    model = render_model((nzs, ny, nx), cen, fit.radii[sel], fit.s,
-                         levels=(fit.void, fit.grain), psf=mean_psf)
-    np.subtract(norm[z0:z1], model, out=model)
     # voxels near the faces: cut grains, and grains beyond the faces nobody fitted
     edge = int(math.ceil(R + 3.0 * fit.s))
-    face = np.ones((nzs, ny, nx), bool)
-    zlo = edge if z0 == 0 else 0
-    zhi = nzs - edge if z1 == nz else nzs
-    face[max(zlo, 0):max(zhi, 0), edge:ny - edge, edge:nx - edge] = False
-    use = ~face if exclude is None else ~(face | np.asarray(exclude[z0:z1], bool))
-    rho = residual_autocorrelation(model, use, L, overwrite=True)
-    del model
+    num = den = None
+    n_used = 0
+    for z0, z1 in rho_slabs:
+        nzs = z1 - z0
+        sel, cen = grains(z0, z1)
+        model = render_model((nzs, ny, nx), cen, fit.radii[sel], fit.s,
+                             levels=(fit.void, fit.grain), psf=mean_psf)
+        np.subtract(norm[z0:z1], model, out=model)
+        face = np.ones((nzs, ny, nx), bool)
+        zlo = edge if z0 == 0 else 0
+        zhi = nzs - edge if z1 == nz else nzs
+        face[max(zlo, 0):max(zhi, 0), edge:ny - edge, edge:nx - edge] = False
+        use = ~face if exclude is None else ~(face | np.asarray(exclude[z0:z1], bool))
+        n_used += int(use.sum())
+        nu, de = _autocovariance_sums(model, use, L, overwrite=True)
+        del model
+        num, den = (nu, de) if num is None else (num + nu, den + de)
+    rho = _rho(num, den, L)
     A = derivative_autocorrelation(R, fit.s, L)
     g = np.arange(-L, L + 1, dtype=np.float64)
     ok = np.isfinite(rho) & ((g[:, None, None] / reach[0]) ** 2 + (g[None, :, None] / reach[1])
@@ -196,7 +300,7 @@ def centre_std_inflation(norm, fit, exclude=None, *, psf=None,
     return {"factor": fac, "max_lag": L,
             "rho_nearest": [float(rho[L + 1, L, L]), float(rho[L, L + 1, L]),
                             float(rho[L, L, L + 1])],
-            "n_voxels": int(use.sum())}
+            "n_voxels": n_used, "slabs": slabs}
 
 
 def _coupling_functions(radius: float, s: float, rho_max: float):
