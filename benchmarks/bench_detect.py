@@ -25,7 +25,8 @@ Set ``XCT2KG_THREADS`` / ``NUMBA_NUM_THREADS`` to pin the thread count.
 times every stage of the detector -- field of view, normalise, correlation (FFT, template,
 peaks), each fit (its model + global sums and per-grain normal-equation kernels), the
 residual pass, level drift, the unmodelled mask, FOV distances, the container, the centre
-errors (neighbour coupling; residual autocorrelation with the learned edge profile),
+errors (neighbour coupling; residual autocorrelation with the learned edge profile, on
+z slabs over 8.4 Mvoxel: ``noise.sample_slabs``),
 optionally ``--labels`` (watershed) -- in CPU seconds (``time.process_time``: all threads of the
 process, so a shared machine inflates it less than wall time) and prints per stage the
 CPU-s, CPU-s per Mvoxel, Mvoxel per CPU-s (on 2 idle cores the wall-clock throughput of a
@@ -117,7 +118,7 @@ STAGES = [
     ("xct2kg.detect.pipeline", "neighbour_coupling", "neighbour coupling"),
     ("xct2kg.detect.pipeline", "centre_std_inflation", "centre errors"),
     ("xct2kg.detect.psf", "learn_profile", "  learned edge profile"),
-    ("xct2kg.detect.noise", "residual_autocorrelation", "  residual autocorrelation"),
+    ("xct2kg.detect.noise", "_autocovariance_sums", "  residual autocorrelation"),
     ("xct2kg.detect.labels", "watershed_labels", "watershed labels"),
 ]
 #: calls of these stages after the first are the residual pass (correlation) and the
