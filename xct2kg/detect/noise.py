@@ -222,8 +222,10 @@ def centre_std_inflation(norm, fit, exclude=None, *, psf=None,
         Volumes over ``2 sample_voxels`` voxels: both statistics (the residual's
         autocorrelation and the grains' mean edge profile) from ``n_slabs`` z slabs of
         together about ``sample_voxels`` voxels (:func:`sample_slabs`; None: the whole
-        volume). The factors move by ~1 % (measured on the CT scans of a pour, d = 12
-        and 20, two disjoint slab sets; see the note of issue 15).
+        volume). Measured against the whole volume (issue 15): the factors move by
+        -0.4 % on pour_d12 (d = 12, 15.8 M voxels) and +0.3 % on fan_d20 (d = 20, 24 M);
+        two further disjoint slab sets moved them by -0.6 / +0.2 % and -0.6 / +0.7 %
+        (a sample's scatter ~0.5 %), for a fifth of the CPU time.
     slabs : list of (z0, z1), optional
         These z slabs instead (a precision check: disjoint sets).
 
