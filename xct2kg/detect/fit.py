@@ -18,8 +18,14 @@ from ._kernels import (_NSIG, _TAB_STEP, _edge_distance, _gn_kernel, _model_kern
                        _model_sums_kernel, _nslab, _table_for, _update_model_kernel)
 from .model import model_width, psf_sigma
 
-__all__ = ["Fit", "refine", "OMEGA"]
+__all__ = ["Fit", "refine", "globals_region", "OMEGA"]
 
+#: with ``globals_region``: voxels where the grains left out of the globals reach more than
+#: this (their model, contrast 1: ~R + 3 s) are left out of the globals too
+OTHER_TAIL = 1e-3
+#: ... and grains with more than this fraction of masked voxels around them (the cube of
+#: their reach: a masked wall or floor cuts them)
+MAX_MASKED_GLOBALS = 0.02
 OMEGA = 0.85  # relaxation of the grain steps (block Jacobi; measured best 0.85-0.9)
 
 
@@ -176,12 +182,62 @@ def _joint_step(H, g, gsum, a, b, alive, fit_radius, fit_global, fit_blur=True):
     return np.clip(OMEGA * step, -2.0, 2.0), dglob, names
 
 
+def _clear_grains(ex, centres, radius, blur, min_grains: int = 20):
+    """Grains whose shell (``R + _NSIG s + 1``) is clear of the voxels ``ex`` and whose centre
+    is not in it; None when fewer than ``min_grains``."""
+    ex = np.ascontiguousarray(ex, dtype=bool)
+    c0 = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
+    r0 = float(np.max(radius)) + _NSIG * model_width(blur) + 1
+    # distance to the excluded set = distance to its boundary for centres outside it
+    d = _edge_distance(ex, c0, r0)
+    idx = np.clip(np.rint(c0).astype(np.int64), 0, np.array(ex.shape) - 1)
+    clear = ~np.isfinite(d) & ~ex[tuple(idx.T)]
+    return clear if clear.sum() >= min_grains else None
+
+
+def _masked_fraction(ex, centres, radius, blur) -> np.ndarray:
+    """Fraction of the voxels of ``ex`` in the cube of half-width ``R + _NSIG s + 1`` around
+    each centre (a box filter: linear in the volume size)."""
+    from scipy.ndimage import uniform_filter
+
+    r0 = float(np.max(radius)) + _NSIG * model_width(blur) + 1
+    f = uniform_filter(np.asarray(ex, dtype=np.float32), size=2 * int(math.ceil(r0)) + 1,
+                       mode="constant")
+    c0 = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
+    idx = np.clip(np.rint(c0).astype(np.int64), 0, np.array(ex.shape) - 1)
+    return f[tuple(idx.T)]
+
+
+def globals_region(shape, exclude, margin: float) -> np.ndarray:
+    """Voxels at least ``margin`` (voxels) from every volume face and from every voxel of
+    ``exclude`` (outside the field of view, a masked wall or floor): where the sphere model
+    is complete, for the global parameters of :func:`refine` (``globals_region``).
+
+    Near a face, the edge of the field of view or a masked phase the model misses what lies
+    beyond (cut grains, a tube wall left unmasked next to the field of view's edge, the
+    wall beads glued into it), and the grey levels, the width and the common radius fitted
+    over those voxels trade against it. :func:`refine` also leaves out the voxels the other
+    grains reach (:data:`OTHER_TAIL`) and the grains the mask cuts
+    (:data:`MAX_MASKED_GLOBALS`). Measured (diameter bias, common radius): small_d12
+    rescanned monochromatic and noise-free (d = 12, the tube unmasked: it lies within a
+    grain's reach of the field of view's edge) -0.28 % (ramp) / -0.64 % (Hann, detector
+    blur 0.5) over every voxel, -0.02 % / -0.06 % on this interior; a dense packing
+    without a tube through the same scanner +0.04 % either way; the demo render
+    +0.07 % -> -0.01 %.
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    inside = np.ones(shape, bool) if exclude is None else ~np.asarray(exclude, dtype=bool)
+    dist = distance_transform_edt(np.pad(inside, 1))[1:-1, 1:-1, 1:-1]
+    return dist >= float(margin)
+
+
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
            fit_global: bool = True, fit_blur: bool = True, max_iter: int = 30,
            tol: float = 5e-3, levels=(0.0, 1.0), levels_first: bool = True,
            final: bool = True, exclude=None, psf=None, radius_bounds=None,
            blur_bounds=(0.0, 6.0), max_moving: float = 0.0, progress=None,
-           quality: bool = True) -> Fit:
+           quality: bool = True, globals_region=None) -> Fit:
     """Global least-squares fit of blurred partial-volume spheres to a normalised volume.
 
     Parameters
@@ -235,6 +291,13 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         noise; reported as :attr:`Fit.moving`).
     progress : callable, optional
         Called as ``progress(iteration, largest_step, n_moving)`` after each iteration.
+    globals_region : (nz, ny, nx) bool, optional
+        Voxels the global parameters (grey levels, common radius, width) are fitted on, and
+        with them the noise and the globals' standard errors (the grains' own steps use every
+        voxel not in ``exclude``): the interior, clear of the faces and of what ``exclude``
+        leaves out, where the model is complete (:func:`globals_region`). The common radius
+        and width then come from the grains whose shell lies in it. Default: every voxel
+        not excluded, and the grains clear of ``exclude``.
 
     Returns
     -------
@@ -249,18 +312,36 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
         np.ascontiguousarray(~np.asarray(exclude, dtype=bool)).view(np.uint8)
     npart0 = np.asarray(centres).reshape(-1, 3).shape[0]
     gmask = np.ones(npart0, np.bool_)
-    if exclude is not None:
+    gw = wmask
+    if globals_region is not None:
+        region = np.asarray(globals_region, dtype=bool)
+        gmask = _clear_grains(~region, centres, radius, blur)
+        if gmask is not None and exclude is not None:
+            # grains that the mask cuts (a wall, a floor) are left out; a few masked voxels
+            # (ring artefacts near the axis) are not a cut
+            gmask &= _masked_fraction(exclude, centres, radius, blur) < MAX_MASKED_GLOBALS
+            if gmask.sum() < 20:
+                gmask = None
+        if gmask is not None:
+            if exclude is not None:
+                region = region & ~np.asarray(exclude, dtype=bool)
+            # and clear of the other grains' models (cut, near a face, a masked wall or the
+            # edge of the field of view: their misfit must not reach the globals)
+            c0 = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
+            r0 = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(c0),))
+            from .model import render_model
+
+            other = render_model(region.shape, c0[~gmask], r0[~gmask], model_width(blur))
+            gw = np.ascontiguousarray(region & (other < OTHER_TAIL)).view(np.uint8)
+            del other
+        else:  # too few grains in it: every voxel, as without a region
+            globals_region = None
+    if globals_region is None:
         # the common radius and blur from grains clear of the masked voxels only: a mask
         # chosen from the residual would bias the ones it cuts
-        ex = np.ascontiguousarray(exclude, dtype=bool)
-        c0 = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
-        r0 = float(np.max(radius)) + _NSIG * model_width(blur) + 1
-        # distance to the excluded set = distance to its boundary for centres outside it
-        d = _edge_distance(ex, c0, r0)
-        idx = np.clip(np.rint(c0).astype(np.int64), 0, np.array(ex.shape) - 1)
-        clear = ~np.isfinite(d) & ~ex[tuple(idx.T)]
-        if clear.sum() >= 20:
-            gmask = clear
+        gmask = None if exclude is None else _clear_grains(exclude, centres, radius, blur)
+        if gmask is None:
+            gmask = np.ones(npart0, np.bool_)
     cen = np.array(centres, dtype=np.float64).reshape(-1, 3)
     npart = cen.shape[0]
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (npart,)).copy()
@@ -300,7 +381,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
                 S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
         else:
             S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
-                                         wmask, gmask)
+                                         gw, gmask)
         # first iteration: the grey levels only (linear least squares, exact); the grain
         # normal equations would go unused
         first = it == 1 and levels_first
@@ -418,7 +499,7 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     # final quality pass at the converged parameters
     tab = _table_for(rad, s, psf)
     S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
-                                 wmask, gmask)
+                                 gw, gmask)
     nv = gsum[0]
     noise = math.sqrt(max(gsum[15], 0.0) / max(nv, 1.0))
     H, g, Q = _gn_kernel(img, S, cen, rad, s, a, b, alive, res_ext, tab, inv_step, True,

@@ -21,7 +21,7 @@ from .levels import (apply_level_field, field_of_view, level_field, normalise, u
 from .locate import locate, suppress_close
 from .model import psf_sigma, render_model
 from .noise import centre_std_inflation, neighbour_coupling
-from .radii import per_grain_radii
+from .radii import GLOBAL_MARGIN_S, MIN_INTERIOR_FRACTION, per_grain_radii
 
 __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FLAG_OUTSIDE",
            "FLAG_POOR_FIT", "FLAG_ADDED", "FLAG_UNMODELLED"]
@@ -183,9 +183,28 @@ def _why(fit) -> str:
             f"({fit.n_moving} grains still moving)")
 
 
+def _interior(shape, outside, R, s, info):
+    """The voxels the final fits take their global parameters from: at least ``R +
+    GLOBAL_MARGIN_S * s`` from the faces and the field of view's edge (as for the per-grain
+    radii, :data:`~.radii.GLOBAL_MARGIN_S`; :func:`~.fit.globals_region`), or None where
+    that holds under MIN_INTERIOR_FRACTION of the fitted voxels (then all of them); says
+    which in ``info["globals_region"]``."""
+    from .fit import globals_region
+
+    reg = globals_region(shape, outside, R + GLOBAL_MARGIN_S * s)
+    n_fit = reg.size if outside is None else reg.size - int(np.count_nonzero(outside))
+    frac = float(np.count_nonzero(reg)) / max(n_fit, 1)
+    info["globals_region"] = {"margin": R + GLOBAL_MARGIN_S * s, "fraction": frac}
+    if frac < MIN_INTERIOR_FRACTION:
+        info["globals_region"]["used"] = False
+        return None
+    info["globals_region"]["used"] = True
+    return reg
+
+
 def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, levels,
                            exclude, radius_bounds, blur_bounds, fallbacks, log,
-                           levels_first=False):
+                           levels_first=False, globals_region=None):
     """The final fit, then on failure the fallback ladder: freeze the blur, then freeze the
     radius too; each rung restarts from the initial values. Returns the first fit that
     holds, or raises :class:`InputError` naming what failed."""
@@ -198,14 +217,15 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
         fit = refine(norm, cen, rad0, blur=blur, fit_radius=fit_radius, max_iter=max_iter,
                      tol=tol, levels=levels, levels_first=levels_first, exclude=exclude,
                      radius_bounds=radius_bounds, blur_bounds=blur_bounds,
-                     max_moving=0.01, **kw)
+                     max_moving=0.01, globals_region=globals_region, **kw)
         if not fit.converged and not fit.diverged and fit.alive.any():
             # still moving, not diverging: continue from where it stopped
             fit = refine(norm, fit.centres, fit.radii if fit_radius else float(fit.radii[0]),
                          blur=psf_sigma(fit.s, 0.01), fit_radius=fit_radius,
                          max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
                          levels_first=False, exclude=exclude, radius_bounds=radius_bounds,
-                         blur_bounds=blur_bounds, max_moving=0.01, **kw)
+                         blur_bounds=blur_bounds, max_moving=0.01,
+                         globals_region=globals_region, **kw)
             if _fit_holds(fit):
                 fallbacks.append(f"{name}: {max_iter} more iterations")
         if _fit_holds(fit):
@@ -490,10 +510,14 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
     lev = (0.0, 1.0) if info.get("levels_flattened") else (fit.void, fit.grain)
+    # the globals from the interior: clear of the faces and the field of view's edge by a
+    # grain's reach, and of the grains the mask cuts (the model is complete there)
+    greg = _interior(norm.shape, outside, float(np.median(fit.radii[keep])), fit.s, info)
     fit = _refine_with_fallbacks(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01),
                                  fit_radius=fit_radius, max_iter=max_iter, tol=tol,
                                  levels=lev, exclude=excl, radius_bounds=r_bounds,
-                                 blur_bounds=b_bounds, fallbacks=fallbacks, log=log)
+                                 blur_bounds=b_bounds, fallbacks=fallbacks, log=log,
+                                 globals_region=greg)
     if bh_corr is not None:
         # the diameter's dependence on the correction (a model systematic the jackknife
         # cannot see: the correction also takes part of the point-spread mismatch): the
@@ -505,7 +529,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                      blur=psf_sigma(fit.s, 0.01), max_iter=max_iter, tol=tol,
                      levels=(fit.void, fit.grain), levels_first=False, exclude=excl,
                      radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
-                     fit_blur=False, quality=False)
+                     fit_blur=False, quality=False, globals_region=greg)
         norm -= bh_corr
         del bh_corr
         shift = None
@@ -532,7 +556,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                           blur=psf_sigma(f.s, 0.01), max_iter=max_iter, tol=tol,
                           levels=(f.void, f.grain), levels_first=False, exclude=excl, psf=p,
                           radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
-                          fit_blur=not frozen_blur)
+                          fit_blur=not frozen_blur, globals_region=greg)
 
         gauss = fit
         fit, psf_used, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl,
