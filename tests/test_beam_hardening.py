@@ -73,7 +73,7 @@ def test_coefficients_recovered_from_a_known_volume():
     S = render_model((12, 64, 64), cen, 5.5, 0.8)
     yy, xx = np.mgrid[:64, :64]
     outside = np.broadcast_to(np.hypot(yy - 31.5, xx - 31.5) > 31.5, S.shape).copy()
-    B = basis_images(S, outside, filt="hann")
+    B = basis_images(S, outside, filt="hann", powers=(2, 3))
     truth = np.array([-60.0, 15.0])
     rng = np.random.default_rng(4)
     norm = (0.02 + 0.97 * S + truth[0] * B[0] + truth[1] * B[1]

@@ -118,11 +118,12 @@ def test_quoted_centre_errors_on_a_ct_scan():
 
 # ----------------------------------------------------------------- d = 20, fan beam
 
-#: centre RMS on a fan-beam scan at d = 20 (hardening, rings, Poisson, Hann): 2x the
-#: 0.0029 d measured on the 2195-bead fan_d20 scan (benchmarks/make_ct_scans.py); the
-#: issue's 0.0015 d is not reached on scans with beam hardening (the floor is the hardening
-#: streaks: 0.0054 d -> 0.0032 d at d = 12 with a monochromatic beam)
-TOL_FAN_RMS = 0.006
+#: centre RMS on a fan-beam scan at d = 20 (hardening, rings, Poisson, Hann), plain
+#: ``detect(vol, "auto")`` (no beam-hardening correction, Gaussian PSF): 2x the 0.00197 d
+#: measured on this 36-bead scan (one seed: the margin). With ``beam_hardening="auto",
+#: psf="anisotropic"`` the 2195-bead fan_d20 scan (benchmarks/make_ct_scans.py) reaches the
+#: issue's 0.0015 d (0.00146 d; 0.0025 d without the correction)
+TOL_FAN_RMS = 0.004
 #: fitted diameter: fan_d20 +0.02 %, parallel_d20 +0.06 %; 0.3 % for a 3-bead-high tube
 TOL_FAN_DIAMETER = 0.003
 #: quoted centre errors of beads touching a wall or floor: within 60 %

@@ -37,9 +37,26 @@ __all__ = ["FILTERS", "MIN_SIGNIFICANCE", "MIN_STREAKS", "BeamHardening", "basis
 
 #: FBP filters, named as the CLI names them -> astra-toolbox's names
 FILTERS = {"ramp": "ram-lak", "shepp-logan": "shepp-logan", "hann": "hann"}
-#: powers of the path length in the basis (P^2 and P^3: the Taylor terms of the
-#: polychromatic log transmission after the linear one)
-POWERS = (2, 3)
+#: powers of the path length in the basis (the Taylor terms of the polychromatic log
+#: transmission after the linear one). The coefficients are fitted on the grains' cores and
+#: the open void, where P^2 and P^3 match the hardening's value but not its slope across one
+#: grain (each grain's own path on top of the others', ``g'(P_others) P_self``): on a
+#: noise-free rescan of small_d12 the corrected grains' edges came out ~0.035 of the
+#: contrast too dark just inside against the true hardening image, and the diameter low.
+#: Measured (``psf="anisotropic"``, d = 12, noise-free small_d12 rescan without detector
+#: blur): diameter -0.35 % with (2, 3), -0.29 % with (2, 3, 4), -0.19 % with (2, ..., 5),
+#: -0.04 % with (2, ..., 7); the monochromatic rescan -0.01 %. On the scans: small_d12
+#: -0.52 % -> -0.12 %, pour_d12 +0.21 % -> -0.03 %, centre RMS 0.00317 -> 0.00284 d and
+#: 0.00386 -> 0.00369 d. The fitted correction depends on the span only (the powers'
+#: coefficients are large and alternating; the correction image is not). Each power costs
+#: one FBP per slice.
+POWERS = (2, 3, 4, 5, 6, 7)
+#: the first powers of :data:`POWERS`, whose fit decides ``"auto"`` (the hardening's
+#: low-order signature): the full span also takes part of the FBP model error of a scan
+#: without hardening (streak RMS 0.0136 on small_d12_ideal, 0.013 on the monochromatic tube
+#: of tests/test_beam_hardening.py, against 0.005 with these two), too close to
+#: MIN_STREAKS to decide on
+DECISION_POWERS = 2
 #: ``"auto"`` applies the correction when a coefficient is significant (over its z-block
 #: jackknife standard error: 4, p < 1e-4 two-sided) and the streaks are large: their RMS
 #: (the correction's part that grey levels cannot take, in units of the contrast) above
@@ -63,7 +80,9 @@ class BeamHardening(dict):
     """The fitted correction (a dict, JSON-ready): ``coefficients`` of the basis images
     ``FBP(P^k)`` for ``powers`` k, their ``std`` (z-block jackknife) and ``significance``
     (``|c| / std``), ``level_terms`` (the constant and ``S`` coefficients, not subtracted),
-    ``rms_streaks`` (RMS of the correction's part orthogonal to the grey levels),
+    ``rms_streaks`` (RMS of the correction's part orthogonal to the grey levels; from
+    :func:`correct_beam_hardening`, ``significance`` and ``rms_streaks`` are those of the
+    ``decision_powers`` fit, ``significance_full`` and ``rms_streaks_full`` the full one's),
     ``rms_residual_before`` and ``rms_fit`` (the residual before and after the whole
     least-squares fit), all over the ``n_voxels`` fit voxels in units of the contrast;
     ``applied``, ``mode``, ``filter``."""
@@ -312,7 +331,12 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
         use &= ~exclude
     basis = basis_images(model, outside, filt=filt, progress=progress)
     res = fit_beam_hardening(norm, model, levels, basis, use)
-    res.update(powers=list(POWERS), filter=filt, mode=mode, min_significance=MIN_SIGNIFICANCE)
+    # the decision from the low-order fit (significance and streaks: DECISION_POWERS)
+    dec = fit_beam_hardening(norm, model, levels, basis[:DECISION_POWERS], use)
+    res["significance_full"], res["rms_streaks_full"] = res["significance"], res["rms_streaks"]
+    res["significance"], res["rms_streaks"] = dec["significance"], dec["rms_streaks"]
+    res.update(powers=list(POWERS), decision_powers=list(POWERS[:DECISION_POWERS]),
+               filter=filt, mode=mode, min_significance=MIN_SIGNIFICANCE)
     res["min_streaks"] = MIN_STREAKS
     apply = mode == "on" or (mode == "auto" and max(res["significance"]) >= MIN_SIGNIFICANCE
                              and res["rms_streaks"] >= MIN_STREAKS)
