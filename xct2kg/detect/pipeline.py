@@ -511,8 +511,13 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
     lev = (0.0, 1.0) if info.get("levels_flattened") else (fit.void, fit.grain)
     # the globals from the interior: clear of the faces and the field of view's edge by a
-    # grain's reach, and of the grains the mask cuts (the model is complete there)
-    greg = _interior(norm.shape, outside, float(np.median(fit.radii[keep])), fit.s, info)
+    # grain's reach, and of the grains the mask cuts (the model is complete there); on
+    # scans with a field of view (CT) only: on an ordinary render the gain is small (the
+    # demo's diameter +0.07 % -> -0.01 %) and the z slabs of a chunked run would take their
+    # globals from other interiors than the whole volume (centres 0.022 voxel RMS apart
+    # against 0.011, tests/test_chunked.py)
+    greg = None if outside is None else _interior(
+        norm.shape, outside, float(np.median(fit.radii[keep])), fit.s, info)
     fit = _refine_with_fallbacks(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01),
                                  fit_radius=fit_radius, max_iter=max_iter, tol=tol,
                                  levels=lev, exclude=excl, radius_bounds=r_bounds,
