@@ -149,3 +149,24 @@ def test_apply_level_field_bit_identical():
     big[..., 0] = norm
     b = apply_level_field(big[..., 0], field)  # strided: the numpy loop
     np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("frac", [0.0, 0.01, 0.2, 0.7])
+@pytest.mark.parametrize("shape", [(1, 1, 1), (3, 5, 7), (20, 31, 17)])
+def test_globals_region_equals_scipy_edt(frac, shape):
+    """fit.globals_region (a bounded separable numba transform) keeps exactly the voxels that
+    scipy's exact Euclidean distance transform puts at >= margin from the excluded voxels and
+    the faces, for random exclusions, margins below, at and above the box and a cylinder."""
+    from scipy.ndimage import distance_transform_edt
+
+    from xct2kg.detect.fit import globals_region
+
+    rng = np.random.default_rng(len(shape) + int(frac * 100) + shape[0])
+    exclude = rng.random(shape) < frac
+    z, y, x = np.mgrid[:shape[0], :shape[1], :shape[2]]
+    tube = (y - shape[1] / 2) ** 2 + (x - shape[2] / 2) ** 2 > (0.45 * shape[1]) ** 2
+    for ex in (exclude, exclude | tube, None):
+        inside = np.ones(shape, bool) if ex is None else ~ex
+        dist = distance_transform_edt(np.pad(inside, 1))[1:-1, 1:-1, 1:-1]
+        for m in (0.5, 1.0, 2.0, 3.7, 8.0, 100.0):
+            assert np.array_equal(globals_region(shape, ex, m), dist >= m), m

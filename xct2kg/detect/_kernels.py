@@ -1261,3 +1261,82 @@ def _apply_levels(norm, Wz, tb, ta):
                 inv = np.float32(1.0 / d)
                 norm[k, j, i] = (norm[k, j, i] - np.float32(bz)) * inv
     return norm
+
+
+@njit(cache=True, inline='always')
+def _envelope_line(src, dst, n, w, cap):
+    """``dst[i] = min(src[i + k] + k*k for |k| <= w)`` along one line of ``n`` values, the
+    positions -1 and ``n`` (beyond the faces) counting as excluded (value 0); capped."""
+    for i in range(n):
+        best = src[i]
+        for k in range(1, w + 1):
+            kk = k * k
+            if kk >= best:
+                break
+            j = i - k
+            v = kk if j < 0 else src[j] + kk
+            if v < best:
+                best = v
+            j = i + k
+            v = kk if j >= n else src[j] + kk
+            if v < best:
+                best = v
+            if i - k < 0 and i + k >= n:
+                break
+        dst[i] = cap if best > cap else best
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _far_from(inside, margin):
+    """Voxels of ``inside`` (z, y, x) at a Euclidean distance >= ``margin`` (voxels) from
+    every voxel not in it and from the faces (the voxels beyond them count as outside):
+    ``distance_transform_edt(pad(inside, 1))[1:-1, 1:-1, 1:-1] >= margin``, the same voxels,
+    by three separable passes of squared distances bounded by ``margin`` (exact below it)."""
+    nz, ny, nx = inside.shape
+    w = int(math.ceil(margin))
+    cap = np.int64(3 * (w + 1) * (w + 1))
+    d2 = np.empty((nz, ny, nx), np.int64)
+    # x: squared distance to the nearest outside voxel along the row (two sweeps)
+    for zy in prange(nz * ny):
+        z = zy // ny
+        y = zy - z * ny
+        last = -1
+        for x in range(nx):
+            if not inside[z, y, x]:
+                last = x
+                d2[z, y, x] = 0
+            else:
+                d = x - last
+                d2[z, y, x] = cap if d * d > cap else d * d
+        last = nx
+        for x in range(nx - 1, -1, -1):
+            if not inside[z, y, x]:
+                last = x
+            else:
+                d = last - x
+                dd = cap if d * d > cap else d * d
+                if dd < d2[z, y, x]:
+                    d2[z, y, x] = dd
+    # y, then z: the lower envelope of the previous pass plus the squared offset
+    for zx in prange(nz * nx):
+        z = zx // nx
+        x = zx - z * nx
+        src = np.empty(ny, np.int64)
+        dst = np.empty(ny, np.int64)
+        for y in range(ny):
+            src[y] = d2[z, y, x]
+        _envelope_line(src, dst, ny, w, cap)
+        for y in range(ny):
+            d2[z, y, x] = dst[y]
+    out = np.empty((nz, ny, nx), np.bool_)
+    for yx in prange(ny * nx):
+        y = yx // nx
+        x = yx - y * nx
+        src = np.empty(nz, np.int64)
+        dst = np.empty(nz, np.int64)
+        for z in range(nz):
+            src[z] = d2[z, y, x]
+        _envelope_line(src, dst, nz, w, cap)
+        for z in range(nz):
+            out[z, y, x] = math.sqrt(float(dst[z])) >= margin
+    return out

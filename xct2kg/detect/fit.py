@@ -225,11 +225,13 @@ def globals_region(shape, exclude, margin: float) -> np.ndarray:
     without a tube through the same scanner +0.04 % either way; the demo render
     +0.07 % -> -0.01 %.
     """
-    from scipy.ndimage import distance_transform_edt
+    from ._kernels import _far_from
 
     inside = np.ones(shape, bool) if exclude is None else ~np.asarray(exclude, dtype=bool)
-    dist = distance_transform_edt(np.pad(inside, 1))[1:-1, 1:-1, 1:-1]
-    return dist >= float(margin)
+    # = distance_transform_edt(np.pad(inside, 1))[1:-1, 1:-1, 1:-1] >= margin, the same
+    # voxels (tests/test_detect_serial_kernels.py), parallel and bounded by the margin:
+    # scipy's transform was 6 s wall, single-threaded, of pour_d12's 14 s
+    return _far_from(np.ascontiguousarray(inside), float(margin))
 
 
 def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False,
