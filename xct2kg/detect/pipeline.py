@@ -515,8 +515,12 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # scans with a field of view (CT) only: on an ordinary render the gain is small (the
     # demo's diameter +0.07 % -> -0.01 %) and the z slabs of a chunked run would take their
     # globals from other interiors than the whole volume (centres 0.022 voxel RMS apart
-    # against 0.011, tests/test_chunked.py)
-    greg = None if outside is None else _interior(
+    # against 0.011, tests/test_chunked.py); and only where the beam hardening was looked
+    # at (``beam_hardening`` auto or on): with hardening left in (off, the default), the
+    # tube wall's pull on the radius offsets the hardening's, and the interior alone was
+    # worse on pour_d12 (plain ``analyse --diameter auto``: diameter +0.096 -> +0.17 %,
+    # blur 0.96 -> 0.85, poor fits 0.13 -> 1.6 %, k vs the interior truth +0.12 -> -3.6 %)
+    greg = None if outside is None or beam_hardening == "off" else _interior(
         norm.shape, outside, float(np.median(fit.radii[keep])), fit.s, info)
     fit = _refine_with_fallbacks(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01),
                                  fit_radius=fit_radius, max_iter=max_iter, tol=tol,
