@@ -29,6 +29,7 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+import numba
 
 from .model import render_model, sphere_profile
 
@@ -375,7 +376,8 @@ def neighbour_coupling(centres, radius: float, s: float, *, chunk: int = 512) ->
     if m == 0:
         return out
     nbr = nbr[:, :m]
-    for i0 in range(0, n, chunk):
+
+    def one_chunk(i0):
         idx = np.arange(i0, min(n, i0 + chunk))
         k = len(idx)
         J = nbr[idx]
@@ -395,4 +397,17 @@ def neighbour_coupling(centres, radius: float, s: float, *, chunk: int = 512) ->
         schur = eye - np.einsum("kai,kaj->kij", B, X)
         cov = np.linalg.inv(schur)
         out[idx] = np.sqrt(np.clip(np.einsum("kii->ki", cov), 1.0, None))
+
+    # the chunks are independent (each writes its own rows) and numpy's array and linalg
+    # loops release the GIL: threads, as many as numba's, same bits as one at a time
+    starts = range(0, n, chunk)
+    workers = min(len(starts), max(1, numba.get_num_threads()))
+    if workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers) as ex:
+            list(ex.map(one_chunk, starts))
+    else:
+        for i0 in starts:
+            one_chunk(i0)
     return out
