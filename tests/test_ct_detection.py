@@ -85,6 +85,27 @@ def test_derivative_autocorrelation_and_coupling_match_direct_sums():
     assert f[0, 2] == pytest.approx(1.0 / math.sqrt(1.0 - r_xx ** 2), rel=1e-6)
 
 
+def test_neighbour_coupling_threads_give_the_serial_bits():
+    """The chunks of neighbour_coupling on a thread pool give exactly the one-thread result
+    (a jittered lattice of touching grains, chunks of 64: many chunks, every grain with
+    neighbours)."""
+    import numba
+
+    rng = np.random.default_rng(3)
+    g = np.stack(np.meshgrid(*[np.arange(8.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    c = 12.2 * g + rng.normal(0.0, 0.3, g.shape)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = neighbour_coupling(c, 6.0, 1.0, chunk=64)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)  # all there are
+        many = neighbour_coupling(c, 6.0, 1.0, chunk=64)
+    finally:
+        numba.set_num_threads(before)
+    assert np.all(one > 1.0)  # every grain is coupled to its neighbours
+    assert np.array_equal(one, many)
+
+
 def test_quoted_centre_errors_on_an_ideal_render():
     """White noise: the correlation factor stays ~1 and the quoted errors match the truth
     (the rest, ~0.011 voxel per axis at d = 12, is the partial-volume model's own bias,
