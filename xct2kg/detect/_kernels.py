@@ -1191,6 +1191,23 @@ def _gauss_cols(buf, h, fw, n, m, acc):
                 acc[ll, i] += (buf[c - d, i] + buf[c + d, i]) * w
 
 
+@njit(cache=True, inline='always')
+def _gauss_plane_axis0(p, h, fw):
+    """In place along the first axis of the float32 plane ``p`` (n, m) (a view): padded
+    "nearest" by ``h`` rows, filtered in double by :func:`_gauss_cols`, rounded to float32."""
+    n, m = p.shape
+    buf = np.empty((n + 2 * h, m))
+    acc = np.empty((n, m))
+    for k in range(n + 2 * h):
+        kk = min(max(k - h, 0), n - 1)
+        for i in range(m):
+            buf[k, i] = p[kk, i]
+    _gauss_cols(buf, h, fw, n, m, acc)
+    for k in range(n):
+        for i in range(m):
+            p[k, i] = np.float32(acc[k, i])
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _gauss_nearest_f32(a, fw):
     """In place: ``scipy.ndimage.gaussian_filter(a, sigma, output=a, mode="nearest")`` of a
@@ -1200,30 +1217,12 @@ def _gauss_nearest_f32(a, fw):
     order (the same bits; parallel over planes)."""
     n0, n1, n2 = a.shape
     h = fw.shape[0] - 1
-    # z: per y plane, the (z, x) plane padded along z
+    # z: per y plane, the (z, x) plane
     for j in prange(n1):
-        buf = np.empty((n0 + 2 * h, n2))
-        acc = np.empty((n0, n2))
-        for k in range(n0 + 2 * h):
-            kk = min(max(k - h, 0), n0 - 1)
-            for i in range(n2):
-                buf[k, i] = a[kk, j, i]
-        _gauss_cols(buf, h, fw, n0, n2, acc)
-        for k in range(n0):
-            for i in range(n2):
-                a[k, j, i] = np.float32(acc[k, i])
+        _gauss_plane_axis0(a[:, j, :], h, fw)
     # y, then x: per z plane
     for k in prange(n0):
-        buf = np.empty((n1 + 2 * h, n2))
-        acc = np.empty((n1, n2))
-        for j in range(n1 + 2 * h):
-            jj = min(max(j - h, 0), n1 - 1)
-            for i in range(n2):
-                buf[j, i] = a[k, jj, i]
-        _gauss_cols(buf, h, fw, n1, n2, acc)
-        for j in range(n1):
-            for i in range(n2):
-                a[k, j, i] = np.float32(acc[j, i])
+        _gauss_plane_axis0(a[k], h, fw)
         line = np.empty(n2 + 2 * h)
         row = np.empty(n2, np.float32)
         for j in range(n1):
