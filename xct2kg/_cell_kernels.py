@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._close_pairs import _bucket
+
 F_MAX = 128       # faces per cell
 V_MAX = 64        # vertices per face
 C_MAX = 256       # cut points per plane
@@ -527,25 +529,8 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
             if samples[s, a] > hi:
                 hi = samples[s, a]
         dims[a] = int((hi - lo[a]) / W) + 1
-    nbk = dims[0] * dims[1] * dims[2]
-    start = np.zeros(nbk + 1, np.int64)
-    bk = np.empty(ns, np.int64)
-    for s in range(ns):
-        b = 0
-        for a in range(3):
-            c = int((samples[s, a] - lo[a]) / W)
-            if c >= dims[a]:
-                c = dims[a] - 1
-            b = b * dims[a] + c
-        bk[s] = b
-        start[b + 1] += 1
-    for b in range(nbk):
-        start[b + 1] += start[b]
-    fill = start[:-1].copy()
-    order = np.empty(ns, np.int64)
-    for s in range(ns):
-        order[fill[bk[s]]] = s
-        fill[bk[s]] += 1
+    # the samples counting-sorted into the bucket grid (the cell list of _close_pairs)
+    _, start, order, _ = _bucket(samples, lo, np.full(3, W), dims)
     cl = np.empty(3, np.int64)
     for c in range(m):
         i = cand[c]
