@@ -212,12 +212,18 @@ class BeadFisher:
         return fisher_from_projections(self.sc.beam, dproj, pf, self.pw[z0:z1])
 
 
-def interior_beads(plan, wall, d):
-    """Indices of non-wall beads whose centre is at least d / 2 from every face."""
+#: interior beads: centre at least this many d from every face of the volume (the "inner"
+#: band of synthetic.score.score_detection, which the issue-12 numbers quote; on small_d12
+#: it drops the 41 non-wall beads of the bottom layer, on the tube's floor)
+MIN_FACE = 1.0
+
+
+def interior_beads(plan, wall, d, min_face=MIN_FACE):
+    """Indices of non-wall beads whose centre is at least ``min_face * d`` from every face."""
     from xct2kg.detect import face_distance
 
     face = face_distance(plan.centres_zyx, plan.shape)
-    return np.flatnonzero((~np.asarray(wall, bool)) & (face >= 0.5 * d))
+    return np.flatnonzero((~np.asarray(wall, bool)) & (face >= min_face * d))
 
 
 def joint_fisher(bf, unknown, h=0.05, z_range=None):
@@ -307,28 +313,29 @@ def _read_xyz(path):
     return zyx, wall
 
 
-def centre_errors(det_csv, truth_csv, shape, d, match=0.25):
+def centre_errors(det_csv, truth_csv, shape, d, match=0.25, min_face=MIN_FACE):
     """Errors (voxels, z y x) of the interior non-wall beads: truth rows with ``wall == 0``
-    whose centre is at least d / 2 from every face, matched to the nearest detection within
-    ``match * d``. Returns ``(errors (n, 3), truth index (n,), n_needed)``."""
+    whose centre is at least ``min_face * d`` from every face, matched to the nearest
+    detection within ``match * d``. Returns ``(errors (n, 3), truth index (n,), n_needed)``."""
     from scipy.spatial import cKDTree
 
     from xct2kg.detect import face_distance
 
     det, _ = _read_xyz(det_csv)
     truth, wall = _read_xyz(truth_csv)
-    need = (~wall) & (face_distance(truth, shape) >= 0.5 * d)
+    need = (~wall) & (face_distance(truth, shape) >= min_face * d)
     dist, j = cKDTree(det).query(truth[need])
     ok = dist < match * d
     ti = np.flatnonzero(need)[ok]
     return det[j[ok]] - truth[ti], ti, int(need.sum())
 
 
-def score_runs(truth_csv, shape, d, runs, reference=None):
+def score_runs(truth_csv, shape, d, runs, reference=None, min_face=MIN_FACE):
     """RMS centre errors (in d) of detection tables ``runs`` ``{label: det.csv}``; with a
     ``reference`` label (the noise-free scan), also the RMS of the per-bead difference to
     it (the error the photon noise adds)."""
-    errs = {k: centre_errors(v, truth_csv, shape, d) for k, v in runs.items()}
+    errs = {k: centre_errors(v, truth_csv, shape, d, min_face=min_face)
+            for k, v in runs.items()}
     out = {}
     for k, (e, ti, need) in errs.items():
         rec = {"n_needed": need, "n_matched": int(len(ti)),
@@ -343,6 +350,43 @@ def score_runs(truth_csv, shape, d, runs, reference=None):
             rec["noise_part_rms_per_axis_d_zyx"] = (np.sqrt((dn ** 2).mean(axis=0))
                                                     / d).tolist()
         out[k] = rec
+    return out
+
+
+def noise_against_bound(truth_csv, shape, d, runs, reference, crb_rec, centre_yx, r_tube,
+                        min_face=MIN_FACE):
+    """Per run ``{flux: det.csv}``: the RMS (in d) of the per-bead error the noise adds
+    (run minus the noise-free ``reference`` run, same beads) against sqrt(mean CRB) of the
+    same beads (``crb_rec``: a ``--json`` record with ``bead_index`` and ``pour``), overall
+    and in bins of the distance from the tube axis."""
+    bi = np.asarray(crb_rec["bead_index"])
+    s1 = np.asarray(crb_rec["pour"]["per_bead_flux1_voxels"])
+    pos = {int(k): j for j, k in enumerate(bi)}
+    truth, _ = _read_xyz(truth_csv)
+    rr = np.hypot(truth[:, 1] - centre_yx[0], truth[:, 2] - centre_yx[1]) / r_tube
+    e0, t0, _ = centre_errors(runs[reference], truth_csv, shape, d, min_face=min_face)
+    out = {}
+    for flux, path in runs.items():
+        if flux == reference:
+            continue
+        e, ti, _ = centre_errors(path, truth_csv, shape, d, min_face=min_face)
+        com, a, b = np.intersect1d(ti, t0, return_indices=True)
+        keep = np.array([int(k) in pos for k in com], bool)
+        com, dn = com[keep], (e[a] - e0[b])[keep]
+        sb = s1[[pos[int(k)] for k in com]] / np.sqrt(float(flux))
+        rows = {}
+        for lo, hi in ((0.0, 1.1), (0.0, 0.3), (0.3, 0.6), (0.6, 0.8), (0.8, 1.1)):
+            m = (rr[com] >= lo) & (rr[com] < hi)
+            rows[f"r/R {lo:.1f}-{hi:.1f}"] = {
+                "n": int(m.sum()),
+                "noise_rms3d_d": float(np.sqrt((dn[m] ** 2).sum(1).mean()) / d),
+                "bound_rms3d_d": float(np.sqrt((sb[m] ** 2).sum(1).mean()) / d),
+                "ratio_per_axis_zyx": np.sqrt((dn[m] ** 2).mean(0)
+                                              / (sb[m] ** 2).mean(0)).tolist()}
+            rows[f"r/R {lo:.1f}-{hi:.1f}"]["ratio"] = (
+                rows[f"r/R {lo:.1f}-{hi:.1f}"]["noise_rms3d_d"]
+                / rows[f"r/R {lo:.1f}-{hi:.1f}"]["bound_rms3d_d"])
+        out[flux] = rows
     return out
 
 
@@ -367,20 +411,31 @@ def main(argv=None) -> int:
     ap.add_argument("--margin", type=float, default=2.0)
     ap.add_argument("--n-beads", type=int, default=60,
                     help="interior beads sampled (spread over the pour; 0: all)")
+    ap.add_argument("--min-face", type=float, default=MIN_FACE,
+                    help="interior: centres at least this many d from every face")
     ap.add_argument("--contexts", nargs="+", default=["alone", "pour"],
                     choices=["alone", "pour"])
     ap.add_argument("--fluxes", type=float, nargs="+", default=[1000.0, 4000.0, 1e4, 16000.0])
     ap.add_argument("--h", type=float, nargs="+", default=[0.2, 0.1, 0.05, 0.025])
+    ap.add_argument("--joint-slab", type=int, nargs=2, metavar=("Z0", "Z1"),
+                    help="also the joint bound (every bead crossing slices [Z0, Z1) unknown) "
+                         "of up to 10 interior beads centred in the slab, against their "
+                         "single-bead bound (d = 12: ~5 CPU minutes for 20 slices)")
     ap.add_argument("--json", help="write the table here")
     ap.add_argument("--score", nargs="+", metavar="LABEL=DET.csv",
                     help="score detection tables instead (interior non-wall beads)")
     ap.add_argument("--truth", help="truth csv of the scans (with --score)")
     ap.add_argument("--reference", help="label of the noise-free run (with --score)")
+    ap.add_argument("--crb", help="with --score and --reference: a --json output of this "
+                                  "script whose per-bead bound the noise part is set against "
+                                  "(the run labels are then the fluxes: 0=det0.csv "
+                                  "1000=det1000.csv ...)")
     args = ap.parse_args(argv)
     if args.score:
         _, plan, _ = _plan_and_scanner(args.packing, args.vpd[0], args.margin)
         runs = dict(a.split("=", 1) for a in args.score)
-        res = score_runs(args.truth, plan.shape, args.vpd[0], runs, args.reference)
+        res = score_runs(args.truth, plan.shape, args.vpd[0], runs, args.reference,
+                         args.min_face)
         for k, v in res.items():
             extra = (f", noise part {v['noise_part_rms3d_d']:.5f} d (z y x "
                      + " ".join(f"{x:.5f}" for x in v["noise_part_rms_per_axis_d_zyx"]) + ")"
@@ -388,6 +443,20 @@ def main(argv=None) -> int:
             print(f"{k:>10}: {v['n_matched']}/{v['n_needed']} beads, RMS 3-D "
                   f"{v['rms3d_d']:.5f} d (z y x "
                   + " ".join(f"{x:.5f}" for x in v["rms_per_axis_d_zyx"]) + ")" + extra)
+        if args.crb and args.reference:
+            with open(args.crb) as fh:
+                crb_rec = json.load(fh)[f"d{args.vpd[0]:g}"]
+            cyl = plan.container
+            cmp = noise_against_bound(args.truth, plan.shape, args.vpd[0], runs,
+                                      args.reference, crb_rec, cyl["center_yx"], cyl["r_in"],
+                                      args.min_face)
+            for flux, rows in cmp.items():
+                print(f"flux {flux}: noise part against the bound (pour, neighbours known)")
+                for name, v in rows.items():
+                    print(f"   {name} n {v['n']:3d}: noise {v['noise_rms3d_d']:.5f} d, bound "
+                          f"{v['bound_rms3d_d']:.5f} d, ratio {v['ratio']:.3f} (z y x "
+                          + " ".join(f"{x:.3f}" for x in v["ratio_per_axis_zyx"]) + ")")
+            res["noise_against_bound"] = cmp
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump(res, fh, indent=1)
@@ -400,7 +469,7 @@ def main(argv=None) -> int:
                           else np.zeros(len(plan.radii), bool))
         if wall.size != len(plan.radii):  # periodic images or a crop: match by position
             raise SystemExit("wall flags do not match the rendered beads")
-        idx = interior_beads(plan, wall, vpd)
+        idx = interior_beads(plan, wall, vpd, args.min_face)
         n_pick = len(idx) if args.n_beads <= 0 else min(args.n_beads, len(idx))
         pick = idx[np.linspace(0, len(idx) - 1, n_pick).astype(int)]
         # convergence in h on three beads
@@ -427,6 +496,20 @@ def main(argv=None) -> int:
                     "rms_per_axis_d_zyx": rms_axis.tolist(),
                     "rms3d_d": float(np.sqrt((s ** 2).sum(axis=1).mean())),
                 }
+        if args.joint_slab:
+            za, zb = args.joint_slab
+            zc = plan.centres_zyx[idx, 0]
+            rep = idx[(zc > za) & (zc < zb)][:10]
+            joint, n_unknown = joint_crb(bf, rep, 0.05, (za, zb))
+            single = np.array([np.sqrt(np.diag(np.linalg.inv(bf.fisher(int(i)))))
+                               for i in rep])
+            ratio = float(np.sqrt((joint ** 2).sum(1).mean() / (single ** 2).sum(1).mean()))
+            rec["joint_slab"] = {"slab": [za, zb], "n_unknown": n_unknown,
+                                 "beads": rep.tolist(), "joint_flux1_voxels": joint.tolist(),
+                                 "single_flux1_voxels": single.tolist(),
+                                 "ratio_rms3d_joint_over_single": ratio}
+            print(f"  joint bound over {n_unknown} unknown beads (slab {za}-{zb}): "
+                  f"{ratio:.3f} x the single-bead bound (3-D, {len(rep)} beads)")
         rec["cpu_s"] = time.process_time() - t0
         res[f"d{vpd:g}"] = rec
         print(f"\nd = {vpd:g}: {len(pick)} of {len(idx)} interior beads, shape {plan.shape}, "
