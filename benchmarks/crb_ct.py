@@ -36,7 +36,27 @@ Units: lengths in voxels inside, the bound reported in bead diameters ``d``.
 Usage::
 
     PYTHONPATH=. python3 benchmarks/crb_ct.py --packing /work/scratch/scanwork/dem_small.csv \\
-        [--vpd 12 20] [--n-beads 60] [--json OUT.json]
+        [--vpd 12 20] [--n-beads 60] [--joint-slab 70 90] [--json OUT.json]
+    # measured errors of detection tables (labels = fluxes) against the bound:
+    PYTHONPATH=. python3 benchmarks/crb_ct.py --packing ... --vpd 12 --truth SCAN.truth.csv \\
+        --score 0=det0.csv 1000=det1000.csv --reference 0 --crb OUT.json
+
+Measured (session 5, the small_d12 pour: 994 beads in an 8 d tube, make_ct_scans COMMON
+settings, transmission 0.25; 3-D RMS over the interior non-wall beads in d, the
+``rms3d_inner`` convention; ``xct2kg detect --beam-hardening auto --psf anisotropic``):
+
+    sqrt(CRB), 3-D     flux 1000   4000      1e4       16000    (z / in-plane at 1000)
+    d 12 alone         0.00114     0.00057   0.00036   0.00028  (0.00049 / 0.00072)
+    d 12 pour          0.00215     0.00108   0.00068   0.00054  (0.00094 / 0.00137)
+    d 20 alone         0.00048     0.00024   0.00015   0.00012  (0.00021 / 0.00031)
+    d 20 pour          0.00091     0.00045   0.00029   0.00023  (0.00040 / 0.00058)
+    (d 12 joint over a 20-slice slab, 262 unknown centres: 1.05 x the pour bound)
+
+    small_d12 rescans  flux 0      1000      4000      16000
+    measured RMS       0.00115     0.00284   0.00170   0.00131
+    noise part         -           0.00261   0.00128   0.00064  (run minus flux-0 run)
+    noise / bound      -           1.22      1.19      1.18
+    same pour, d 20    0.00043     0.00119 (noise part 0.00111 = 1.22 x the bound)
 """
 
 from __future__ import annotations
