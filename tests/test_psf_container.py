@@ -178,6 +178,29 @@ def test_container_found_from_the_image(tube):
     assert c.z_max < info["z_top"] + 0.5
 
 
+def test_container_threads_same_bits(tube, monkeypatch):
+    """The container's block loops on threads (issue 15): the same bits as one thread and
+    one block, with small blocks (several per thread) and with more threads than blocks."""
+    from xct2kg.detect import container as C
+
+    vol, truth, _ = tube
+    zyx = np.round(truth).astype(int)
+    ok = np.all((zyx >= 0) & (zyx < np.array(vol.shape)), axis=1)
+    grey = vol.astype(np.float64)
+    levels = (float(np.percentile(grey[grey > 0], 5)), float(np.median(grey[tuple(zyx[ok].T)])))
+    out = []
+    for threads, chunk in ((1, 1 << 40), (2, 1 << 27), (3, 4 * vol.shape[2] * 7), (64, 1 << 27)):
+        monkeypatch.setattr(C, "_threads", lambda n=threads: n)
+        monkeypatch.setattr(C, "_CHUNK_BYTES", chunk)
+        c = C.find_container(vol, truth[ok], 10.0, levels)
+        assert c is not None
+        out.append(c.to_dict())
+    for d in out[1:]:
+        assert d.keys() == out[0].keys()
+        for k in d:
+            assert np.array_equal(d[k], out[0][k], equal_nan=True), k
+
+
 def test_cli_detect_writes_the_tube_as_cylinder_domain(tube, tmp_path):
     import json
 

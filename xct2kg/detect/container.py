@@ -75,6 +75,37 @@ class Container:
                 "n_edge_points": self.n_edge_points}
 
 
+def _threads() -> int:
+    """Threads of the block loops: as many as numba's (``NUMBA_NUM_THREADS``)."""
+    import numba
+
+    return max(1, numba.get_num_threads())
+
+
+def _block_len(n, bytes_per_item):
+    """Items (rows or slices, of ``bytes_per_item`` float32 bytes each) per block: at most
+    :data:`_CHUNK_BYTES` per block and thread, and at least one block per thread."""
+    nt = _threads()
+    per = max(1, _CHUNK_BYTES // (nt * bytes_per_item))
+    return max(1, min(per, -(-n // nt)))
+
+
+def _each(fn, starts):
+    """``fn(start)`` for every block start, on :func:`_threads` threads (numpy's partition,
+    percentile and array loops release the GIL; each block writes its own rows of the
+    output, and every statistic is per row or per column: the same bits as one thread)."""
+    starts = list(starts)
+    nt = min(len(starts), _threads())
+    if nt > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(nt) as ex:
+            list(ex.map(fn, starts))
+    else:
+        for v in starts:
+            fn(v)
+
+
 def _fit_circle(y, x):
     """Least-squares circle (cy, cx, r) through points: algebraic start, geometric polish."""
     from scipy.optimize import least_squares
@@ -160,10 +191,13 @@ def find_container(volume, centres, diameter, levels, *, wall_level=None):
         return None
     k = max(0, int(round(_PCT / 100 * (zhi - zlo))) - 1)
     proj = np.empty((ny, nx), np.float32)
-    by = max(1, _CHUNK_BYTES // (4 * (zhi - zlo) * nx))
-    for y0 in range(0, ny, by):  # blocks of rows: bounded memory on a memory-mapped stack
+    by = _block_len(ny, 4 * (zhi - zlo) * nx)
+
+    def one_rows(y0):  # blocks of rows: bounded memory on a memory-mapped stack
         blk = read_block(vol, np.s_[zlo:zhi, y0:y0 + by], np.float32)
         proj[y0:y0 + by] = np.partition(blk, k, axis=0)[k]
+
+    _each(one_rows, range(0, ny, by))
     proj = np.nan_to_num((proj - np.float32(b)) * np.float32(1.0 / (a - b)))
     cy, cx = np.median(c[:, 1]), np.median(c[:, 2])
     rho = np.hypot(c[:, 1] - cy, c[:, 2] - cx)
@@ -223,10 +257,13 @@ def _slice_stat(vol, cy, cx, r, b, a, fn):
     out = np.full(nz, np.nan)
     if not m.any():
         return out
-    bz = max(1, _CHUNK_BYTES // (4 * m.size))
-    for z0 in range(0, nz, bz):
+    bz = _block_len(nz, 4 * m.size)
+
+    def one_slab(z0):
         blk = read_block(vol, np.s_[z0:z0 + bz, y0:y1, x0:x1], np.float32)[:, m]
         out[z0:z0 + bz] = fn((blk - np.float32(b)) * np.float32(1.0 / (a - b)))
+
+    _each(one_slab, range(0, nz, bz))
     return out
 
 
