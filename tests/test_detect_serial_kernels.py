@@ -170,3 +170,57 @@ def test_globals_region_equals_scipy_edt(frac, shape):
         dist = distance_transform_edt(np.pad(inside, 1))[1:-1, 1:-1, 1:-1]
         for m in (0.5, 1.0, 2.0, 3.7, 8.0, 100.0):
             assert np.array_equal(globals_region(shape, ex, m), dist >= m), m
+
+
+def _residual_over_noise_one_thread(norm, fit, exclude, max_slices=24):
+    """The quality ratio as it was computed before its slices went on threads (a slice
+    rendered by ``render_model`` at a time)."""
+    import math
+
+    from xct2kg.detect.model import render_model
+
+    nz = norm.shape[0]
+    zs = np.unique(np.linspace(0, nz - 1, min(nz, max_slices)).round().astype(int))
+    num = den = 0.0
+    nn = nd = 0
+    for z in zs:
+        sel = fit.alive & (np.abs(fit.centres[:, 0] - z) < fit.radii + 6 * fit.s)
+        if not sel.any():
+            continue
+        cen = fit.centres[sel] - np.array([z, 0.0, 0.0])
+        S = render_model((1,) + norm.shape[1:], cen, fit.radii[sel], fit.s)[0]
+        e = norm[z] - (fit.void + (fit.grain - fit.void) * S)
+        use = np.ones(e.shape, bool) if exclude is None else ~exclude[z]
+        core = use & (S > 0.999)
+        num += float((e[use] ** 2).sum())
+        nn += int(use.sum())
+        den += float((e[core] ** 2).sum())
+        nd += int(core.sum())
+    return math.sqrt((num / nn) / (den / nd))
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_residual_over_noise_threads_same_bits(masked):
+    """The quality ratio's slices on threads (issue 15): the same bits as one slice at a
+    time through ``render_model``; and the serial model kernel it uses = the parallel one."""
+    from xct2kg.detect import _kernels as K
+    from xct2kg.detect.fit import refine
+    from xct2kg.detect.pipeline import _residual_over_noise
+
+    from ._common import make_case
+
+    vol, truth = make_case(48, 12.0, 1.0, 10.0)
+    fit = refine(vol, truth, 6.0, tol=0.05, max_iter=4, final=False)
+    ex = None
+    if masked:
+        ex = np.zeros(vol.shape, bool)
+        ex[:, :6] = True
+    got = _residual_over_noise(vol, fit, ex)
+    assert np.isfinite(got) and 0.9 < got < 2.0
+    assert got == _residual_over_noise_one_thread(vol, fit, ex)
+    tab = K._table_for(fit.radii, fit.s)
+    a = K._model_serial(*vol.shape, fit.centres, fit.radii.copy(), fit.s, fit.alive, tab,
+                        1.0 / K._TAB_STEP)
+    b = K._model_kernel(*vol.shape, fit.centres, fit.radii.copy(), fit.s, fit.alive, 1, tab,
+                        1.0 / K._TAB_STEP)
+    assert np.array_equal(a, b)

@@ -303,6 +303,19 @@ def _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step):
     return out
 
 
+@njit(cache=True, nogil=True)
+def _model_serial(n0, n1, n2, cen, rad, s, alive, tab, inv_step):
+    """:func:`_model_kernel` with one slab, on the calling thread (no prange: for small
+    volumes, single slices, rendered on several Python threads at once); the same bits."""
+    out = np.zeros((n0, n1, n2), np.float32)
+    for p in range(cen.shape[0]):
+        if not alive[p] or _misses(cen[p, 0], rad[p], s, tab, inv_step, 0, n0):
+            continue
+        _add_one(out, out, out, 0, n0, cen[p, 0], cen[p, 1], cen[p, 2], rad[p], s, False,
+                 tab, inv_step)
+    return out
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _update_model_kernel(S, old, new, rad, s, sub, add, nslab, tab, inv_step):
     """In place: S -= P(old_p) where sub[p], S += P(new_p) where add[p] (slab-parallel)."""

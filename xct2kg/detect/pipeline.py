@@ -682,26 +682,52 @@ def _check_auto_diameter(d0, d_fit, d_gr, centres, radius_frozen):
 
 def _residual_over_noise(norm, fit, exclude, *, max_slices: int = 24):
     """RMS fit residual over the RMS residual in grain cores (where the model is flat and
-    only noise is left), on up to ``max_slices`` evenly spaced z slices."""
+    only noise is left), on up to ``max_slices`` evenly spaced z slices (on numba's number
+    of threads: each slice's sums are its own, added in slice order, so the same bits as
+    one thread)."""
+    import numba
+
+    from ._kernels import _TAB_STEP, _model_serial, _table_for
+
     nz = norm.shape[0]
     zs = np.unique(np.linspace(0, nz - 1, min(nz, max_slices)).round().astype(int))
     alive = fit.alive
-    num = den = 0.0
-    nn = nd = 0
-    for z in zs:
+    radii = np.asarray(fit.radii, dtype=np.float64)
+
+    def one_slice(z):
         near = np.abs(fit.centres[:, 0] - z) < fit.radii + 6 * fit.s
         sel = alive & near
         if not sel.any():
-            continue
-        cen = fit.centres[sel] - np.array([z, 0.0, 0.0])
-        S = render_model((1,) + norm.shape[1:], cen, fit.radii[sel], fit.s)[0]
+            return None
+        cen = np.ascontiguousarray(fit.centres[sel] - np.array([z, 0.0, 0.0]))
+        rad = radii[sel].copy()
+        # = render_model((1,) + norm.shape[1:], cen, rad, fit.s)[0], the same bits
+        S = _model_serial(1, norm.shape[1], norm.shape[2], cen, rad, float(fit.s),
+                          np.ones(len(cen), np.bool_), _table_for(rad, float(fit.s)),
+                          1.0 / _TAB_STEP)[0]
         e = norm[z] - (fit.void + (fit.grain - fit.void) * S)
         use = np.ones(e.shape, bool) if exclude is None else ~exclude[z]
         core = use & (S > 0.999)
-        num += float((e[use] ** 2).sum())
-        nn += int(use.sum())
-        den += float((e[core] ** 2).sum())
-        nd += int(core.sum())
+        return (float((e[use] ** 2).sum()), int(use.sum()), float((e[core] ** 2).sum()),
+                int(core.sum()))
+
+    workers = min(len(zs), max(1, numba.get_num_threads()))
+    if workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers) as ex:
+            parts = list(ex.map(one_slice, zs))
+    else:
+        parts = [one_slice(z) for z in zs]
+    num = den = 0.0
+    nn = nd = 0
+    for part in parts:
+        if part is None:
+            continue
+        num += part[0]
+        nn += part[1]
+        den += part[2]
+        nd += part[3]
     if nn == 0 or nd < 50 or den <= 0:
         return float("nan")
     return math.sqrt((num / nn) / (den / nd))
