@@ -22,8 +22,9 @@ For each ``--n-beads`` it
 2. renders it at ``--diameter`` voxels per bead (default 20) chunk by chunk into a TIFF
    (:func:`synthetic.render.write_stack`, blur 1 voxel, SNR 10, uint16, the tube wall and
    floor as their own grey phase);
-3. runs ``python -m xct2kg analyse STACK --diameter auto --chunk-slices C`` in a child process
-   (z slabs with halos read from the memory-mapped TIFF; per-slab progress on stderr) and
+3. runs ``python -m xct2kg analyse STACK --diameter auto --chunk-slices auto`` in a child
+   process (z slabs or y-x tiles with halos, planned to the 4 GiB memory limit and read from
+   the memory-mapped TIFF; per-task progress on stderr) and
    measures its wall time, CPU time (user + system, from ``wait4``) and peak RSS (``wait4``'s
    ``ru_maxrss``, cross-checked by sampling ``/proc/PID/status`` every 0.2 s);
 4. scores it against the truth: found % of the true centres at least d/2 inside the volume
@@ -320,8 +321,10 @@ def main() -> int:
     ap.add_argument("--blur", type=float, default=1.0)
     ap.add_argument("--snr", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--chunk-slices", type=int, default=80,
-                    help="core slices per slab of the analysis (80 = 4 d at d = 20)")
+    ap.add_argument("--chunk-slices", default="auto",
+                    help="core slices per slab of the analysis, or auto (default: the slabs "
+                         "and tiles that read the fewest voxels within the 4 GiB, as many "
+                         "tasks at a time as CPUs; 80 = 4 d at d = 20 was the default before)")
     ap.add_argument("--analyse-diameter", default="auto",
                     help="--diameter given to xct2kg analyse (auto)")
     ap.add_argument("--render-budget", type=int, default=1024, help="render memory, MiB")

@@ -108,24 +108,27 @@ def test_cli_detect_chunked_matches_whole(volume, tmp_path):
 
 
 def test_memory_limit_picks_tiles_and_workers():
-    # one slab over the limit -> the largest tile whose estimate fits; fewer workers when
-    # the limit holds only one task; tiles cover every voxel of the cross-section once
-    from xct2kg.detect.chunked import DETECT_BYTES_PER_VOXEL, plan_tasks
+    # one slab over the limit -> tiles whose estimate fits, two at a time (2 CPUs); tiles
+    # cover every voxel of the cross-section once; the given 80 slices are kept
+    from xct2kg.detect.chunked import _task_bytes, plan_tasks
 
     shape, d, halo = (300, 1100, 1100), 20.0, 27
-    slabs, plan, tile, per_task, workers, _ = plan_tasks(shape, d, 80, halo, None, 4 << 30)
+    slabs, plan, tile, per_task, workers, _, cz = plan_tasks(shape, d, 80, halo, None, 4 << 30,
+                                                             cpus=2)
     read_z = max(s[3] - s[2] for s in slabs)
-    assert DETECT_BYTES_PER_VOXEL * read_z * 1100 ** 2 > 4 << 30
-    assert tile is not None and per_task <= 4 << 30
-    assert DETECT_BYTES_PER_VOXEL * read_z * (tile + 1 + 2 * halo) ** 2 > 4 << 30
+    assert cz == 80 and _task_bytes(read_z, 1100, 1100) > 2 << 30
+    assert tile is not None and workers == 2 and 2 * per_task <= 4 << 30
     ys = sorted({c[1] for c, _ in plan})
     assert [v for a, b in ys for v in range(a, b)] == list(range(1100))
     assert len(plan) == len(slabs) * len(ys) ** 2
-    assert workers == max(1, min(os.cpu_count(), int((4 << 30) // per_task)))
+    # one CPU: the whole limit for one task (tasks no smaller, no more of them)
+    one = plan_tasks(shape, d, 80, halo, None, 4 << 30, cpus=1)
+    assert one.workers == 1 and per_task <= one.task_bytes <= 4 << 30
+    assert len(one.plan) <= len(plan)
     # a small volume: whole slabs, every CPU
-    slabs, plan, tile, per_task, workers, _ = plan_tasks((100, 80, 80), 12.0, 24, 19, None,
-                                                         4 << 30)
-    assert tile is None and len(plan) == len(slabs) and workers == os.cpu_count()
+    slabs, plan, tile, per_task, workers, _, _ = plan_tasks((100, 80, 80), 12.0, 24, 19, None,
+                                                            4 << 30)
+    assert tile is None and len(plan) == len(slabs) and workers == min(os.cpu_count(), 5)
     # the automatic diameter's probe: cropped about the axis to fit, whole when it fits
     from xct2kg.detect.chunked import AUTO_BYTES_PER_VOXEL, _probe_window
 
@@ -160,3 +163,35 @@ def test_tiles_agree_with_whole_volume(volume, capsys):
     err_whole = np.sqrt(np.mean(cKDTree(truth).query(a)[0] ** 2))
     err_tiled = np.sqrt(np.mean(cKDTree(truth).query(b)[0] ** 2))
     assert err_tiled < 1.05 * err_whole
+
+
+def test_auto_plan_agrees_with_whole_volume(volume, capsys):
+    # chunk_slices="auto" under a limit that holds one task of 0.8 of the volume (not the
+    # whole): the planner's slabs or tiles, and the grains of the whole-volume detection
+    # within the bounds above
+    from xct2kg.detect.chunked import (BLOCK_BYTES_PER_VOXEL, DETECT_BYTES_PER_VOXEL,
+                                       DETECT_FIXED_BYTES, DETECT_SHARED_BYTES)
+
+    volume, truth = volume
+    task = DETECT_FIXED_BYTES + (DETECT_BYTES_PER_VOXEL + BLOCK_BYTES_PER_VOXEL) \
+        * volume.size * 0.8
+    limit = DETECT_SHARED_BYTES + task
+    whole = detect(volume, 12.0, blur=1.0)
+    auto = detect_chunked(volume, 12.0, chunk_slices="auto", memory_limit=limit,
+                          scheduler="threads", progress=True, cpus=2)
+    info = auto.info
+    assert DETECT_SHARED_BYTES + info["workers"] * info["task_bytes"] <= limit
+    assert len(info["slabs"]) >= 2 and info["read_ratio"] > 1
+    err = capsys.readouterr().err
+    assert f"reads {info['read_ratio']:.2f}x the volume's voxels" in err
+    a = whole.centres[(whole.flag & FLAG_OUTSIDE) == 0]
+    b = auto.centres[(auto.flag & FLAG_OUTSIDE) == 0]
+    assert len(a) == len(b)
+    dist, _ = cKDTree(a).query(b)
+    print(f"\n{len(b)} grains, {len(info['slabs'])} tasks (tile {info['tile']}, "
+          f"{info['chunk_slices']} slices, reads {info['read_ratio']:.2f}x): auto - whole max "
+          f"{dist.max():.2e} voxel, RMS {np.sqrt(np.mean(dist**2)):.2e}")
+    assert_agree_in_bulk(dist, b, volume.shape)
+    err_whole = np.sqrt(np.mean(cKDTree(truth).query(a)[0] ** 2))
+    err_auto = np.sqrt(np.mean(cKDTree(truth).query(b)[0] ** 2))
+    assert err_auto < 1.05 * err_whole

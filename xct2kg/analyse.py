@@ -182,9 +182,10 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
     blur, fit_radius, threshold, backend :
         See :func:`xct2kg.detect.detect` (``backend`` None is "auto": note its one-off
         first-call measurement).
-    chunk_slices : int, optional
+    chunk_slices : int or "auto", optional
         Out-of-core: z slabs of this many slices with halos, scheduled by dask
-        (:func:`xct2kg.detect.detect_chunked`); default the whole volume at once.
+        (:func:`xct2kg.detect.detect_chunked`; ``"auto"``: the slabs and tiles chosen by
+        :func:`xct2kg.detect.chunked.plan_tasks`); default the whole volume at once.
     scheduler : str or dask.distributed.Client
         For ``chunk_slices``.
     label : str, optional
@@ -245,7 +246,12 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                                  f"{diameter!r}") from None
         else:
             diameter = "auto"
-    if chunk_slices is not None and chunk_slices < 1:
+    if isinstance(chunk_slices, str):
+        if chunk_slices.strip().lower() != "auto":
+            raise InputError(f"--chunk-slices must be a number of slices or 'auto', got "
+                             f"{chunk_slices!r}")
+        chunk_slices = "auto"
+    elif chunk_slices is not None and chunk_slices < 1:
         raise InputError(f"--chunk-slices must be >= 1, got {chunk_slices}")
     if tile is not None and tile < 1:
         raise InputError(f"--tile must be >= 1, got {tile}")
@@ -260,7 +266,9 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
     arr = st.data
     name = label or meta.get("path") or "array"
     if progress:
-        mode = f", slabs of {chunk_slices} slices ({scheduler})" if chunk_slices else ""
+        mode = "" if not chunk_slices else (
+            f", slabs of {chunk_slices} slices ({scheduler})" if chunk_slices != "auto"
+            else f", slabs and tiles planned to the memory ({scheduler})")
         print(f"detect: {name} {'x'.join(map(str, arr.shape))} {arr.dtype}{mode}",
               file=sys.stderr)
     vsize = None

@@ -15,6 +15,18 @@ def _scheduler(value):
         f"{value!r}: use threads, processes, synchronous or a scheduler address tcp://HOST:PORT")
 
 
+def _chunk_slices(value):
+    """argparse type of --chunk-slices: a number of slices or ``auto``."""
+    import argparse
+
+    if value.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r}: use a number of slices or auto") from None
+
+
 def add_common(p):
     """Arguments shared by ``detect`` and ``analyse``."""
     p.add_argument("stack", help="multi-page TIFF stack, a folder of 2-D TIFF slices (sorted "
@@ -52,9 +64,11 @@ def add_common(p):
     p.add_argument("--threshold", type=float, help="correlation threshold (default adaptive)")
     p.add_argument("--fft", choices=("auto", "scipy", "pyfftw"), default="auto",
                    help="FFT backend (default: the faster on this machine, measured once)")
-    p.add_argument("--chunk-slices", type=int, metavar="N",
+    p.add_argument("--chunk-slices", type=_chunk_slices, metavar="N|auto",
                    help="out-of-core: detect in z slabs of N slices (plus halos) scheduled by "
-                        "dask, for stacks larger than memory (default: whole volume)")
+                        "dask, for stacks larger than memory (default: whole volume); auto: "
+                        "the slabs and tiles that read the fewest voxels within --memory-gib, "
+                        "as many at once as there are CPUs where they fit")
     p.add_argument("--tile", type=int, metavar="N",
                    help="with --chunk-slices: also cut each slab into N x N voxel tiles in y "
                         "and x (plus halos); default whole slabs unless one would need more "

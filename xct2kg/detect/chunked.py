@@ -1,7 +1,9 @@
 """Out-of-core detection: z slabs with halos, scheduled by dask.
 
 A volume too large for memory (a 2048^3 uint16 stack is 16 GiB; the detector needs about
-2.6x the float32 volume) is cut into z slabs. Each task reads its slab plus a halo of
+18 bytes per voxel, 4.5x the float32 volume) is cut into z slabs, and where the memory needs
+it y-x tiles of them (:func:`plan_tasks` chooses them to read the fewest voxels within the
+memory limit). Each task reads its slab plus a halo of
 ``halo`` slices on both sides straight from the (memory-mapped) stack, runs
 :func:`xct2kg.detect.detect` on it with the grey levels measured once for the whole volume,
 and keeps the grains whose centres fall in its core slices. The halo holds every neighbour of
@@ -34,6 +36,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -42,15 +45,43 @@ from ..stack import read_block
 from .levels import normalise, validate_volume
 from .pipeline import FLAG_CUT, FLAG_OUTSIDE, Detection, detect, face_flags
 
-__all__ = ["detect_chunked", "plan_slabs", "plan_tasks", "DETECT_BYTES_PER_VOXEL", "MEMORY_LIMIT"]
+__all__ = ["detect_chunked", "plan_slabs", "plan_tasks", "TaskPlan", "DETECT_BYTES_PER_VOXEL",
+           "DETECT_FIXED_BYTES", "DETECT_SHARED_BYTES", "MEMORY_LIMIT"]
 
 
-#: Working memory of :func:`~xct2kg.detect.detect` per voxel it reads, bytes: measured
-#: 12.7 x float32 (peak RSS increase 320 MiB on a 134 x 222 x 222 uint16 slab, d = 20,
-#: blur 1, SNR 10), rounded up.
-DETECT_BYTES_PER_VOXEL = 56
+#: Working memory of :func:`~xct2kg.detect.detect` per voxel it reads, bytes, beyond
+#: :data:`DETECT_FIXED_BYTES`: measured (issue 15) as the peak RSS increase of ``detect``
+#: with the chunked path's arguments (given levels, d = 20, blur 1) on blocks of the d = 20
+#: LS-proxy tube (15,000 beads, SNR 10, uint16), each in its own process with the kernels
+#: loaded first: 200^3 (8.0 Mvoxel) 306 MiB, 154 x 461^2 (32.7) 644, 310^3 (29.8) 521,
+#: 390^3 (59.3) 948, 461^3 (98.0) 1526, 708 x 461^2 (150.5) 2312 MiB; least squares
+#: 146 MiB + 14.9 B/voxel. The constants are rounded up: every measurement lies 5-20 %
+#: under the estimate, 7-10 % at 100-150 Mvoxel (the earlier 56 B/voxel came from one small
+#: slab, its fixed cost counted per voxel: 1.6-fold too much for a paper-size task).
+DETECT_BYTES_PER_VOXEL = 16
 
-#: Default memory budget of the chunked detection's tasks together, bytes.
+#: Fixed part of one task's working memory, bytes (see :data:`DETECT_BYTES_PER_VOXEL`).
+DETECT_FIXED_BYTES = 200 << 20
+
+#: The task's own copy of its block (uint16 stacks), bytes per voxel.
+BLOCK_BYTES_PER_VOXEL = 2
+
+#: Memory of the process the tasks share, bytes, kept out of their share of the limit (so
+#: that ``memory_limit`` bounds the whole run's peak RSS): the interpreter and libraries
+#: (191 MiB after ``analyse``'s imports) and what the first task loads once, the numba
+#: kernels and FFT plans (measured as a fresh process's increase over one with them loaded:
+#: 98 MiB on 200^3 voxels, 95 MiB on 390^3), rounded up.
+DETECT_SHARED_BYTES = 384 << 20
+
+#: Speed gained by each further task running at once (threads scheduler), as a fraction
+#: of one task's: a conservative 0.2. The one-task runs keep 1.6 cores busy (the
+#: paper-size run: 2267 CPU-s in 1401 s wall, 80-slice slabs of 2 x 2 tiles, one at a time),
+#: so two at once gain at most 2 / 1.6 = 1.25x there; on small slabs threads took 0.55-0.70x
+#: the synchronous wall time (module notes).
+TASKS_AT_ONCE_GAIN = 0.2
+
+#: Default memory budget of the chunked detection's tasks together (and what they load
+#: once, :data:`DETECT_SHARED_BYTES`), bytes.
 MEMORY_LIMIT = 4 << 30
 
 
@@ -84,7 +115,10 @@ def _probe_window(shape, memory_limit):
 
 
 def _task_bytes(nz: int, ny: int, nx: int) -> float:
-    return float(DETECT_BYTES_PER_VOXEL) * nz * ny * nx
+    """Estimated peak memory of one task reading ``nz x ny x nx`` voxels, bytes: the fixed
+    cost plus the working memory per voxel and the task's own uint16 copy of its block."""
+    return float(DETECT_FIXED_BYTES) + float(DETECT_BYTES_PER_VOXEL + BLOCK_BYTES_PER_VOXEL) \
+        * nz * ny * nx
 
 
 def plan_slabs(nz: int, chunk_slices: int, halo: int,
@@ -114,74 +148,156 @@ def plan_slabs(nz: int, chunk_slices: int, halo: int,
     return out
 
 
-def plan_tasks(shape, diameter: float, chunk_slices: int, halo: int, tile: int | None = None,
-               memory_limit: float | None = MEMORY_LIMIT, tile_halo: int | None = None):
+class TaskPlan(NamedTuple):
+    """What :func:`plan_tasks` decided (see there)."""
+
+    slabs: list
+    plan: list
+    tile: int | None
+    task_bytes: float
+    workers: int
+    halo: int
+    chunk_slices: int
+
+
+def _sizes(n: int, smallest: int) -> list[int]:
+    """The core lengths that cut ``n`` voxels into 1, 2, ... equal pieces (the last one no
+    longer), at least ``smallest``; largest first."""
+    out = sorted({int(math.ceil(n / k)) for k in range(1, n + 1)}, reverse=True)
+    return [c for c in out if c >= smallest] or out[:1]
+
+
+def plan_tasks(shape, diameter: float, chunk_slices, halo: int, tile: int | None = None,
+               memory_limit: float | None = MEMORY_LIMIT, tile_halo: int | None = None,
+               cpus: int | None = None) -> TaskPlan:
     """The tasks of :func:`detect_chunked`: z slabs, or y-x tiles of them.
+
+    Among the plans whose tasks fit the memory, the one that reads the fewest voxels (the
+    halos are read, and detected, twice or more) per unit of speed, ``w`` tasks at once
+    counting ``1 + TASKS_AT_ONCE_GAIN (w - 1)``:
+
+    - for ``w`` = ``cpus``, ..., 1 tasks at once, the candidates are every z core
+      (``chunk_slices`` given: that one; ``"auto"``: each length that cuts the volume into
+      1, 2, 3, ... equal slabs) with whole cross-sections (the slab ``halo``), and with every
+      square y-x tile (``tile`` given: that one; else each length that cuts y or x into
+      2, 3, ... equal tiles, at least ``2 d``; the ``tile_halo`` on every axis);
+    - a candidate fits when its largest task's estimate (:func:`_task_bytes`:
+      :data:`DETECT_FIXED_BYTES` + :data:`DETECT_BYTES_PER_VOXEL` and the block's own copy
+      per voxel read) is at most ``(memory_limit - DETECT_SHARED_BYTES) / w``; the first
+      ``w``'s best is its fit with the fewest voxels read in all (then the fewest tasks),
+      and the plan is the ``w`` whose best reads the fewest voxels per unit of speed;
+    - nothing fits even alone: the candidate with the smallest estimate, one at a time.
+
+    Threads overlap one task's serial stages with the other's (module notes), so two tasks
+    at once beat one of twice the size unless their extra halos cost more. The plan
+    depends on the volume, the diameter,
+    these arguments and ``cpus`` only -- never on the scheduler, so every scheduler gives
+    the same bits.
 
     Parameters
     ----------
     shape : (nz, ny, nx)
     diameter : float
         Voxels; every task reads at least ``3 d + 1`` voxels along each cut axis.
-    chunk_slices, halo : int
-        Core slices per slab and the halo (voxels, every cut axis).
+    chunk_slices : int or "auto"
+        Core slices per slab (kept as given), or ``"auto"``: chosen with the tile.
+    halo : int
+        Voxels read beyond the core on each side of a cut axis (z slabs).
     tile : int, optional
-        Core voxels of a tile in y and x; default whole slabs unless one slab's estimated
-        memory (:data:`DETECT_BYTES_PER_VOXEL` per voxel read) exceeds ``memory_limit``,
-        then the largest tile whose estimate fits (at least ``2 d``).
+        Core voxels of a tile in y and x (kept as given); default whole slabs or tiles as
+        the memory needs.
     memory_limit : float or None
-        Bytes for all running tasks together; None: no limit.
+        Bytes for all running tasks together; None: no limit (the fewest voxels read: one
+        task for ``"auto"``).
     tile_halo : int, optional
         The halo (every axis) when the slabs are tiled; default ``halo``.
+    cpus : int, optional
+        Most tasks at once; default the CPU count.
 
     Returns
     -------
-    slabs : list of (core0, core1, read0, read1)
-        :func:`plan_slabs` along z.
-    plan : list of (core, read)
-        Per task the core and read ranges, ``((z0, z1),)`` or ``((z0, z1), (y0, y1),
-        (x0, x1))``.
-    tile : int or None
-    task_bytes : float
-        Estimated memory of the largest task.
-    workers : int
-        Tasks to run at once: the CPU count, fewer where the limit needs it (at least 1).
-    halo : int
-        The halo used.
+    TaskPlan
+        ``slabs``: :func:`plan_slabs` along z (core0, core1, read0, read1); ``plan``: per task
+        the core and read ranges, ``((z0, z1),)`` or ``((z0, z1), (y0, y1), (x0, x1))``;
+        ``tile`` (None: whole slabs); ``task_bytes``: the largest task's estimate;
+        ``workers``: tasks to run at once (``DETECT_SHARED_BYTES + workers * task_bytes
+        <= memory_limit`` whenever one task fits); ``halo``: the halo used;
+        ``chunk_slices``: the z core used.
     """
     nz, ny, nx = (int(v) for v in shape)
     d = float(diameter)
     min_read = int(math.ceil(3 * d)) + 1
-    slabs = plan_slabs(nz, chunk_slices, halo, min_read=min_read)
-    read_z = max(s[3] - s[2] for s in slabs)
-    if tile is None and memory_limit is not None and \
-            _task_bytes(read_z, ny, nx) > memory_limit:
-        halo = halo if tile_halo is None else tile_halo
-        slabs = plan_slabs(nz, chunk_slices, halo, min_read=min_read)
-        read_z = max(s[3] - s[2] for s in slabs)
-        side = math.sqrt(memory_limit / (DETECT_BYTES_PER_VOXEL * read_z)) - 2 * halo
-        tile = max(int(side), int(math.ceil(2 * d)), 1)
-    elif tile is not None and tile_halo is not None:
-        halo = tile_halo
-        slabs = plan_slabs(nz, chunk_slices, halo, min_read=min_read)
-        read_z = max(s[3] - s[2] for s in slabs)
+    auto = isinstance(chunk_slices, str)
+    if auto and chunk_slices != "auto":
+        raise InputError(f"chunk_slices must be a number of slices or 'auto', got "
+                         f"{chunk_slices!r}")
+    if not auto and int(chunk_slices) < 1:
+        raise InputError(f"chunk_slices must be >= 1, got {chunk_slices}")
+    if tile is not None and int(tile) < 1:
+        raise InputError(f"tile must be >= 1, got {tile}")
+    cpus = max(1, int(cpus or os.cpu_count() or 1))
+    t_halo = halo if tile_halo is None else int(tile_halo)
+    z_cores = _sizes(nz, 1) if auto else [int(chunk_slices)]
+    smallest_tile = max(int(math.ceil(2 * d)), 1)
     if tile is not None:
-        if tile < 1:
-            raise InputError(f"tile must be >= 1, got {tile}")
-        ys = plan_slabs(ny, tile, halo, min_read=min_read)
-        xs = plan_slabs(nx, tile, halo, min_read=min_read)
+        tiles = [int(tile)]
+    elif memory_limit is None:
+        tiles = []
+    else:
+        # each y and x piece count's smallest tile (a larger one reads as much, in larger
+        # tasks)
+        tiles = sorted({t for n in (ny, nx) for t in _sizes(n, smallest_tile)
+                        if t < max(ny, nx)}, reverse=True)
+
+    def axis(n, core, h):
+        ranges = plan_slabs(n, core, h, min_read=min_read)
+        reads = [r1 - r0 for _, _, r0, r1 in ranges]
+        return ranges, sum(reads), max(reads)
+
+    # (voxels read, tasks, estimate of the largest, z core, tile)
+    cands = []
+    if tile is None:
+        for cz in z_cores:
+            _, zsum, zmax = axis(nz, cz, halo)
+            n = len(range(0, nz, cz))
+            cands.append((zsum * ny * nx, n, _task_bytes(zmax, ny, nx), cz, None))
+    yx = {}
+    for t in tiles:
+        _, ysum, ymax = axis(ny, t, t_halo)
+        _, xsum, xmax = axis(nx, t, t_halo)
+        yx[t] = (ysum * xsum, ymax, xmax, len(range(0, ny, t)) * len(range(0, nx, t)))
+    for cz in z_cores if tiles else ():
+        _, zsum, zmax = axis(nz, cz, t_halo)
+        nzs = len(range(0, nz, cz))
+        for t, (area, ymax, xmax, nyx) in yx.items():
+            cands.append((zsum * area, nzs * nyx, _task_bytes(zmax, ymax, xmax), cz, t))
+    best, workers, score = None, 1, math.inf
+    limit = math.inf if memory_limit is None else float(memory_limit) - DETECT_SHARED_BYTES
+    for w in range(cpus, 0, -1):
+        fits = [c for c in cands if c[2] <= limit / w]
+        if not fits:
+            continue
+        pick = min(fits, key=lambda c: (c[0], c[1], c[4] is not None, -c[3]))
+        at_once = max(1, min(w, pick[1]))
+        # voxels read per unit of speed: more tasks at once only where they pay for the
+        # smaller tasks' extra halos
+        s = pick[0] / (1.0 + TASKS_AT_ONCE_GAIN * (at_once - 1))
+        if s < score:
+            best, workers, score = pick, at_once, s
+    if best is None:  # not even one task fits: the smallest, alone
+        best = min(cands, key=lambda c: (c[2], c[0]))
+    _, _, per_task, cz, tile = best
+    h = halo if tile is None else t_halo
+    slabs = plan_slabs(nz, cz, h, min_read=min_read)
+    if tile is None:
+        plan = [(((z[0], z[1]),), ((z[2], z[3]),)) for z in slabs]
+    else:
+        ys = plan_slabs(ny, tile, h, min_read=min_read)
+        xs = plan_slabs(nx, tile, h, min_read=min_read)
         plan = [(((z[0], z[1]), (y[0], y[1]), (x[0], x[1])),
                  ((z[2], z[3]), (y[2], y[3]), (x[2], x[3])))
                 for z in slabs for y in ys for x in xs]
-        read_yx = (max(y[3] - y[2] for y in ys), max(x[3] - x[2] for x in xs))
-    else:
-        plan = [(((z[0], z[1]),), ((z[2], z[3]),)) for z in slabs]
-        read_yx = (ny, nx)
-    per_task = _task_bytes(read_z, *read_yx)
-    workers = os.cpu_count() or 1
-    if memory_limit is not None:
-        workers = max(1, min(workers, int(memory_limit // per_task)))
-    return slabs, plan, tile, per_task, workers, halo
+    return TaskPlan(slabs, plan, tile, per_task, workers, h, cz)
 
 
 def _open(source):
@@ -387,11 +503,12 @@ def _connect(address):
         raise InputError(f"cannot reach the dask scheduler at {address}: {exc}") from exc
 
 
-def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: int | None = None,
+def detect_chunked(source, diameter, *, chunk_slices: int | str | None = None,
+                   halo: int | None = None,
                    tile: int | None = None, memory_limit: float | None = MEMORY_LIMIT,
                    scheduler="threads", blur: float = 1.0, fit_radius: bool = False,
                    levels=None, progress: bool = False, cache=None, resume: bool = False,
-                   **detect_kwargs) -> Detection:
+                   cpus: int | None = None, **detect_kwargs) -> Detection:
     """Detect grains slab by slab (dask), for volumes larger than memory.
 
     Parameters
@@ -405,17 +522,19 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     diameter : float or "auto"
         Bead diameter in voxels; ``"auto"`` is estimated once on the middle 128 slices,
         cropped about the axis to at most 256 x 256 voxels (and to fit ``memory_limit``).
-    chunk_slices : int, optional
-        Core slices per slab; default about four diameters.
+    chunk_slices : int or "auto", optional
+        Core slices per slab (kept as given); default about four diameters; ``"auto"``:
+        chosen with the tiles by :func:`plan_tasks` (the fewest voxels read within
+        ``memory_limit``, as many tasks at once as CPUs where they fit).
     halo : int, optional
         Extra slices read on each side (and, with tiles, voxels in y and x); default
         ``ceil(d + 4 blur + 3)``, with tiles ``ceil(1.5 d + 4 blur + 3)`` (every axis).
     tile : int, optional
         Also cut each slab into tiles of ``tile`` x ``tile`` core voxels in y and x (each
         read with the halo): the memory of a task no longer grows with the cross-section.
-        Default: whole slabs, unless one slab's estimated working memory
-        (:data:`DETECT_BYTES_PER_VOXEL` per voxel read) exceeds ``memory_limit``; then the
-        largest tile that fits.
+        Default: whole slabs or tiles, whichever reads the fewest voxels with tasks whose
+        estimated memory (:func:`plan_tasks`) fits ``memory_limit`` shared by as many
+        tasks at once as there are CPUs (fewer where even the smallest tasks need it).
     memory_limit : float or None
         Bytes the detection tasks may use together (default :data:`MEMORY_LIMIT`, 4 GiB):
         sets the default tile and how many tasks the ``threads`` / ``processes``
@@ -439,6 +558,8 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
     resume : bool
         Reuse the finished slabs in ``cache`` (the manifest must match this job: same
         stack and parameters); otherwise the cache is emptied first.
+    cpus : int, optional
+        Most tasks at once, for the plan and the local schedulers (default the CPU count).
 
     Returns
     -------
@@ -478,16 +599,19 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
         tile_halo = int(math.ceil(1.5 * d + 4.0 * blur + 3.0))
     if chunk_slices is None:
         chunk_slices = max(int(round(4 * d)), 1)
-    slabs, plan, tile, per_task, workers, halo = plan_tasks(
-        (nz, ny, nx), d, chunk_slices, halo, tile, memory_limit, tile_halo)
+    slabs, plan, tile, per_task, workers, halo, chunk_slices = plan_tasks(
+        (nz, ny, nx), d, chunk_slices, halo, tile, memory_limit, tile_halo, cpus)
+    read_ratio = sum(math.prod(b - a for a, b in read) * (1 if len(read) == 3 else ny * nx)
+                     for _, read in plan) / float(nz * ny * nx)
     if progress:
         import sys
 
-        what = f"{len(slabs)} slabs" if tile is None else \
-            f"{len(plan)} tiles ({len(slabs)} slabs of {tile}x{tile}-voxel tiles)"
-        print(f"detect: diameter {d:.3f} voxels, {what}, halo {halo}; about "
-              f"{per_task / 2**30:.2f} GiB per task, {workers} at a time", file=sys.stderr,
-              flush=True)
+        what = f"{len(slabs)} slabs of {chunk_slices} slices" if tile is None else \
+            f"{len(plan)} tiles ({len(slabs)} slabs of {chunk_slices} slices, " \
+            f"{tile}x{tile}-voxel tiles)"
+        print(f"detect: diameter {d:.3f} voxels, {what}, halo {halo}; reads "
+              f"{read_ratio:.2f}x the volume's voxels; about {per_task / 2**30:.2f} GiB per "
+              f"task, {workers} at a time", file=sys.stderr, flush=True)
     kwargs = dict(detect_kwargs, blur=blur, fit_radius=fit_radius, levels=levels)
     if cache is not None:
         from ..io import jsonable
@@ -558,6 +682,7 @@ def detect_chunked(source, diameter, *, chunk_slices: int | None = None, halo: i
                      grain_level=mean["grain"], noise=mean["noise"], shape=(nz, ny, nx),
                      info={"chunked": True, "chunk_slices": chunk_slices, "halo": halo,
                            "tile": tile, "task_bytes": per_task, "workers": workers,
+                           "read_ratio": read_ratio,
                            "scheduler": used, "seconds": time.perf_counter() - t_start,
                            "slabs": [p["info"] for p in parts],
                            "slabs_from_cache": from_cache,
