@@ -105,6 +105,16 @@ def test_cli_detect_chunked_matches_whole(volume, tmp_path):
     assert 0 < c.metadata["diameter_rel_uncertainty"] < 1e-2
     assert main(["detect", str(path), "--diameter", "12", "--chunk-slices", "0",
                  "--out", str(tmp_path / "x.csv"), "--quiet"]) == 2
+    # planned to the memory: this small volume in one task, the same grains
+    assert main(["detect", str(path), "--diameter", "12", "--chunk-slices", "auto",
+                 "--out", str(tmp_path / "a.csv"), "--quiet"]) == 0
+    a = read_packing(tmp_path / "a.csv")
+    assert a.n == w.n
+    assert np.sqrt(np.mean(cKDTree(w.positions).query(a.positions)[0] ** 2)) < 0.01
+    with pytest.raises(SystemExit) as exc:
+        main(["detect", str(path), "--diameter", "12", "--chunk-slices", "many",
+              "--out", str(tmp_path / "m.csv"), "--quiet"])
+    assert exc.value.code == 2
 
 
 def test_memory_limit_picks_tiles_and_workers():

@@ -183,16 +183,15 @@ def plan_tasks(shape, diameter: float, chunk_slices, halo: int, tile: int | None
       2, 3, ... equal tiles, at least ``2 d``; the ``tile_halo`` on every axis);
     - a candidate fits when its largest task's estimate (:func:`_task_bytes`:
       :data:`DETECT_FIXED_BYTES` + :data:`DETECT_BYTES_PER_VOXEL` and the block's own copy
-      per voxel read) is at most ``(memory_limit - DETECT_SHARED_BYTES) / w``; the first
+      per voxel read) is at most ``(memory_limit - DETECT_SHARED_BYTES) / w``; each
       ``w``'s best is its fit with the fewest voxels read in all (then the fewest tasks),
       and the plan is the ``w`` whose best reads the fewest voxels per unit of speed;
     - nothing fits even alone: the candidate with the smallest estimate, one at a time.
 
     Threads overlap one task's serial stages with the other's (module notes), so two tasks
     at once beat one of twice the size unless their extra halos cost more. The plan
-    depends on the volume, the diameter,
-    these arguments and ``cpus`` only -- never on the scheduler, so every scheduler gives
-    the same bits.
+    depends on the volume, the diameter, these arguments and ``cpus`` only -- never on the
+    scheduler, so every scheduler gives the same bits.
 
     Parameters
     ----------
@@ -207,8 +206,9 @@ def plan_tasks(shape, diameter: float, chunk_slices, halo: int, tile: int | None
         Core voxels of a tile in y and x (kept as given); default whole slabs or tiles as
         the memory needs.
     memory_limit : float or None
-        Bytes for all running tasks together; None: no limit (the fewest voxels read: one
-        task for ``"auto"``).
+        Bytes for all running tasks together and the process they share
+        (:data:`DETECT_SHARED_BYTES`); None: no limit (the fewest voxels read: one task for
+        ``"auto"``).
     tile_halo : int, optional
         The halo (every axis) when the slabs are tiled; default ``halo``.
     cpus : int, optional
