@@ -322,9 +322,9 @@ def main() -> int:
     ap.add_argument("--snr", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--chunk-slices", default="auto",
-                    help="core slices per slab of the analysis, or auto (default: the slabs "
-                         "and tiles that read the fewest voxels within the 4 GiB, as many "
-                         "tasks at a time as CPUs; 80 = 4 d at d = 20 was the default before)")
+                    help="core slices per slab of the analysis, or auto (default: the slabs, "
+                         "tiles and tasks at once with the least work within the 4 GiB; 80 = "
+                         "4 d at d = 20 was the default before)")
     ap.add_argument("--analyse-diameter", default="auto",
                     help="--diameter given to xct2kg analyse (auto)")
     ap.add_argument("--render-budget", type=int, default=1024, help="render memory, MiB")

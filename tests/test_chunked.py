@@ -118,23 +118,23 @@ def test_cli_detect_chunked_matches_whole(volume, tmp_path):
 
 
 def test_memory_limit_picks_tiles_and_workers():
-    # one slab over the limit -> tiles whose estimate fits, two at a time (2 CPUs); tiles
-    # cover every voxel of the cross-section once; the given 80 slices are kept
-    from xct2kg.detect.chunked import _task_bytes, plan_tasks
+    # one slab over the limit -> tiles whose estimates fit, as many at once as fit the
+    # limit; tiles cover every voxel of the cross-section once; the given 80 slices kept
+    from xct2kg.detect.chunked import DETECT_SHARED_BYTES, _task_bytes, plan_tasks
 
-    shape, d, halo = (300, 1100, 1100), 20.0, 27
+    shape, d, halo = (300, 1500, 1500), 20.0, 27
     slabs, plan, tile, per_task, workers, _, cz = plan_tasks(shape, d, 80, halo, None, 4 << 30,
                                                              cpus=2)
     read_z = max(s[3] - s[2] for s in slabs)
-    assert cz == 80 and _task_bytes(read_z, 1100, 1100) > 2 << 30
-    assert tile is not None and workers == 2 and 2 * per_task <= 4 << 30
+    assert cz == 80 and _task_bytes(read_z, 1500, 1500) > (4 << 30) - DETECT_SHARED_BYTES
+    assert tile is not None and DETECT_SHARED_BYTES + workers * per_task <= 4 << 30
     ys = sorted({c[1] for c, _ in plan})
-    assert [v for a, b in ys for v in range(a, b)] == list(range(1100))
+    assert [v for a, b in ys for v in range(a, b)] == list(range(1500))
     assert len(plan) == len(slabs) * len(ys) ** 2
-    # one CPU: the whole limit for one task (tasks no smaller, no more of them)
-    one = plan_tasks(shape, d, 80, halo, None, 4 << 30, cpus=1)
-    assert one.workers == 1 and per_task <= one.task_bytes <= 4 << 30
-    assert len(one.plan) <= len(plan)
+    # a quarter of the limit: smaller tiles, more of them
+    small = plan_tasks(shape, d, 80, halo, None, 1 << 30, cpus=2)
+    assert small.tile < tile and len(small.plan) > len(plan)
+    assert DETECT_SHARED_BYTES + small.workers * small.task_bytes <= 1 << 30
     # a small volume: whole slabs, every CPU
     slabs, plan, tile, per_task, workers, _, _ = plan_tasks((100, 80, 80), 12.0, 24, 19, None,
                                                             4 << 30)

@@ -1,6 +1,6 @@
 """The out-of-core task planner (:func:`xct2kg.detect.chunked.plan_tasks`) and its memory
-model: every voxel owned by one task, halos read, the memory limit kept, the fewest voxels
-read, and the per-task estimate not below a measured peak."""
+model: every voxel owned by one task, halos read, the memory limit kept, the least work
+per unit of speed, and the per-task estimate not below a measured peak."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from xct2kg.detect.chunked import (DETECT_BYTES_PER_VOXEL, DETECT_FIXED_BYTES,
-                                   DETECT_SHARED_BYTES, MEMORY_LIMIT, _task_bytes, plan_tasks)
+                                   DETECT_SHARED_BYTES, MEMORY_LIMIT, TASK_COST_VOXELS,
+                                   TASKS_AT_ONCE_GAIN, _task_bytes, plan_tasks)
 from xct2kg.errors import InputError
 
 PAPER = (1421, 977, 977)  # issue 15: the 150,000-bead LS-proxy tube at d = 20
@@ -67,17 +68,22 @@ def test_plan_invariants(shape, d, chunk, limit):
     if chunk != "auto":  # a given slab thickness is kept
         assert p.chunk_slices == chunk
         assert all(c1 - c0 == chunk for c0, c1, _, _ in p.slabs[:-1])
-    # no candidate of the same kind that fits reads fewer voxels: a brute force over the
-    # z cores and tiles of the other choices
-    best = _reads(p, shape)
+    # no plan that fits has less work per unit of speed: a brute force over the z cores
+    # and tiles (every 7th size) and 1 or 2 tasks at once
+    def score(q, w):
+        work = _reads(q, shape) + TASK_COST_VOXELS * len(q.plan)
+        return work / (1 + TASKS_AT_ONCE_GAIN * (min(w, len(q.plan)) - 1))
+
+    best = score(p, p.workers)
     zs = [p.chunk_slices] if chunk != "auto" else sorted({-(-shape[0] // k)
                                                           for k in range(1, shape[0] + 1)})
-    budget = math.inf if limit is None else (limit - DETECT_SHARED_BYTES) / p.workers
+    room = math.inf if limit is None else limit - DETECT_SHARED_BYTES
     for cz in zs:
         for t in [None] + list(range(int(math.ceil(2 * d)), max(shape[1:]), 7)):
             q = plan_tasks(shape, d, cz, halo, t, None, tile_halo, cpus=1)
-            if q.task_bytes <= budget:
-                assert _reads(q, shape) >= best
+            for w in (1, 2):
+                if q.task_bytes <= room / w:
+                    assert score(q, w) >= best * (1 - 1e-12)
 
 
 def test_auto_without_limit_is_one_task():
@@ -85,13 +91,12 @@ def test_auto_without_limit_is_one_task():
     assert len(p.plan) == 1 and p.tile is None and p.chunk_slices == 97
 
 
-def test_paper_plan_reads_less_and_runs_two():
-    # the paper-size scan at the default 4 GiB: two tasks at once, within the limit, and
-    # under 0.7x the voxels of the earlier plan (80-slice slabs of 2 x 2 tiles of 631, the
-    # tile from 56 B/voxel: 2.18x the scan, one task at a time)
+def test_paper_plan_reads_less():
+    # the paper-size scan at the default 4 GiB, 2 CPUs: within the limit, and under 0.7x
+    # the voxels of the earlier plan (80-slice slabs of 2 x 2 tiles of 631, the tile from
+    # 56 B/voxel: 2.18x the scan, one task at a time)
     p = plan_tasks(PAPER, 20.0, "auto", 27, None, MEMORY_LIMIT, 37, cpus=2)
-    assert p.workers == 2 and p.tile is not None
-    assert DETECT_SHARED_BYTES + 2 * p.task_bytes <= MEMORY_LIMIT
+    assert DETECT_SHARED_BYTES + p.workers * p.task_bytes <= MEMORY_LIMIT
     ratio = _reads(p, PAPER) / math.prod(PAPER)
     old = plan_tasks(PAPER, 20.0, 80, 37, 631, None, cpus=1)
     old_ratio = _reads(old, PAPER) / math.prod(PAPER)

@@ -67,8 +67,8 @@ def add_common(p):
     p.add_argument("--chunk-slices", type=_chunk_slices, metavar="N|auto",
                    help="out-of-core: detect in z slabs of N slices (plus halos) scheduled by "
                         "dask, for stacks larger than memory (default: whole volume); auto: "
-                        "the slabs and tiles that read the fewest voxels within --memory-gib, "
-                        "as many at once as there are CPUs where they fit")
+                        "the slabs, tiles and tasks at once with the least work (voxels read, "
+                        "halos twice) within --memory-gib")
     p.add_argument("--tile", type=int, metavar="N",
                    help="with --chunk-slices: also cut each slab into N x N voxel tiles in y "
                         "and x (plus halos); default whole slabs unless one would need more "

@@ -2,7 +2,7 @@
 
 A volume too large for memory (a 2048^3 uint16 stack is 16 GiB; the detector needs about
 18 bytes per voxel, 4.5x the float32 volume) is cut into z slabs, and where the memory needs
-it y-x tiles of them (:func:`plan_tasks` chooses them to read the fewest voxels within the
+it y-x tiles of them (:func:`plan_tasks` chooses them for the least work within the
 memory limit). Each task reads its slab plus a halo of
 ``halo`` slices on both sides straight from the (memory-mapped) stack, runs
 :func:`xct2kg.detect.detect` on it with the grey levels measured once for the whole volume,
@@ -46,7 +46,8 @@ from .levels import normalise, validate_volume
 from .pipeline import FLAG_CUT, FLAG_OUTSIDE, Detection, detect, face_flags
 
 __all__ = ["detect_chunked", "plan_slabs", "plan_tasks", "TaskPlan", "DETECT_BYTES_PER_VOXEL",
-           "DETECT_FIXED_BYTES", "DETECT_SHARED_BYTES", "MEMORY_LIMIT"]
+           "DETECT_FIXED_BYTES", "DETECT_SHARED_BYTES", "MEMORY_LIMIT", "TASKS_AT_ONCE_GAIN",
+           "TASK_COST_VOXELS"]
 
 
 #: Working memory of :func:`~xct2kg.detect.detect` per voxel it reads, bytes, beyond
@@ -79,6 +80,11 @@ DETECT_SHARED_BYTES = 384 << 20
 #: so two at once gain at most 2 / 1.6 = 1.25x there; on small slabs threads took 0.55-0.70x
 #: the synchronous wall time (module notes).
 TASKS_AT_ONCE_GAIN = 0.2
+
+#: Fixed cost of a task in voxels read that cost as much, from the CPU time of ``detect``
+#: on the blocks of :data:`DETECT_BYTES_PER_VOXEL`: 9.0 CPU-s + 0.63 CPU-s per Mvoxel
+#: (least squares, 8-150 Mvoxel), i.e. about 14 Mvoxel a task.
+TASK_COST_VOXELS = 14_000_000
 
 #: Default memory budget of the chunked detection's tasks together (and what they load
 #: once, :data:`DETECT_SHARED_BYTES`), bytes.
@@ -172,9 +178,10 @@ def plan_tasks(shape, diameter: float, chunk_slices, halo: int, tile: int | None
                cpus: int | None = None) -> TaskPlan:
     """The tasks of :func:`detect_chunked`: z slabs, or y-x tiles of them.
 
-    Among the plans whose tasks fit the memory, the one that reads the fewest voxels (the
-    halos are read, and detected, twice or more) per unit of speed, ``w`` tasks at once
-    counting ``1 + TASKS_AT_ONCE_GAIN (w - 1)``:
+    Among the plans whose tasks fit the memory, the one with the least work -- the voxels
+    read (the halos are read, and detected, twice or more) plus :data:`TASK_COST_VOXELS` a
+    task -- per unit of speed, ``w`` tasks at once counting ``1 + TASKS_AT_ONCE_GAIN
+    (w - 1)``:
 
     - for ``w`` = ``cpus``, ..., 1 tasks at once, the candidates are every z core
       (``chunk_slices`` given: that one; ``"auto"``: each length that cuts the volume into
@@ -184,12 +191,13 @@ def plan_tasks(shape, diameter: float, chunk_slices, halo: int, tile: int | None
     - a candidate fits when its largest task's estimate (:func:`_task_bytes`:
       :data:`DETECT_FIXED_BYTES` + :data:`DETECT_BYTES_PER_VOXEL` and the block's own copy
       per voxel read) is at most ``(memory_limit - DETECT_SHARED_BYTES) / w``; each
-      ``w``'s best is its fit with the fewest voxels read in all (then the fewest tasks),
-      and the plan is the ``w`` whose best reads the fewest voxels per unit of speed;
+      ``w``'s best is its fit with the least work (then the fewest tasks), and the plan is
+      the ``w`` whose best has the least work per unit of speed;
     - nothing fits even alone: the candidate with the smallest estimate, one at a time.
 
     Threads overlap one task's serial stages with the other's (module notes), so two tasks
-    at once beat one of twice the size unless their extra halos cost more. The plan
+    at once beat one of twice the size unless their extra halos and fixed costs cost more
+    (at the paper's size they do: one task of 474 slices x 489^2 at a time). The plan
     depends on the volume, the diameter, these arguments and ``cpus`` only -- never on the
     scheduler, so every scheduler gives the same bits.
 
@@ -207,7 +215,7 @@ def plan_tasks(shape, diameter: float, chunk_slices, halo: int, tile: int | None
         the memory needs.
     memory_limit : float or None
         Bytes for all running tasks together and the process they share
-        (:data:`DETECT_SHARED_BYTES`); None: no limit (the fewest voxels read: one task for
+        (:data:`DETECT_SHARED_BYTES`); None: no limit (the least work: one task for
         ``"auto"``).
     tile_halo : int, optional
         The halo (every axis) when the slabs are tiled; default ``halo``.
@@ -273,15 +281,19 @@ def plan_tasks(shape, diameter: float, chunk_slices, halo: int, tile: int | None
             cands.append((zsum * area, nzs * nyx, _task_bytes(zmax, ymax, xmax), cz, t))
     best, workers, score = None, 1, math.inf
     limit = math.inf if memory_limit is None else float(memory_limit) - DETECT_SHARED_BYTES
+
+    def work(c):  # voxels read, and each task's fixed cost in voxels
+        return c[0] + TASK_COST_VOXELS * c[1]
+
     for w in range(cpus, 0, -1):
         fits = [c for c in cands if c[2] <= limit / w]
         if not fits:
             continue
-        pick = min(fits, key=lambda c: (c[0], c[1], c[4] is not None, -c[3]))
+        pick = min(fits, key=lambda c: (work(c), c[1], c[4] is not None, -c[3]))
         at_once = max(1, min(w, pick[1]))
-        # voxels read per unit of speed: more tasks at once only where they pay for the
-        # smaller tasks' extra halos
-        s = pick[0] / (1.0 + TASKS_AT_ONCE_GAIN * (at_once - 1))
+        # work per unit of speed: more tasks at once only where they pay for the smaller
+        # tasks' extra halos and fixed costs
+        s = work(pick) / (1.0 + TASKS_AT_ONCE_GAIN * (at_once - 1))
         if s < score:
             best, workers, score = pick, at_once, s
     if best is None:  # not even one task fits: the smallest, alone
@@ -524,17 +536,16 @@ def detect_chunked(source, diameter, *, chunk_slices: int | str | None = None,
         cropped about the axis to at most 256 x 256 voxels (and to fit ``memory_limit``).
     chunk_slices : int or "auto", optional
         Core slices per slab (kept as given); default about four diameters; ``"auto"``:
-        chosen with the tiles by :func:`plan_tasks` (the fewest voxels read within
-        ``memory_limit``, as many tasks at once as CPUs where they fit).
+        chosen with the tiles by :func:`plan_tasks` (the least work -- voxels read, halos
+        twice, and a fixed cost per task -- within ``memory_limit``).
     halo : int, optional
         Extra slices read on each side (and, with tiles, voxels in y and x); default
         ``ceil(d + 4 blur + 3)``, with tiles ``ceil(1.5 d + 4 blur + 3)`` (every axis).
     tile : int, optional
         Also cut each slab into tiles of ``tile`` x ``tile`` core voxels in y and x (each
         read with the halo): the memory of a task no longer grows with the cross-section.
-        Default: whole slabs or tiles, whichever reads the fewest voxels with tasks whose
-        estimated memory (:func:`plan_tasks`) fits ``memory_limit`` shared by as many
-        tasks at once as there are CPUs (fewer where even the smallest tasks need it).
+        Default: whole slabs or tiles, whichever has the least work with tasks whose
+        estimated memory (:func:`plan_tasks`) fits ``memory_limit``.
     memory_limit : float or None
         Bytes the detection tasks may use together (default :data:`MEMORY_LIMIT`, 4 GiB):
         sets the default tile and how many tasks the ``threads`` / ``processes``
