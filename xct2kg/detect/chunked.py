@@ -71,8 +71,9 @@ BLOCK_BYTES_PER_VOXEL = 2
 #: that ``memory_limit`` bounds the whole run's peak RSS): the interpreter and libraries
 #: (191 MiB after ``analyse``'s imports) and what the first task loads once, the numba
 #: kernels and FFT plans (measured as a fresh process's increase over one with them loaded:
-#: 98 MiB on 200^3 voxels, 95 MiB on 390^3), rounded up.
-DETECT_SHARED_BYTES = 384 << 20
+#: 98 MiB on 200^3 voxels, 95 MiB on 390^3): 289 MiB, rounded up with room for the mapped
+#: file pages of a block being copied (2 B a voxel of it, until released).
+DETECT_SHARED_BYTES = 512 << 20
 
 #: Speed gained by each further task running at once (threads scheduler), as a fraction
 #: of one task's: a conservative 0.2. The one-task runs keep 1.6 cores busy (the
