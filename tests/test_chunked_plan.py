@@ -18,6 +18,7 @@ from xct2kg.detect.chunked import (DETECT_BYTES_PER_VOXEL, DETECT_FIXED_BYTES,
                                    TASKS_AT_ONCE_GAIN, _task_bytes, plan_tasks)
 from xct2kg.errors import InputError
 
+KERNELS = 128 << 20  # numba kernels and FFT plans a fresh process loads (98 MiB measured)
 PAPER = (1421, 977, 977)  # issue 15: the 150,000-bead LS-proxy tube at d = 20
 
 
@@ -141,8 +142,8 @@ print(json.dumps({"shape": vol.shape, "increase": rss("VmHWM") - before, "n": le
 def test_memory_estimate_covers_a_measured_task(tmp_path):
     # a small d = 20 block in a fresh process (the numba kernels loaded during the
     # measurement, as in a run's first task): the peak RSS increase of detect() with the
-    # chunked path's arguments must not exceed the planner's estimate of a task plus what
-    # the first task loads once
+    # chunked path's arguments must not exceed the planner's estimate of a task plus the
+    # kernels the first task loads
     from synthetic.ls import lubachevsky_stillinger
     from synthetic.render import Imaging, plan_render, render
     from xct2kg.detect.levels import normalise
@@ -159,7 +160,8 @@ def test_memory_estimate_covers_a_measured_task(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     voxels = math.prod(res["shape"])
-    estimate = DETECT_SHARED_BYTES + DETECT_FIXED_BYTES + DETECT_BYTES_PER_VOXEL * voxels
+    # the kernels' part of DETECT_SHARED_BYTES (98 MiB measured), not the interpreter's
+    estimate = KERNELS + DETECT_FIXED_BYTES + DETECT_BYTES_PER_VOXEL * voxels
     print(f"\n{res['shape']} ({res['n']} grains): peak RSS increase "
           f"{res['increase'] / 2**20:.0f} MiB, estimate {estimate / 2**20:.0f} MiB")
     assert res["n"] > 50
