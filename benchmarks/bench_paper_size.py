@@ -44,6 +44,15 @@ Run::
     python benchmarks/bench_paper_size.py --paper               # 150,000 beads, ~1100x1100x1500
 
 Machines here are shared and noisy: wall times include the load; CPU seconds do not.
+
+Measured (2026-12-24, ``--paper``, the 2-core machine with every other job paused; the stack,
+1421 x 977 x 977 voxels = 1.36 Gvoxel, 2.5 GiB, rendered in 124 CPU-s / 156 s wall): 12 tasks
+of 474 slices x 489^2 voxels, one at a time; analyse 728 s wall (1.86 Mvoxel/s), 1256 CPU-s;
+peak RSS 3691 MiB (anonymous 3563, file pages 600); 150,000 of 150,000 found, 0 false, RMS
+0.00084 d, diameter 19.99988 voxels, k 14.769 (95 % CI 14.65-14.91) on 79,285 interior
+cells against 14.770 for the truth cells of the same beads (-0.003 %). Before the FFT plan
+cache was bounded (:data:`xct2kg.fft.PLAN_CACHE_BYTES`) the same run peaked at 6029 MiB
+(plans of every task shape were kept) in 825 s.
 """
 
 from __future__ import annotations

@@ -113,3 +113,22 @@ def test_concurrent_transforms_of_one_shape(backend):
             got = list(pool.map(roundtrip, arrays))
             for g, s in zip(got, serial):
                 np.testing.assert_array_equal(g, s)
+
+
+def test_plan_cache_is_bounded_in_bytes(monkeypatch):
+    """Plans of several shapes keep at most PLAN_CACHE_BYTES of buffers (plus the newest):
+    the out-of-core run's memory grew ~2 GB over its tasks when the cache held every shape."""
+    pytest.importorskip("pyfftw")
+    monkeypatch.setattr(fft, "_PLANS", {})
+    monkeypatch.setattr(fft, "PLAN_CACHE_BYTES", 3 * 4 * 16 ** 3)
+    rng = np.random.default_rng(0)
+    for n in (16, 18, 20, 24, 16, 32):
+        a = rng.random((n, n, n), dtype=np.float32)
+        back = fft.irfftn(fft.rfftn(a, backend="pyfftw"), a.shape, backend="pyfftw")
+        np.testing.assert_allclose(back, a, atol=1e-5)
+        sizes = [fft._plan_bytes(k) for k in fft._PLANS]
+        newest = fft._plan_bytes(next(reversed(fft._PLANS)))
+        assert sum(sizes) - newest <= fft.PLAN_CACHE_BYTES
+        assert sum(sizes) <= max(fft.PLAN_CACHE_BYTES, newest)
+    # the newest plan is kept even when it alone is over the budget
+    assert len(fft._PLANS) == 1 and next(iter(fft._PLANS))[0] == (32, 32, 32)

@@ -58,6 +58,11 @@ BACKENDS = ("scipy", "pyfftw")
 _LOCK = threading.Lock()          # guards _PLANS and planning (FFTW's planner is not reentrant)
 _CHOICE_LOCK = threading.Lock()   # guards the one-off measurement behind default_backend()
 _PLANS: dict = {}  # (shape, threads) -> (forward, inverse, lock held while using their buffers)
+# Bytes of plan buffers kept between uses. The newest plan is always kept; older ones are
+# dropped first so that the rest fit in this budget: one plan of a paper-size detection task
+# holds ~1.4 GB of buffers, and a cache of a few such shapes (edge tiles differ) grew the
+# out-of-core run's memory by ~2 GB over its tasks.
+PLAN_CACHE_BYTES = 256 << 20
 _DEFAULT: str | None = None
 
 
@@ -90,6 +95,12 @@ def fast_shape(shape) -> tuple[int, ...]:
 
 # --------------------------------------------------------------------------- pyfftw plans
 
+def _plan_bytes(key) -> int:
+    """Bytes of the float32 and complex64 buffers of the cached plan ``key``."""
+    shape = key[0]
+    return 4 * int(np.prod(shape)) + 8 * int(np.prod(shape[:-1])) * (shape[-1] // 2 + 1)
+
+
 def _plans(shape, threads):
     """(forward, inverse, lock) pyFFTW plans for a real float32 array of ``shape``.
 
@@ -102,6 +113,9 @@ def _plans(shape, threads):
         import pyfftw
 
         cshape = tuple(shape[:-1]) + (shape[-1] // 2 + 1,)
+        new_bytes = 4 * int(np.prod(shape)) + 8 * int(np.prod(cshape))
+        while _PLANS and new_bytes + sum(_plan_bytes(k) for k in _PLANS) > PLAN_CACHE_BYTES:
+            _PLANS.pop(next(iter(_PLANS)))  # oldest first; a thread using it keeps its own
         a = pyfftw.empty_aligned(shape, dtype="float32")
         c = pyfftw.empty_aligned(cshape, dtype="complex64")
         axes = tuple(range(len(shape)))
@@ -111,8 +125,6 @@ def _plans(shape, threads):
                           flags=("FFTW_ESTIMATE", "FFTW_DESTROY_INPUT"))
         inv = pyfftw.FFTW(c, a, axes=axes, direction="FFTW_BACKWARD", threads=threads,
                           flags=("FFTW_ESTIMATE", "FFTW_DESTROY_INPUT"))
-        if len(_PLANS) > 8:
-            _PLANS.pop(next(iter(_PLANS)))
         _PLANS[key] = (fwd, inv, threading.Lock())
         return _PLANS[key]
 
