@@ -140,13 +140,15 @@ def test_memory_limit_picks_tiles_and_workers():
                                                             4 << 30)
     assert tile is None and len(plan) == len(slabs) and workers == min(os.cpu_count(), 5)
     # the automatic diameter's probe: cropped about the axis to fit, whole when it fits
-    from xct2kg.detect.chunked import AUTO_BYTES_PER_VOXEL, _probe_window
+    from xct2kg.detect.chunked import AUTO_BYTES_PER_VOXEL, DETECT_SHARED_BYTES, _probe_window
 
     w = _probe_window((300, 1100, 1100), 4 << 30)
     assert [s.stop - s.start for s in w] == [128, 256, 256] and w[1].start == 422
     w = _probe_window((300, 1100, 1100), 1 << 30)
     n = np.prod([s.stop - s.start for s in w])
-    assert AUTO_BYTES_PER_VOXEL * n <= 1 << 30 and abs(w[1].start + w[1].stop - 1100) <= 1
+    assert AUTO_BYTES_PER_VOXEL * n + DETECT_SHARED_BYTES <= 1 << 30
+    assert AUTO_BYTES_PER_VOXEL * n + DETECT_SHARED_BYTES > 0.9 * (1 << 30)
+    assert abs(w[1].start + w[1].stop - 1100) <= 1
     assert _probe_window((100, 80, 80), 4 << 30)[1:] == (slice(0, 80), slice(0, 80))
 
 

@@ -106,15 +106,16 @@ PROBE_SIDE = 256
 
 def _probe_window(shape, memory_limit):
     """The sub-volume the automatic diameter is measured on: the middle 128 slices, cropped
-    about the axis in y and x (square) to :data:`PROBE_SIDE` and to fit ``memory_limit`` at
-    :data:`AUTO_BYTES_PER_VOXEL` (at least 64 voxels a side)."""
+    about the axis in y and x (square) to :data:`PROBE_SIDE` and to fit ``memory_limit``
+    less the process's share :data:`DETECT_SHARED_BYTES` at :data:`AUTO_BYTES_PER_VOXEL`
+    (at least 64 voxels a side)."""
     nz, ny, nx = shape
     mid = nz // 2
     z = slice(max(0, mid - 64), min(nz, mid + 64))
     side = PROBE_SIDE
     if memory_limit is not None:
-        side = min(side, int(math.sqrt(memory_limit
-                                       / (AUTO_BYTES_PER_VOXEL * (z.stop - z.start)))))
+        avail = max(float(memory_limit) - DETECT_SHARED_BYTES, 0.0)
+        side = min(side, int(math.sqrt(avail / (AUTO_BYTES_PER_VOXEL * (z.stop - z.start)))))
     side = max(side, 64)
     y0 = max(0, (ny - side) // 2)
     x0 = max(0, (nx - side) // 2)
