@@ -5,10 +5,13 @@ the ratio to freud (periodic, 2 threads, float32) measured in the same run, both
 and in CPU time (this process and its children: freud's threads, our slab processes), per
 cell. For the bounded (cylinder) cases a ``voro++ only`` row gives the floor: the bare
 tessellation call, without the input check and the boundary-reach flags. Machines here are
-noisy and shared, so only the ratios measured in one process mean anything, and on a loaded
-machine the CPU-time ratio is the one to read.
+noisy and shared, so only the ratios measured in one process mean anything: freud is timed
+again beside every row (freud, ours, freud, ours, ...; best of each), so that a change of
+load during the run moves both sides of a ratio. On a loaded machine the CPU-time ratio is
+the steadier one; the wall-time ratio is the one that shows the second thread at work
+(freud's, and ours for the boundary reach, which runs beside voro++).
 
-    python benchmarks/bench_voronoi.py [--sizes 10000 150000] [--repeat 2]
+    python benchmarks/bench_voronoi.py [--sizes 10000 150000] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -37,21 +40,29 @@ def _cpu():
     return own + ch.ru_utime + ch.ru_stime
 
 
-def best_of(fn, repeat):
-    """Best (wall, cpu) seconds of ``repeat`` calls."""
-    wall = cpu = np.inf
+def _timed(fn):
+    t, c = time.perf_counter(), _cpu()
+    fn()
+    return time.perf_counter() - t, _cpu() - c
+
+
+def best_of_pair(ref, fn, repeat):
+    """Best (wall, cpu) seconds of ``ref`` and of ``fn``, called alternately ``repeat``
+    times each (a pause after ``ref``: freud's TBB workers spin a while after it, and their
+    CPU time would count as ours)."""
+    best = np.full((2, 2), np.inf)
     for _ in range(repeat):
-        t, c = time.perf_counter(), _cpu()
-        fn()
-        wall = min(wall, time.perf_counter() - t)
-        cpu = min(cpu, _cpu() - c)
-    return wall, cpu
+        for row, f in enumerate((ref, fn)):
+            best[row] = np.minimum(best[row], _timed(f))
+            if row == 0:
+                time.sleep(1.0)
+    return tuple(best[0]), tuple(best[1])
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 150_000])
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     import freud
 
@@ -68,8 +79,8 @@ def main():
             v.compute((box, shifted))
             return np.asarray(v.volumes)
 
-        t_freud, c_freud = best_of(run_freud, args.repeat)
-        time.sleep(1.0)  # freud's TBB workers spin a while after it; their CPU time is ours
+        run_freud()    # warm-up (thread pool, caches)
+        time.sleep(1.0)
         rng = np.random.default_rng(1)
         radii = 0.5 * rng.lognormal(0, 0.05, n)
         periodic = Packing(pts, radii, PeriodicBox((L, L, L)), diameter=1.0)
@@ -84,8 +95,10 @@ def main():
                 rr = pk.radii if lag else None
                 runs.append((name + " voro++ only", lambda: tessellate(
                     pk.positions, rr, pk.domain.bounds(), (False,) * 3)))
+            fn = runs[0][1]
+            fn()           # warm-up (numba caches, the first-call thread start)
             for label, fn in runs:
-                t, c = best_of(fn, args.repeat)
+                (t_freud, c_freud), (t, c) = best_of_pair(run_freud, fn, args.repeat)
                 tf, cf = t_freud * pk.n / n, c_freud * pk.n / n   # freud, same cell count
                 print(f"{pk.n:>8} {label:<29} {t:7.2f} {pk.n / t:9.0f} {tf:8.2f} "
                       f"{t / tf:10.2f} {c:7.2f} {cf:9.2f} {c / cf:9.2f}", flush=True)

@@ -227,3 +227,42 @@ def test_few_beads_in_a_box_tile_the_box(n, laguerre):
                          laguerre=laguerre, margin=0.0, diameter=0.6)
     assert cells.volume.sum() == pytest.approx(216.0, rel=1e-9)  # DESIGN.md: 1e-9
     assert (cells.reason == "cell_reaches_boundary").sum() >= 1
+
+
+def test_threaded_reach_equals_the_sequential_path(random_sample):
+    # The default bounded path runs the whole reach pass as one GIL-free numba call on a
+    # thread beside voro++ (its own neighbour search instead of the k-d tree); it must give
+    # what the sequential path (k-d tree prefilter, then the cell rebuild) gives, to the bit.
+    from xct2kg._cell_kernels import boundary_reach
+    from xct2kg.voronoi import _bounded_cells, _bounded_serial
+
+    s = random_sample
+    v_seq, m_seq, _, _ = _bounded_cells(s.pts, s.rr, s.dom.bounds(), s.dom, exact=False)
+    v_thr, m_thr = _bounded_serial(s.pts, s.rr, s.dom)
+    assert np.array_equal(v_thr.view(np.int64), v_seq.view(np.int64))
+    assert np.array_equal(m_thr.view(np.int64), m_seq.view(np.int64))
+    # without nogil the thread would wait for voro++ and the pass would run after it
+    assert boundary_reach.targetoptions.get("nogil") is True
+
+
+@pytest.mark.parametrize("n,k", [(1, 1), (7, 12), (400, 4), (3000, 25)])
+def test_grid_knn_equals_kdtree(n, k):
+    # The reach pass's bucket-grid neighbour search: the same neighbours in the same order
+    # and the same distances (to the bit) as scipy's k-d tree, also for queries outside
+    # the points' bounding box and for k above the point count (padded with -1 / inf).
+    from scipy.spatial import cKDTree
+
+    from xct2kg._cell_kernels import knn
+    from xct2kg._close_pairs import _grid
+
+    rng = np.random.default_rng(n)
+    pts = rng.random((n, 3)) * [10.0, 4.0, 7.0]
+    queries = np.vstack([pts[: min(n, 50)], rng.uniform(-3.0, 13.0, (200, 3))])
+    glo, gside, gdims = _grid(pts, (2.0 * 280.0 / n) ** (1.0 / 3.0))
+    nj, nd2 = knn(pts, queries, k, glo, gside, gdims)
+    kk = min(k, n)
+    d, i = cKDTree(pts).query(queries, k=kk)
+    d, i = d.reshape(len(queries), kk), i.reshape(len(queries), kk)
+    np.testing.assert_array_equal(nj[:, :kk], i)
+    assert np.array_equal(np.sqrt(nd2[:, :kk]).view(np.int64), d.view(np.int64))
+    assert (nj[:, kk:] == -1).all() and np.isinf(nd2[:, kk:]).all()

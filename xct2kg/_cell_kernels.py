@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._close_pairs import _bucket
+from ._close_pairs import _bucket, _centre_outside_cell
 
 F_MAX = 128       # faces per cell
 V_MAX = 64        # vertices per face
@@ -575,3 +575,239 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
                         break
         out[c] = found
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _knn_one(sp, order, start, glo, gside, gdims, qx, qy, qz, k, bj, bd2):
+    """The ``k`` nearest points to ``(qx, qy, qz)`` by a bucket-grid ring search.
+
+    ``sp``, ``order``, ``start``: the points bucketed by :func:`xct2kg._close_pairs._bucket`
+    into the grid ``glo, gside, gdims``. Fills ``bj[:k]`` (point indices) and ``bd2[:k]``
+    (squared distances, ``dx*dx + dy*dy + dz*dz`` as :class:`scipy.spatial.cKDTree` sums
+    them) in ascending order of ``(d2, index)``; returns how many were found (``< k`` only
+    when there are fewer points). Rings of grid cells are searched outwards until no
+    unsearched cell can hold a point nearer than the ``k``-th.
+    """
+    cx = int(np.floor((qx - glo[0]) / gside[0]))
+    cy = int(np.floor((qy - glo[1]) / gside[1]))
+    cz = int(np.floor((qz - glo[2]) / gside[2]))
+    cx = min(max(cx, 0), gdims[0] - 1)
+    cy = min(max(cy, 0), gdims[1] - 1)
+    cz = min(max(cz, 0), gdims[2] - 1)
+    cnt = 0
+    r = 0
+    while True:
+        for ix in range(cx - r, cx + r + 1):
+            if ix < 0 or ix >= gdims[0]:
+                continue
+            ex = ix == cx - r or ix == cx + r
+            for iy in range(cy - r, cy + r + 1):
+                if iy < 0 or iy >= gdims[1]:
+                    continue
+                exy = ex or iy == cy - r or iy == cy + r
+                step = 1 if exy else 2 * r
+                if step == 0:
+                    step = 1
+                col = (ix * gdims[1] + iy) * gdims[2]
+                for iz in range(cz - r, cz + r + 1, step):
+                    if iz < 0 or iz >= gdims[2]:
+                        continue
+                    b = col + iz
+                    for p in range(start[b], start[b + 1]):
+                        dx = qx - sp[p, 0]
+                        dy = qy - sp[p, 1]
+                        dz = qz - sp[p, 2]
+                        d2 = dx * dx + dy * dy + dz * dz
+                        j = order[p]
+                        if cnt == k and (d2 > bd2[k - 1] or (d2 == bd2[k - 1]
+                                                            and j > bj[k - 1])):
+                            continue
+                        q = cnt if cnt < k else k - 1
+                        while q > 0 and (bd2[q - 1] > d2 or (bd2[q - 1] == d2
+                                                             and bj[q - 1] > j)):
+                            bd2[q] = bd2[q - 1]
+                            bj[q] = bj[q - 1]
+                            q -= 1
+                        bd2[q] = d2
+                        bj[q] = j
+                        if cnt < k:
+                            cnt += 1
+        # every point of an unsearched cell lies at least D from the query
+        D = np.inf
+        for a in range(3):
+            qa = qx if a == 0 else (qy if a == 1 else qz)
+            ca = cx if a == 0 else (cy if a == 1 else cz)
+            if ca - r - 1 >= 0:
+                D = min(D, qa - (glo[a] + (ca - r) * gside[a]))
+            if ca + r + 1 <= gdims[a] - 1:
+                D = min(D, glo[a] + (ca + r + 1) * gside[a] - qa)
+        if D == np.inf:
+            break
+        D -= 1e-9 * min(gside[0], gside[1], gside[2])   # round-off of the bucketing
+        if cnt == k and D > 0.0 and bd2[k - 1] < D * D:
+            break
+        r += 1
+    return cnt
+
+
+@njit(cache=True, error_model="numpy")
+def knn(points, queries, k, glo, gside, gdims):
+    """``k`` nearest ``points`` of each query: ``(index, squared distance)`` arrays.
+
+    The same neighbours, in the same order, as ``cKDTree(points).query(queries, k)`` for
+    distinct distances (ties: by index); missing ones (fewer than ``k`` points) are ``-1``
+    with distance ``inf``. ``glo, gside, gdims``: a grid from
+    :func:`xct2kg._close_pairs._grid` over ``points``.
+    """
+    _, start, order, sp = _bucket(points, glo, gside, gdims)
+    return _knn_sorted(sp, order, start, glo, gside, gdims, queries, k)
+
+
+@njit(cache=True, error_model="numpy")
+def _knn_sorted(sp, order, start, glo, gside, gdims, queries, k):
+    m = queries.shape[0]
+    nj = np.full((m, k), -1, np.int64)
+    nd2 = np.full((m, k), np.inf)
+    bj = np.empty(k, np.int64)
+    bd2 = np.empty(k)
+    for i in range(m):
+        cnt = _knn_one(sp, order, start, glo, gside, gdims, queries[i, 0], queries[i, 1],
+                       queries[i, 2], k, bj, bd2)
+        for t in range(cnt):
+            nj[i, t] = bj[t]
+            nd2[i, t] = bd2[t]
+    return nj, nd2
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def boundary_reach(points, radii, cdist, samples, kq, rho, slack, far_tol, glo, gside, gdims,
+                   olo, oc, odims, lo, hi, eps, dist_kind, dpar, tol, k0):
+    """Whether each cell reaches the domain boundary: the whole bounded-sample reach pass
+    of :mod:`xct2kg.voronoi` in one call that holds no GIL (it runs on a thread while voro++
+    computes the volumes).
+
+    The steps, each as :func:`xct2kg.voronoi._cannot_reach` and
+    :func:`xct2kg.voronoi._vertex_extents` describe them: the ``kq`` nearest centres of the
+    boundary ``samples`` (:func:`knn`), the empty-ball bound ``H`` and the certain "yes"
+    cells; the cells farther than ``max H + rho + far_tol`` from the boundary (``cdist``,
+    their centre distances) and those :func:`may_reach` rules out with ``slack`` are
+    settled "no" (Laguerre: except cells that may miss their own centre, found on the grid
+    ``olo, oc, odims``; ``odims[0] == 0``: none can); the rest are built by
+    :func:`cell_extents` from their ``k0`` nearest neighbours, then ``2 k0``, ... until
+    settled.
+
+    Returns
+    -------
+    mind : (n,) float64
+        As ``cell_extents`` returns it for built cells, ``0`` for certain "yes" cells and
+        ``cdist`` for cells ruled out: ``mind <= tol`` exactly where the cell reaches the
+        boundary.
+    built : (n,) int64
+        Per cell: 0 settled without building, else the neighbour count of the last build
+        (negative: still undecided with every other point as a neighbour).
+    """
+    n = points.shape[0]
+    lag = radii.shape[0] > 0
+    _, start, order, sp = _bucket(points, glo, gside, gdims)
+    # the boundary samples' nearest centres (the power-nearest first)
+    nn, d2 = _knn_sorted(sp, order, start, glo, gside, gdims, samples, kq)
+    ns = samples.shape[0]
+    H = np.empty(ns)
+    sure = np.zeros(n, np.bool_)
+    if not lag:
+        for s in range(ns):
+            H[s] = np.sqrt(d2[s, 0])
+            sure[nn[s, 0]] = True
+    else:
+        r2max = 0.0
+        for q in range(n):
+            if radii[q] ** 2 > r2max:
+                r2max = radii[q] ** 2
+        for s in range(ns):
+            b = 0
+            pmin = np.inf
+            for t in range(kq):
+                dist = np.sqrt(d2[s, t])
+                pw = dist ** 2 - radii[nn[s, t]] ** 2
+                if t == 0 or pw < pmin:
+                    pmin = pw
+                    b = t
+            first = nn[s, b]
+            nn[s, b] = nn[s, 0]
+            nn[s, 0] = first
+            H[s] = np.sqrt(pmin + r2max)
+            dl = np.sqrt(d2[s, kq - 1])
+            if pmin < dl ** 2 - r2max or kq == n:
+                sure[first] = True
+    F = -np.inf
+    for s in range(ns):
+        if H[s] > F:
+            F = H[s]
+    F += rho
+    far = np.empty(n, np.bool_)
+    ncand = 0
+    for i in range(n):
+        far[i] = cdist[i] > F + far_tol
+        if not far[i]:
+            ncand += 1
+    if ncand:
+        cand = np.empty(ncand, np.int64)
+        q = 0
+        for i in range(n):
+            if not far[i]:
+                cand[q] = i
+                q += 1
+        near = may_reach(points, radii, cand, samples, nn, H, slack)
+        for q in range(ncand):
+            if not near[q]:
+                far[cand[q]] = True
+    if lag and odims[0] > 0:
+        outside = _centre_outside_cell(points, radii, olo, oc, odims)
+        for i in range(n):
+            if outside[i]:
+                far[i] = False
+    mind = np.full(n, np.inf)
+    built = np.zeros(n, np.int64)
+    nb = 0
+    for i in range(n):
+        if far[i]:
+            mind[i] = cdist[i]
+        elif sure[i]:
+            mind[i] = 0.0
+        else:
+            nb += 1
+    todo = np.empty(nb, np.int64)
+    q = 0
+    for i in range(n):
+        if not (far[i] or sure[i]):
+            todo[q] = i
+            q += 1
+    k = k0
+    while todo.shape[0]:
+        kk = min(k + 1, n)
+        nbq, _ = _knn_sorted(sp, order, start, glo, gside, gdims, points[todo], kk)
+        extra = 1 if kk >= n else 0   # every other point is a neighbour: mark it exhaustive
+        nbr = np.full((todo.shape[0], kk - 1 + extra), -1, np.int64)
+        nbr[:, :kk - 1] = nbq[:, 1:]
+        md, _, _, status = cell_extents(points, radii, todo, cdist[todo], nbr, lo, hi, eps,
+                                        dist_kind, dpar, tol, False)
+        left = 0
+        for c in range(todo.shape[0]):
+            built[todo[c]] = kk - 1
+            if status[c] > 0:
+                mind[todo[c]] = md[c]
+            else:
+                left += 1
+        rest = np.empty(left, np.int64)
+        q = 0
+        for c in range(todo.shape[0]):
+            if status[c] <= 0:
+                rest[q] = todo[c]
+                q += 1
+        todo = rest
+        if kk >= n:
+            for c in range(todo.shape[0]):
+                built[todo[c]] = -1
+            break
+        k *= 2
+    return mind, built

@@ -6,21 +6,26 @@ boxes and power/Laguerre diagrams in one library), called through
 speed; its version pin and its equality test against the public ``pyvoro2.compute`` live
 with it) -- after our own input validation (:meth:`xct2kg.packing.Packing.check`).
 
-Bounded samples (box or cylinder) are tessellated inside the domain's bounding box with plain
-walls (voro++: volumes only); whether a cell reaches the boundary is decided from its
+Bounded samples (box or cylinder) are tessellated inside the domain's bounding box with
+plain walls (voro++: volumes only); whether a cell reaches the boundary is decided from its
 vertices, rebuilt in numba (:mod:`xct2kg._cell_kernels`) for the cells close enough to the
 boundary to possibly reach it -- the same planes, the same tolerance, and no Python vertex
-lists; a cell whose nearest boundary point is certainly in it is settled without building it,
-and one k-d tree serves the prefilter and the neighbour lists (the input check and the
-Laguerre test below search close pairs with a cell list, :mod:`xct2kg._close_pairs`). The
-prefilter samples the boundary: a sample's nearest centre certainly reaches it, and a cell
-whose centre is farther (in power distance) than the sample's nearest centre from every sample
-near it, by more than the sample spacing allows, certainly does not; only the rest are built
-(117,661 random points in a cylinder: 5,432 cells built instead of 26,154). A cell enters the
-statistics only if its bead is not a wall bead, its centre is at least ``margin`` (in bead
-diameters) from the domain boundary, and no vertex of its cell lies on or beyond the boundary
--- such interior cells are exactly the cells of the unbounded tessellation, whatever the
-walls. Every other cell keeps its (clipped) volume and a reason.
+lists; a cell whose nearest boundary point is certainly in it is settled without building
+it. The serial path runs this whole reach pass as one numba call that holds no GIL
+(:func:`xct2kg._cell_kernels.boundary_reach`, with its own bucket-grid neighbour search) on
+a second thread while voro++, which holds the GIL for its whole call, computes the volumes:
+the wall time is voro++'s alone (117,661 cells: reach pass 0.19 CPU-s beside voro++'s ~3).
+The slab processes (``workers > 1``) and the reference sequence :func:`_bounded_cells` use
+one k-d tree for the prefilter and the neighbour lists instead; both give the same flags, to
+the bit (``tests/test_voronoi.py``). The prefilter samples the boundary: a sample's nearest
+centre certainly reaches it, and a cell whose centre is farther (in power distance) than the
+sample's nearest centre from every sample near it, by more than the sample spacing allows,
+certainly does not; only the rest are built (117,661 random points in a cylinder: 5,432
+cells built instead of 26,154). A cell enters the statistics only if its bead is not a wall
+bead, its centre is at least ``margin`` (in bead diameters) from the domain boundary, and no
+vertex of its cell lies on or beyond the boundary -- such interior cells are exactly the
+cells of the unbounded tessellation, whatever the walls. Every other cell keeps its
+(clipped) volume and a reason.
 """
 
 from __future__ import annotations
@@ -49,6 +54,9 @@ _SAMPLE_K_VORONOI = 2
 
 #: Boundary sample spacing of the reach prefilter, in mean centre spacings.
 _SAMPLE_SPACING = 0.5
+
+#: Mean centres per grid cell of the reach pass's nearest-neighbour searches.
+_KNN_PER_CELL = 2.0
 
 @dataclass(frozen=True, eq=False)
 class CellVolumes:
@@ -108,7 +116,8 @@ def _kdtree(points):
 
 
 def _bounded_cells(points, radii, bounds, domain, exact=True):
-    """Cells of ``points`` in the walled box ``bounds``.
+    """Cells of ``points`` in the walled box ``bounds``, one step after the other (the slab
+    processes' path, and the reference that :func:`_bounded_serial` equals).
 
     Returns
     -------
@@ -298,15 +307,98 @@ def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24, tree=N
 
 def _bounded(points, radii, domain, d, workers):
     """Volumes and boundary distances of a bounded sample, serial or in z slabs."""
-    bounds = domain.bounds()
     if workers is None:
         workers = 1
     if workers > 1:
         out = _bounded_slabs(points, radii, domain, d, int(workers))
         if out is not None:
             return out
-    volume, mind, _, _ = _bounded_cells(points, radii, bounds, domain, exact=False)
-    return volume, mind
+    return _bounded_serial(points, radii, domain)
+
+
+def _reach_args(pts, rr, domain, bounds, tol):
+    """The arguments of :func:`xct2kg._cell_kernels.boundary_reach` (numpy set-up, under
+    the GIL): boundary samples, centre distances, the k-nearest-neighbour grid and the
+    domain, as :func:`_cannot_reach` and :func:`_vertex_extents` use them."""
+    from ._close_pairs import _grid
+
+    n = pts.shape[0]
+    lengths = [b[1] - b[0] for b in bounds]
+    vol = float(np.prod(lengths))
+    h = _SAMPLE_SPACING * (vol / max(n, 1)) ** (1.0 / 3.0)
+    samples = np.ascontiguousarray(_surface_samples(domain, h), dtype=np.float64)
+    kq = min(_SAMPLE_K_VORONOI if rr.size == 0 else _SAMPLE_K, n)
+    cdist = np.ascontiguousarray(domain.distance_to_boundary(pts), dtype=np.float64)
+    # ~2 centres per grid cell for the neighbour searches
+    glo, gside, gdims = _grid(pts, (_KNN_PER_CELL * vol / max(n, 1)) ** (1.0 / 3.0))
+    olo, oc, odims = np.zeros(3), np.ones(3), np.zeros(3, np.int64)
+    if rr.size and n >= 2:
+        # cells that may miss their own centre: |x_i - x_j| < sqrt(rmax^2 - rmin^2)
+        reach = float(np.sqrt(max(float(rr.max()) ** 2 - float(rr.min()) ** 2, 0.0)))
+        if reach > 0.0:
+            olo, oc, odims = _grid(pts, reach)
+    lo = np.array([b[0] for b in bounds], float)
+    hi = np.array([b[1] for b in bounds], float)
+    eps = 1e-12 * float(np.max(hi - lo))
+    if isinstance(domain, Cylinder):
+        kind, par = 1, np.array([*domain.center, domain.radius, domain.z_min, domain.z_max],
+                                float)
+    else:
+        kind, par = 0, np.array([*domain.lower, *domain.upper], float)
+    rho = h / np.sqrt(2.0)
+    return (pts, rr, cdist, samples, int(kq), float(rho), float(rho + 4.0 * tol),
+            float(4.0 * tol), glo, gside, gdims, olo, oc, odims, lo, hi, eps, kind, par,
+            float(tol), 24)
+
+
+def _bounded_serial(points, radii, domain):
+    """Volumes (voro++) and boundary distances (numba) of a bounded sample, at once.
+
+    voro++ holds the GIL for its whole call, so the reach pass
+    (:func:`xct2kg._cell_kernels.boundary_reach`, which holds none) runs on a second thread
+    meanwhile; it equals :func:`_bounded_cells` with ``exact=False`` (the same prefilter,
+    the same neighbours in the same order, the same cell kernel), volumes to the bit and
+    ``mind <= tol`` exactly.
+    """
+    import threading
+
+    from ._cell_kernels import boundary_reach
+
+    bounds = domain.bounds()
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
+          else np.empty(0))
+    tol = _REACH_TOL * max(b[1] - b[0] for b in bounds)
+    args = _reach_args(pts, rr, domain, bounds, tol)
+    # load (or compile) the kernel here: on the worker it would hold the GIL while voro++
+    # starts, and then wait for it
+    from numba import typeof
+
+    boundary_reach.compile(tuple(typeof(a) for a in args))
+    out = {}
+    entered = threading.Event()
+
+    def reach():
+        try:
+            entered.set()        # the GIL goes back to voro++ once the kernel is entered
+            out["reach"] = boundary_reach(*args)
+        except BaseException as exc:  # pragma: no cover - re-raised below
+            out["error"] = exc
+
+    worker = threading.Thread(target=reach, name="xct2kg-boundary-reach", daemon=True)
+    worker.start()
+    entered.wait()
+    try:
+        cells = tessellate(pts, radii, bounds, (False, False, False))
+    finally:
+        worker.join()
+    if "error" in out:  # pragma: no cover - a kernel failure
+        raise out["error"]
+    mind, built = out["reach"]
+    mind[~cells.present] = np.inf
+    if np.any(cells.present & (built < 0)):  # pragma: no cover - every point was a neighbour
+        raise RuntimeError("cell construction failed for bounded Voronoi cells")
+    return cells.volume, mind
 
 
 def _bounded_slabs(points, radii, domain, d, workers):
