@@ -224,3 +224,31 @@ def test_residual_over_noise_threads_same_bits(masked):
     b = K._model_kernel(*vol.shape, fit.centres, fit.radii.copy(), fit.s, fit.alive, 1, tab,
                         1.0 / K._TAB_STEP)
     assert np.array_equal(a, b)
+
+
+def test_residual_over_noise_uses_the_fits_point_spread():
+    """The quality ratio is that of the model the fit used (issue 12): on a volume made by
+    the anisotropic model itself plus white noise, the ratio with the fit's point spread is
+    1 (the residual is the noise everywhere; measured 1.01), with the Gaussian in its place
+    it reads the model difference as residual (measured 2.77 here, 2.24 against 1.13 on a
+    flux-1e4 rescan of small_d12); an isotropic point spread gives the Gaussian's bits."""
+    from types import SimpleNamespace
+
+    from xct2kg.detect.model import render_model
+    from xct2kg.detect.pipeline import _residual_over_noise
+    from xct2kg.detect.psf import PointSpread
+
+    rng = np.random.default_rng(4)
+    cen = np.array([[10.0 + 12 * i + rng.uniform(-1, 1), 16.0 + 12 * j, 16.0 + 12 * k]
+                    for i in range(3) for j in range(3) for k in range(3)])
+    psf = PointSpread.anisotropic(0.52)
+    s, R = 1.06, 5.0
+    vol = render_model((48, 48, 48), cen, R, s, psf=psf)
+    vol += rng.normal(0, 0.01, vol.shape).astype(np.float32)
+    fit = SimpleNamespace(centres=cen, radii=np.full(len(cen), R), s=s, void=0.0, grain=1.0,
+                          alive=np.ones(len(cen), bool))
+    right = _residual_over_noise(vol, fit, None, psf=psf)
+    wrong = _residual_over_noise(vol, fit, None)
+    assert right == pytest.approx(1.0, abs=0.05)  # 0.05: ~5 standard errors of the ratio
+    assert wrong > 1.5
+    assert _residual_over_noise(vol, fit, None, psf=PointSpread()) == wrong

@@ -638,7 +638,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         "converged": bool(fit.converged), "iterations": int(fit.n_iter),
         "fallbacks": list(fallbacks), "n_moving": int(fit.n_moving),
         "poor_fit_fraction": float(np.mean((flag & FLAG_POOR_FIT) != 0)),
-        "residual_over_noise": _residual_over_noise(norm, fit, excl),
+        "residual_over_noise": _residual_over_noise(norm, fit, excl, psf=psf_used),
         "diameter_std_model": 2.0 * fit.radius_std_model,
         "diameter_std_grains": 2.0 * fit.radius_std_grains,
         "diameter_std_jackknife": 2.0 * fit.radius_std_jackknife,
@@ -680,11 +680,14 @@ def _check_auto_diameter(d0, d_fit, d_gr, centres, radius_frozen):
                              "--diameter D")
 
 
-def _residual_over_noise(norm, fit, exclude, *, max_slices: int = 24):
+def _residual_over_noise(norm, fit, exclude, *, psf=None, max_slices: int = 24):
     """RMS fit residual over the RMS residual in grain cores (where the model is flat and
     only noise is left), on up to ``max_slices`` evenly spaced z slices (on numba's number
     of threads: each slice's sums are its own, added in slice order, so the same bits as
-    one thread)."""
+    one thread). ``psf`` is the fit's point spread (:class:`~.psf.PointSpread`; None: the
+    isotropic Gaussian): the residual is that of the model the fit used (with the Gaussian
+    in place of a fitted anisotropic spread, z/in-plane 0.52 on the CT scans, the ratio
+    read 2.24 instead of 1.13 on a flux-1e4 rescan of small_d12)."""
     import numba
 
     from ._kernels import _TAB_STEP, _model_serial, _table_for
@@ -693,6 +696,10 @@ def _residual_over_noise(norm, fit, exclude, *, max_slices: int = 24):
     zs = np.unique(np.linspace(0, nz - 1, min(nz, max_slices)).round().astype(int))
     alive = fit.alive
     radii = np.asarray(fit.radii, dtype=np.float64)
+    if psf is not None and psf.isotropic_gaussian:
+        psf = None
+    # a point spread's table once (a common radius: the stage refits with one)
+    tab_psf = None if psf is None else _table_for(radii[alive], float(fit.s), psf)
 
     def one_slice(z):
         near = np.abs(fit.centres[:, 0] - z) < fit.radii + 6 * fit.s
@@ -703,7 +710,8 @@ def _residual_over_noise(norm, fit, exclude, *, max_slices: int = 24):
         rad = radii[sel].copy()
         # = render_model((1,) + norm.shape[1:], cen, rad, fit.s)[0], the same bits
         S = _model_serial(1, norm.shape[1], norm.shape[2], cen, rad, float(fit.s),
-                          np.ones(len(cen), np.bool_), _table_for(rad, float(fit.s)),
+                          np.ones(len(cen), np.bool_),
+                          _table_for(rad, float(fit.s)) if tab_psf is None else tab_psf,
                           1.0 / _TAB_STEP)[0]
         e = norm[z] - (fit.void + (fit.grain - fit.void) * S)
         use = np.ones(e.shape, bool) if exclude is None else ~exclude[z]
