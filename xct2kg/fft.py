@@ -113,7 +113,7 @@ def _plans(shape, threads):
         import pyfftw
 
         cshape = tuple(shape[:-1]) + (shape[-1] // 2 + 1,)
-        new_bytes = 4 * int(np.prod(shape)) + 8 * int(np.prod(cshape))
+        new_bytes = _plan_bytes(key)
         while _PLANS and new_bytes + sum(_plan_bytes(k) for k in _PLANS) > PLAN_CACHE_BYTES:
             _PLANS.pop(next(iter(_PLANS)))  # oldest first; a thread using it keeps its own
         a = pyfftw.empty_aligned(shape, dtype="float32")
