@@ -126,6 +126,18 @@ class Fit:
     def __len__(self):
         return self.centres.shape[0]
 
+    def take(self, index) -> "Fit":
+        """The fit of the grains ``index`` (an integer or boolean index array): every
+        per-grain array indexed, the global parameters and the iteration record kept."""
+        from dataclasses import replace
+
+        per_grain = {name: getattr(self, name)[index] for name in (
+            "centres", "radii", "alive", "residual", "centre_std", "masked")}
+        if self.moving is not None:
+            per_grain["moving"] = self.moving[index]
+        out = replace(self, **per_grain)
+        return replace(out, n_moving=int(out.moving.sum()) if out.moving is not None else 0)
+
 
 def _step_ratio(step, prev):
     """Ratio ``rho`` of ``step`` to ``prev`` along ``prev`` and the cosine of their angle

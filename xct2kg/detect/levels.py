@@ -286,7 +286,8 @@ def _grow(mask, grow: int):
 
 
 def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
-                    min_fraction: float = 0.02, min_grains: float = 1.0, outside=None):
+                    min_fraction: float = 0.02, min_grains: float = 1.0, outside=None,
+                    model=None):
     """Voxels the sphere model cannot explain (a container wall or floor, debris).
 
     The residual of the fit, in units of the contrast, smoothed by a Gaussian of ``smooth``
@@ -300,6 +301,11 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         The fit whose model is subtracted.
     outside : (nz, ny, nx) bool, optional
         Outside the field of view: residual taken as 0 (the caller excludes it anyway).
+    model : (nz, ny, nx) float32, optional
+        The fit's sphere sum ``S`` of its live grains (levels 0 and 1), as
+        :func:`~xct2kg.detect.model.render_model` draws it: used instead of drawing the model
+        slab by slab (the same bits; the detector draws it once for this mask and for
+        :func:`level_field`).
     min_fraction : float
         At least this fraction of bad voxels: all of them are masked.
     min_grains : float
@@ -333,10 +339,14 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
     for z0 in range(0, nz, step):          # slab by slab: no full-volume temporaries
         z1 = min(nz, z0 + step)
         a0, a1 = max(0, z0 - halo), min(nz, z1 + halo)
-        near = (cen[:, 0] > a0 - rad - 6 * fit.s) & (cen[:, 0] < a1 + rad + 6 * fit.s)
-        shifted = cen[near] - np.array([a0, 0.0, 0.0])
-        r = render_model((a1 - a0,) + norm.shape[1:], shifted, rad[near], fit.s,
-                         levels=(fit.void, fit.grain))
+        if model is None:
+            near = (cen[:, 0] > a0 - rad - 6 * fit.s) & (cen[:, 0] < a1 + rad + 6 * fit.s)
+            shifted = cen[near] - np.array([a0, 0.0, 0.0])
+            r = render_model((a1 - a0,) + norm.shape[1:], shifted, rad[near], fit.s,
+                             levels=(fit.void, fit.grain))
+        else:  # render_model's levels, in its float32 operations
+            r = model[a0:a1] * np.float32(fit.grain - fit.void)
+            r += np.float32(fit.void)
         np.subtract(norm[a0:a1], r, out=r)
         r *= inv
         if outside is not None:

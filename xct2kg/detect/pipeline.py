@@ -453,11 +453,21 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         added = np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(new), bool)]
         rad0 = np.r_[fit.radii[keep], np.full(len(new), rmed)] if fit_radius else rmed
         prev = fit
-        # only refitted from (the final fit below reports): no quality pass
-        fit = refine(norm, cen, rad0, blur=psf_sigma(prev.s, 0.01), tol=tol,
-                     levels=(prev.void, prev.grain), levels_first=False, exclude=outside,
-                     max_moving=0.01, quality=False, **common)
-        log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
+        if len(new) == 0:
+            # nothing added: the coarse fit, less the dropped grains, draws the models of the
+            # unmodelled mask and the level drift, and the final fit converges from it (a
+            # refit here went unused but for its start: pour_d12 4 + 3 + 4 -> 4 + 5
+            # iterations, the centres' RMS error against the truth -0.1 %, the diameter
+            # error +0.097 -> +0.075 %; the same within 0.01 % of the RMS on the other CT
+            # scans, issue 15)
+            fit = prev.take(keep)
+            log("refit: skipped (no grain added)")
+        else:
+            # only refitted from (the final fit below reports): no quality pass
+            fit = refine(norm, cen, rad0, blur=psf_sigma(prev.s, 0.01), tol=tol,
+                         levels=(prev.void, prev.grain), levels_first=False, exclude=outside,
+                         max_moving=0.01, quality=False, **common)
+            log(f"refit: {fit.n_iter} iterations, converged={fit.converged}")
         if fit.diverged or not fit.alive.any():
             # the globals ran off (radius, blur and grain level trade against each other
             # under a point spread the model lacks, e.g. long in z): the fallback ladder
@@ -469,8 +479,13 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                          **common)
             log(f"refit (globals frozen): {fit.n_iter} iterations")
     excl = outside
+    # the fit's model, drawn once for the unmodelled mask, the beam hardening and the levels
+    # (without the latter two the mask draws it slab by slab: no full-volume model)
+    S = None
+    if (beam_hardening != "off" or level_drift) and fit.alive.any() and not fit.diverged:
+        S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
     # an unmodelled phase (container wall, floor): mask it out and refit
-    bad = unmodelled_mask(norm, fit, outside=outside) if mask_unmodelled and not \
+    bad = unmodelled_mask(norm, fit, outside=outside, model=S) if mask_unmodelled and not \
         fit.diverged else None
     if bad is not None and bad.any():
         info["masked_fraction"] = float(bad.mean())
@@ -479,19 +494,16 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
     flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
-    S = bh_corr = None
+    bh_corr = None
     if beam_hardening != "off" and fit.alive.any() and not fit.diverged:
         from .beamhardening import correct_beam_hardening
 
         t0b = time.perf_counter()
-        S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
         info["beam_hardening"], bh_corr = correct_beam_hardening(
             norm, S, fit, excl, outside, mode=beam_hardening,
             filt=fbp_filter, log=log, progress=progress)
         times["beam_hardening"] = time.perf_counter() - t0b
     if level_drift and fit.alive.any() and not fit.diverged:
-        if S is None:
-            S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
         field = level_field(norm, S, excl, suspect=bad, block=max(16.0, 4.0 * float(
             np.median(fit.radii[fit.alive]))))
         if field is not None:
