@@ -122,11 +122,14 @@ def test_quoted_centre_errors_on_an_ideal_render():
     assert abs(ratio - 1.0) < TOL_STD
 
 
-def test_quoted_centre_errors_on_a_ct_scan():
+def test_quoted_centre_errors_on_a_ct_scan(capsys):
     """Beam hardening, rings, Poisson, Hann FBP: quoted within 30 % of the measured errors,
-    where the white-noise errors are several times too small."""
+    where the white-noise errors are several times too small. The residual pass adds no
+    grain here, so the refit before the mask and levels is skipped (issue 15)."""
     vol, truth, _ = _tube_scan()
-    det = detect(vol, 10.0)
+    det = detect(vol, 10.0, progress=True)
+    log = capsys.readouterr().err
+    assert "residual pass: +0 grains" in log and "refit: skipped (no grain added)" in log
     err, q = _errors(det, truth, 10.0, 0.0)
     white = q / np.asarray(det.info["quality"]["centre_std"]["factor"])
     ratio = _rms(err) / _rms(q)

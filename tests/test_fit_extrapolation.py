@@ -91,3 +91,26 @@ def test_step_ratio():
     assert F._step_ratio(np.zeros(3), prev) == (0.0, 0.0)
     rho, cosv = F._step_ratio(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
     assert rho == 0.0 and cosv == 0.0
+
+
+def test_fit_take_indexes_every_per_grain_array():
+    """``Fit.take``: the per-grain arrays indexed, the globals and the record kept."""
+    from xct2kg.detect.fit import Fit
+
+    n = 6
+    rng = np.random.default_rng(3)
+    moving = np.array([True, False, True, False, False, True])
+    fit = Fit(centres=rng.normal(size=(n, 3)), radii=rng.uniform(4, 6, n), s=1.1, void=0.01,
+              grain=0.98, alive=np.array([True] * 5 + [False]), noise=0.1,
+              residual=rng.uniform(size=n), n_iter=7, converged=True, radius_std=0.01,
+              s_std=0.02, centre_std=rng.uniform(size=(n, 3)), masked=rng.uniform(size=n),
+              n_moving=3, moving=moving)
+    keep = np.array([True, True, False, True, False, True])
+    sub = fit.take(keep)
+    assert len(sub) == 4
+    for name in ("centres", "radii", "alive", "residual", "centre_std", "masked", "moving"):
+        np.testing.assert_array_equal(getattr(sub, name), getattr(fit, name)[keep])
+        assert not getattr(sub, name).flags.writeable
+    assert (sub.s, sub.void, sub.grain, sub.noise, sub.n_iter, sub.converged) == \
+        (fit.s, fit.void, fit.grain, fit.noise, fit.n_iter, fit.converged)
+    assert sub.n_moving == 2

@@ -117,6 +117,8 @@ class Fit:
     def __post_init__(self):
         for name in ("centres", "radii", "alive", "residual", "centre_std", "masked"):
             _frozen_array(getattr(self, name))
+        if self.moving is not None:
+            _frozen_array(self.moving)
 
     @property
     def blur(self) -> float:
