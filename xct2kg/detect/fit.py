@@ -415,14 +415,17 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     S = None
     active = alive.copy()
     adjacency = None
+    no_deriv = np.zeros_like(gmask)
     for it in range(1, max_iter + 1):
         tab = _table_for(rad, s, psf)
         if frozen:
             if S is None:
                 S = _model_kernel(n0, n1, n2, cen, rad, s, alive, nslab, tab, inv_step)
         else:
+            # the first iteration of ``levels_first`` needs no dP/dR, dP/ds (the levels alone;
+            # the model and the level sums are the same bits without them)
             S, gsum = _model_sums_kernel(img, cen, rad, s, alive, nslab, a, b, tab, inv_step,
-                                         gw, gmask)
+                                         gw, no_deriv if it == 1 and levels_first else gmask)
         # first iteration: the grey levels only (linear least squares, exact); the grain
         # normal equations would go unused
         first = it == 1 and levels_first
