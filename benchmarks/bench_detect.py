@@ -121,10 +121,18 @@ STAGES = [
     ("xct2kg.detect.noise", "_autocovariance_sums", "  residual autocorrelation"),
     ("xct2kg.detect.labels", "watershed_labels", "watershed labels"),
 ]
-#: calls of these stages after the first are the residual pass (correlation) and the
-#: refits (fit): labelled by call number
-_CALLS = {"correlate+peaks": ("correlate+peaks", "residual pass"),
-          "fit": ("fit: coarse", "fit: refit", "fit: final")}
+#: calls of these stages after the first are the residual pass (correlation): labelled by
+#: call number
+_CALLS = {"correlate+peaks": ("correlate+peaks", "residual pass")}
+
+
+def _fit_label(kw):
+    """The fit a ``refine`` call is, from its arguments: the coarse fit (``final=False``),
+    a refit only refitted from (``quality=False``: after the residual pass, when it adds
+    grains; the beam-hardening check) or a final fit."""
+    if kw.get("final", True) is False:
+        return "fit: coarse"
+    return "fit: refit" if kw.get("quality", True) is False else "fit: final"
 
 
 class StageTimer:
@@ -143,7 +151,8 @@ class StageTimer:
             n = self.calls.get(label, 0)
             self.calls[label] = n + 1
             names = _CALLS.get(label)
-            key = names[min(n, len(names) - 1)] if names else label
+            key = names[min(n, len(names) - 1)] if names else (
+                _fit_label(k) if label == "fit" else label)
             top = not label.startswith(" ")
             if top and self._depth:
                 key = "  " + key + " (in a stage)"
@@ -194,7 +203,8 @@ def stage_table(timer, nvox, cpu_total, wall_total, ref_cpu):
     rows = []
     order = [lab for _, _, lab in STAGES]
     keys = sorted(timer.cpu, key=lambda k: min(
-        [i for i, lab in enumerate(order) if lab == k or k in _CALLS.get(lab, ())] or [99]))
+        [i for i, lab in enumerate(order) if lab == k or k in _CALLS.get(lab, ())
+         or (lab == "fit" and k.startswith("fit: "))] or [99]))
     keys = [k for k in keys if not k.endswith("(in a stage)")] + \
         [k for k in keys if k.endswith("(in a stage)")]
     for k in keys + ["TOTAL"]:
