@@ -32,6 +32,12 @@ process, so a shared machine inflates it less than wall time) and prints per sta
 CPU-s, CPU-s per Mvoxel, Mvoxel per CPU-s (on 2 idle cores the wall-clock throughput of a
 well-threaded stage is about twice that) and the ratio to a reference measured in the same
 run: one forward + inverse real FFT of the volume (float32, CPU-s).
+
+Measured (issue 15, 2026-12-24, 2 cores, every other job paused, two runs each alternating
+with the tree before, 92710a4): pour_d12 (15.8 Mvoxel, 6392 grains) 6.84-7.77 s wall,
+12.38-12.74 CPU-s = 2.04-2.31 Mvoxel/s (before 7.75-8.21 s, 14.23-15.05 CPU-s: its refit
+after a residual pass that adds no grain is gone); the 192^3 cube 3.86-3.87 s, 7.03-7.05
+CPU-s = 1.83 Mvoxel/s (unchanged: its residual pass adds grains, so it refits).
 """
 
 from __future__ import annotations
