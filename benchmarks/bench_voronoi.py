@@ -3,8 +3,10 @@
 Prints cells/s for 10^4 and 1.5x10^5 cells, periodic and cylinder, plain and Laguerre, and
 the ratio to freud (periodic, 2 threads, float32) measured in the same run, both in wall time
 and in CPU time (this process and its children: freud's threads, our slab processes), per
-cell. For the bounded (cylinder) cases a ``voro++ only`` row gives the floor: the bare
-tessellation call, without the input check and the boundary-reach flags. Machines here are
+cell. For the bounded (cylinder) cases a ``workers=2`` row times the z-slab processes
+(``cell_volumes(..., workers=2)``, CPU time including the children's), and a ``voro++ only``
+row gives the floor: the bare tessellation call, without the input check and the
+boundary-reach flags. Machines here are
 noisy and shared, so only the ratios measured in one process mean anything: freud is timed
 again beside every row (freud, ours, freud, ours, ...; best of each), so that a change of
 load during the run moves both sides of a ratio. On a loaded machine the CPU-time ratio is
@@ -93,11 +95,12 @@ def main():
             runs = [(name, lambda: cell_volumes(pk, laguerre=lag))]
             if not pk.periodic:
                 rr = pk.radii if lag else None
+                runs.append((name + " workers=2", lambda: cell_volumes(pk, laguerre=lag,
+                                                                       workers=2)))
                 runs.append((name + " voro++ only", lambda: tessellate(
                     pk.positions, rr, pk.domain.bounds(), (False,) * 3)))
-            fn = runs[0][1]
-            fn()           # warm-up (numba caches, the first-call thread start)
             for label, fn in runs:
+                fn()       # warm-up (numba caches, the first-call thread start)
                 (t_freud, c_freud), (t, c) = best_of_pair(run_freud, fn, args.repeat)
                 tf, cf = t_freud * pk.n / n, c_freud * pk.n / n   # freud, same cell count
                 print(f"{pk.n:>8} {label:<29} {t:7.2f} {pk.n / t:9.0f} {tf:8.2f} "

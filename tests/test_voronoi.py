@@ -148,12 +148,35 @@ def test_parallel_slabs_equal_serial(reference, laguerre):
     inside = dom.distance_to_boundary(pos) > 0
     rng = np.random.default_rng(0)
     cut = Packing(pos[inside], 0.5 * rng.uniform(0.97, 1.0, inside.sum()), dom, diameter=1.0)
+    from xct2kg.voronoi import _bounded_slabs
+
     serial = cell_volumes(cut, laguerre=laguerre, workers=1)
     slabs = cell_volumes(cut, laguerre=laguerre, workers=2)
-    # voro++ cuts planes in a block-dependent order: ~1e-10 relative round-off in this
-    # near-jammed packing, inside the 1e-9 that DESIGN.md asks of volumes.
+    # voro++ cuts planes in a block-dependent order: up to 3.1e-10 relative round-off in
+    # this near-jammed packing (measured), inside the 1e-9 that DESIGN.md asks of volumes.
     np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-9, atol=0)
     assert np.array_equal(slabs.reason, serial.reason)
+    # the slabs did run: no fall-back to the serial path hides in the above
+    assert _bounded_slabs(cut.positions, cut.radii if laguerre else None, dom, 1.0, 2) \
+        is not None
+
+
+def _voro_vertex_extents(pts, rr, bounds, dom):
+    """Per cell, from voro++'s own vertex lists: the smallest distance of a vertex to
+    ``dom``'s boundary and the lowest and highest vertex z (``inf``/``-inf``: empty cell)."""
+    from xct2kg._voro_adapter import tessellate
+
+    ref = tessellate(pts, rr, bounds, (False,) * 3, with_vertices=True)
+    n = len(pts)
+    mind = np.full(n, np.inf)
+    zlo = np.full(n, np.inf)
+    zhi = np.full(n, -np.inf)
+    has = ref.block_counts > 0
+    ids, starts = ref.block_ids[has], ref.block_starts[has]
+    mind[ids] = np.minimum.reduceat(dom.distance_to_boundary(ref.vertices), starts)
+    zlo[ids] = np.minimum.reduceat(ref.vertices[:, 2], starts)
+    zhi[ids] = np.maximum.reduceat(ref.vertices[:, 2], starts)
+    return ref.volume, mind, zlo, zhi
 
 
 @pytest.fixture(scope="module", params=[("cylinder", False), ("cylinder", True),
@@ -162,8 +185,6 @@ def test_parallel_slabs_equal_serial(reference, laguerre):
 def random_sample(request):
     """Random points in a cylinder or a box (large empty regions: the hard case for the
     boundary reach) and which cells reach the boundary by voro++'s own vertex lists."""
-    from xct2kg._voro_adapter import tessellate
-
     domain_kind, laguerre = request.param
     rng = np.random.default_rng(7)
     L = 14.0
@@ -174,18 +195,17 @@ def random_sample(request):
     keep = dom.distance_to_boundary(pts) > 0
     pts, radii = pts[keep], radii[keep]
     rr = radii if laguerre else None
-    ref = tessellate(pts, rr, dom.bounds(), (False,) * 3, with_vertices=True)
-    vd = dom.distance_to_boundary(ref.vertices)
-    mind = np.full(len(pts), np.inf)
-    has = ref.block_counts > 0
-    mind[ref.block_ids[has]] = np.minimum.reduceat(vd, ref.block_starts[has])
+    volume, mind, _, _ = _voro_vertex_extents(pts, rr, dom.bounds(), dom)
     return SimpleNamespace(pts=pts, radii=radii, rr=rr, dom=dom, L=L, laguerre=laguerre,
-                           volume=ref.volume, reaches=mind <= 1e-9 * L)
+                           volume=volume, reaches=mind <= 1e-9 * L)
 
 
 def test_boundary_reach_equals_voro_vertex_lists(random_sample):
     # The numba cell rebuild (with its early decisions and the empty-ball prefilter) must flag
     # exactly the cells whose voro++ vertices reach the boundary, serial and in slabs.
+    from xct2kg._cell_kernels import boundary_reach
+    from xct2kg.voronoi import _bounded_slabs
+
     s = random_sample
     assert 0.2 < s.reaches.mean() < 0.8
     pk = Packing(s.pts, s.radii, s.dom, diameter=1.0)
@@ -193,6 +213,12 @@ def test_boundary_reach_equals_voro_vertex_lists(random_sample):
         cells = cell_volumes(pk, laguerre=s.laguerre, margin=0.0, workers=workers)
         np.testing.assert_array_equal(cells.reason == "cell_reaches_boundary", s.reaches)
         np.testing.assert_allclose(cells.volume, s.volume, rtol=1e-12, atol=0)
+    # ... and the slabs did run (no fall-back to the serial path hides in the above)
+    out = _bounded_slabs(s.pts, s.rr, s.dom, 1.0, 2)
+    assert out is not None
+    np.testing.assert_array_equal(np.isfinite(out[1]) & (out[1] <= 1e-9 * s.L), s.reaches)
+    # without nogil the reach thread would wait for voro++ and run after it
+    assert boundary_reach.targetoptions.get("nogil") is True
 
 
 #: Share of cells the sampled-boundary prefilter must settle on random points (measured
@@ -201,18 +227,104 @@ MIN_SETTLED = 0.7
 
 
 def test_reach_prefilter_is_sound_against_voro_vertex_lists(random_sample):
-    # The prefilter's "far" cells (certainly not reaching the boundary) and "sure" cells
-    # (certainly reaching it, from the boundary samples' nearest centres) are checked
-    # against the vertex lists of voro++ itself, and must settle most cells.
-    from scipy.spatial import cKDTree
-
-    from xct2kg.voronoi import _cannot_reach
+    # The cells the reach kernel settles without building one (the prefilter's certain "no"
+    # and "yes") are checked against the vertex lists of voro++ itself, and must be most.
+    from xct2kg._cell_kernels import boundary_reach
+    from xct2kg.voronoi import _kernel_domain, _reach_args, _reach_scales, _surface_samples
 
     s = random_sample
-    far, sure = _cannot_reach(s.pts, s.rr, s.dom, 1e-9 * s.L, cKDTree(s.pts))
-    assert not np.any(far & s.reaches)
-    assert not np.any(sure & ~s.reaches)
-    assert (far | sure).mean() >= MIN_SETTLED
+    pts = np.ascontiguousarray(s.pts)
+    rr = s.radii if s.laguerre else np.empty(0)
+    h, tol, eps = _reach_scales(s.dom.bounds(), len(pts))
+    mind, built = boundary_reach(*_reach_args(
+        pts, rr, s.dom.bounds(), *_kernel_domain(s.dom), _surface_samples(s.dom, h),
+        s.dom.distance_to_boundary(pts), h, tol, eps))
+    settled = built == 0
+    np.testing.assert_array_equal((mind <= tol)[settled], s.reaches[settled])
+    assert settled.mean() >= MIN_SETTLED
+    assert (settled & s.reaches).any() and (settled & ~s.reaches).any()
+
+
+def _slab_touch_by_voro(pts, rr, dom, job):
+    """Which core cells of one slab touch its artificial walls, by voro++'s vertex lists of
+    the slab's own tessellation (and its volumes and boundary distances)."""
+    take, core, blo, bhi = job
+    b = dom.bounds()
+    tol = 1e-9 * max(x1 - x0 for x0, x1 in b)
+    v, mind, zlo, zhi = _voro_vertex_extents(pts[take], None if rr is None else rr[take],
+                                             (b[0], b[1], (blo, bhi)), dom)
+    touch = ((blo > b[2][0]) & (zlo <= blo + tol)) | ((bhi < b[2][1]) & (zhi >= bhi - tol))
+    return v[core], mind[core], touch[core]
+
+
+def _hollow_sample(domain_kind):
+    """Random points with an empty region (radius 6.5, height 6.3) just below the middle z
+    cut: the cells above it span the halo and touch the upper slab's artificial wall, with
+    centres 4-6 from the domain's boundary (settled "no" for it without being built)."""
+    rng = np.random.default_rng(11)
+    L, H = 14.0, 24.0
+    pts = rng.random((4400, 3)) * [L, L, H]
+    radii = 0.5 * rng.lognormal(0, 0.1, len(pts))
+    dom = (Cylinder((L / 2, L / 2), L / 2, 0.0, H) if domain_kind == "cylinder"
+           else Box((0.0, 0.0, 0.0), (L, L, H)))
+    inside = dom.distance_to_boundary(pts) > 0
+    r = np.hypot(pts[:, 0] - L / 2, pts[:, 1] - L / 2)
+
+    def keep(c):
+        return inside & ~((r < 6.5) & (pts[:, 2] > c - 6.0) & (pts[:, 2] < c + 0.3))
+
+    a, b = H / 2 - 4.0, H / 2 + 4.0     # the hole's top just above the median z (the cut)
+    for _ in range(40):
+        c = 0.5 * (a + b)
+        a, b = (c, b) if np.median(pts[keep(c), 2]) > c else (a, c)
+    return pts[keep(a)], radii[keep(a)], dom
+
+
+@pytest.mark.parametrize("laguerre", [False, True])
+@pytest.mark.parametrize("case", ["random-cylinder", "random-box", "hollow-cylinder",
+                                  "hollow-box"])
+def test_slab_wall_touch_equals_voro_vertex_lists(case, laguerre):
+    # The slab processes refuse (fall back to the serial path) when a core cell touches an
+    # artificial slab wall, where the wall would clip it. Which core cells do is asked of
+    # the reach kernel (the walls as the boundary, also for core cells that the boundary
+    # question settles unbuilt); it must be exactly what voro++'s vertex lists of the slab
+    # say, and so must the slab's volumes and boundary flags.
+    from xct2kg.voronoi import _bounded_slabs, _slab_cells, _slab_jobs
+
+    kind, domain_kind = case.split("-")
+    if kind == "random":
+        rng = np.random.default_rng(7)
+        pts = rng.random((2600, 3)) * 14.0
+        radii = 0.5 * rng.lognormal(0, 0.1, len(pts))
+        dom = (Cylinder((7.0, 7.0), 7.0, 0.0, 14.0) if domain_kind == "cylinder"
+               else Box((0.0, 0.0, 0.0), (14.0, 14.0, 14.0)))
+        keep = dom.distance_to_boundary(pts) > 0
+        pts, radii = pts[keep], radii[keep]
+    else:
+        pts, radii, dom = _hollow_sample(domain_kind)
+    rr = radii if laguerre else None
+    tol = 1e-9 * max(x1 - x0 for x0, x1 in dom.bounds())
+    jobs = _slab_jobs(pts, dom, 1.0, 2)
+    n_touch = n_far_touch = 0
+    for job in jobs:
+        v, md, touch = _slab_cells(pts[job[0]], None if rr is None else rr[job[0]], dom,
+                                   job[2], job[3], job[1])
+        v_ref, md_ref, touch_ref = _slab_touch_by_voro(pts, rr, dom, job)
+        np.testing.assert_array_equal(touch, touch_ref)
+        np.testing.assert_array_equal(md <= tol, md_ref <= tol)
+        np.testing.assert_allclose(v, v_ref, rtol=1e-12, atol=0)
+        n_touch += touch.sum()
+        # touching cells whose centre is far from the domain boundary
+        n_far_touch += (touch & (dom.distance_to_boundary(pts[job[0]][job[1]]) > 4.0)).sum()
+    assert (n_touch == 0) == (kind == "random")
+    assert (n_far_touch >= 3) == (kind == "hollow")
+    # refused slabs fall back to the serial path
+    assert (_bounded_slabs(pts, rr, dom, 1.0, 2) is None) == (kind == "hollow")
+    pk = Packing(pts, radii, dom, diameter=1.0)
+    serial = cell_volumes(pk, laguerre=laguerre, workers=1)
+    slabs = cell_volumes(pk, laguerre=laguerre, workers=2)
+    np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-12, atol=0)
+    assert np.array_equal(slabs.reason, serial.reason)
 
 
 @pytest.mark.parametrize("laguerre", [False, True])
@@ -227,22 +339,6 @@ def test_few_beads_in_a_box_tile_the_box(n, laguerre):
                          laguerre=laguerre, margin=0.0, diameter=0.6)
     assert cells.volume.sum() == pytest.approx(216.0, rel=1e-9)  # DESIGN.md: 1e-9
     assert (cells.reason == "cell_reaches_boundary").sum() >= 1
-
-
-def test_threaded_reach_equals_the_sequential_path(random_sample):
-    # The default bounded path runs the whole reach pass as one GIL-free numba call on a
-    # thread beside voro++ (its own neighbour search instead of the k-d tree); it must give
-    # what the sequential path (k-d tree prefilter, then the cell rebuild) gives, to the bit.
-    from xct2kg._cell_kernels import boundary_reach
-    from xct2kg.voronoi import _bounded_cells, _bounded_serial
-
-    s = random_sample
-    v_seq, m_seq, _, _ = _bounded_cells(s.pts, s.rr, s.dom.bounds(), s.dom, exact=False)
-    v_thr, m_thr = _bounded_serial(s.pts, s.rr, s.dom)
-    assert np.array_equal(v_thr.view(np.int64), v_seq.view(np.int64))
-    assert np.array_equal(m_thr.view(np.int64), m_seq.view(np.int64))
-    # without nogil the thread would wait for voro++ and the pass would run after it
-    assert boundary_reach.targetoptions.get("nogil") is True
 
 
 @pytest.mark.parametrize("n,k", [(1, 1), (7, 12), (400, 4), (3000, 25)])

@@ -1,8 +1,9 @@
 """Numba kernels: the vertices of single Voronoi / Laguerre cells, by plane clipping.
 
-Used by :mod:`xct2kg.voronoi` for bounded samples, where only the cells' vertex extents are
-needed (does a cell reach the domain boundary, how low and high does it go) and voro++'s
-vertex output -- Python lists of lists -- costs more than the whole tessellation.
+Used by :mod:`xct2kg.voronoi` for bounded samples, where of the cells' vertices only one
+answer is needed (does the cell reach the domain boundary, or a z slab's artificial wall)
+and voro++'s vertex output -- Python lists of lists -- costs more than the whole
+tessellation.
 
 Cell ``i`` starts as the walled box and is cut, neighbour after neighbour in order of
 distance, by the bisector (Voronoi) or radical (Laguerre) plane, exactly the half-spaces
@@ -10,7 +11,7 @@ voro++ cuts with; it stops once no further neighbour can cut (the next plane lie
 farthest vertex). The polyhedron is kept as a list of face polygons (Sutherland-Hodgman per
 face; the new face is the cut points ordered by angle). A cell whose neighbour list runs out
 before the stop criterion holds, or which overflows the fixed buffers, is reported as
-undecided (``count = -1``); the caller gives it more neighbours.
+undecided (``status = -1``); the caller gives it more neighbours.
 
 Coordinates are relative to the cell's own centre for precision; outputs are absolute.
 """
@@ -290,8 +291,9 @@ def _nearest_boundary_point(x, y, z, dist_kind, dpar):
 
 
 @njit(cache=True, error_model="numpy")
-def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar, tol, exact):
-    """Smallest boundary distance and z range of the vertices of the listed cells.
+def cell_reach(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar, tol):
+    """Whether the listed cells reach the domain boundary: each is cut only until the
+    answer is certain.
 
     Parameters
     ----------
@@ -309,23 +311,22 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
     eps : float
         Absolute tolerance of the plane tests (relative coordinates).
     dist_kind : int
-        0: box ``dpar = (x0, y0, z0, x1, y1, z1)``; 1: cylinder ``dpar = (cx, cy, R, z0, z1)``.
+        0: box ``dpar = (x0, y0, z0, x1, y1, z1)`` (sides may be infinite); 1: cylinder
+        ``dpar = (cx, cy, R, z0, z1)``.
     tol : float
         A cell *reaches* the boundary when a vertex lies at distance ``<= tol`` or beyond.
-    exact : bool
-        Build every cell completely. If False, stop as soon as the answer to "does the cell
-        reach the boundary" is certain: no vertex of the partly cut cell (a superset of the
-        cell) is within ``tol`` (no; checked after each cut with the ball of the farthest
-        vertex, ``cdist - R > tol``, and at the end vertex by vertex), or a point on or
-        beyond the boundary is certainly in the cell (yes: the boundary point nearest to the
-        centre, tested before the cell is built, or a vertex within ``tol``; no point
-        beyond the last neighbour can be nearer to it in power distance).
+        The cell is settled as soon as that is certain: no vertex of the partly cut cell (a
+        superset of the cell) is within ``tol`` (no; checked after each cut with the ball of
+        the farthest vertex, ``cdist - R > tol``, and at the end vertex by vertex), or a
+        point on or beyond the boundary is certainly in the cell (yes: the boundary point
+        nearest to the centre, tested before the cell is built, or a vertex within ``tol``;
+        no point beyond the last neighbour can be nearer to it in power distance).
 
     Returns
     -------
-    mind, zlo, zhi : (m,) float64
-        Of the cell's vertices (``mind``: distance to the domain boundary, negative outside).
-        For cells settled early only ``mind <= tol`` is meaningful.
+    mind : (m,) float64
+        The smallest boundary distance (negative outside) of the vertices of the cell, or
+        of the superset it was settled with: only ``mind <= tol`` is meaningful.
     status : (m,) int64
         1 built completely, 2 settled early, -1 undecided (more neighbours needed or a
         buffer overflowed).
@@ -334,8 +335,6 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
     k = nbr.shape[1]
     lag = radii.shape[0] > 0
     mind = np.full(m, np.inf)
-    zlo = np.full(m, np.inf)
-    zhi = np.full(m, -np.inf)
     status = np.zeros(m, np.int64)
     fv = np.empty((F_MAX, V_MAX, 3))
     fc = np.empty(F_MAX, np.int64)
@@ -362,24 +361,23 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
         rhi[0] = hi[0] - xi
         rhi[1] = hi[1] - yi
         rhi[2] = hi[2] - zi
-        if not exact:
-            # certain "yes" without building the cell: the boundary point nearest to the
-            # centre is in the cell (no listed seed nearer to it in power distance, and no
-            # later one can be). A convex cell holding a point of the convex domain's
-            # boundary has a vertex on or beyond it.
-            ux, uy, uz = _nearest_boundary_point(xi, yi, zi, dist_kind, dpar)
-            pi_ = (ux - xi) ** 2 + (uy - yi) ** 2 + (uz - zi) ** 2 - ri2
-            hit = _may_hold(points, radii, lag, nbr[c], i, xi, yi, zi, ux, uy, uz, pi_, 0.0)
-            if hit and nbr[c, k - 1] >= 0:
-                j = nbr[c, k - 1]
-                dk = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
-                             + (points[j, 2] - zi) ** 2)
-                du = max(cdist[c], 0.0)
-                hit = dk > du and (dk - du) ** 2 - rmax2 > pi_
-            if hit:
-                status[c] = 2
-                mind[c] = min(cdist[c], 0.0)
-                continue
+        # certain "yes" without building the cell: the boundary point nearest to the
+        # centre is in the cell (no listed seed nearer to it in power distance, and no
+        # later one can be). A convex cell holding a point of the convex domain's
+        # boundary has a vertex on or beyond it.
+        ux, uy, uz = _nearest_boundary_point(xi, yi, zi, dist_kind, dpar)
+        pi_ = (ux - xi) ** 2 + (uy - yi) ** 2 + (uz - zi) ** 2 - ri2
+        hit = _may_hold(points, radii, lag, nbr[c], i, xi, yi, zi, ux, uy, uz, pi_, 0.0)
+        if hit and nbr[c, k - 1] >= 0:
+            j = nbr[c, k - 1]
+            dk = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
+                         + (points[j, 2] - zi) ** 2)
+            du = max(cdist[c], 0.0)
+            hit = dk > du and (dk - du) ** 2 - rmax2 > pi_
+        if hit:
+            status[c] = 2
+            mind[c] = min(cdist[c], 0.0)
+            continue
         nf = _box_faces(rlo, rhi, fv, fc)
         _face_r2(fv, fc, fr2, nf)
         R2 = _farthest2(fr2, nf)
@@ -417,7 +415,7 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
             R2 = _farthest2(fr2, nf)
             if nf == 0:
                 break
-            if not exact and cdist[c] - np.sqrt(R2) > tol:
+            if cdist[c] - np.sqrt(R2) > tol:
                 settled = True       # every vertex of a superset of the cell is inside
                 break
         if not ok:
@@ -428,9 +426,6 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
             mind[c] = cdist[c] - np.sqrt(R2)
             continue
         complete = done or nbr[c, k - 1] < 0
-        if exact and not complete:
-            status[c] = -1
-            continue
         # all later neighbours lie at least dk from the centre
         dk = 0.0
         if not complete:
@@ -438,8 +433,6 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
             dk = np.sqrt((points[j, 0] - xi) ** 2 + (points[j, 1] - yi) ** 2
                          + (points[j, 2] - zi) ** 2)
         md = np.inf
-        z0 = np.inf
-        z1 = -np.inf
         witness = False
         for f in range(nf):
             for e in range(fc[f]):
@@ -449,10 +442,6 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
                 dv = _boundary_distance(x, y, z, dist_kind, dpar)
                 if dv < md:
                     md = dv
-                if z < z0:
-                    z0 = z
-                if z > z1:
-                    z1 = z
                 if not complete and dv <= tol and not witness:
                     # is this vertex certainly in the cell? any later seed j has
                     # |u - x_j| >= dk - |u|, so power >= (dk - |u|)^2 - rmax^2
@@ -469,9 +458,7 @@ def cell_extents(points, radii, cells, cdist, nbr, lo, hi, eps, dist_kind, dpar,
             status[c] = -1
             continue
         mind[c] = md
-        zlo[c] = z0
-        zhi[c] = z1
-    return mind, zlo, zhi, status
+    return mind, status
 
 
 @njit(cache=True, error_model="numpy")
@@ -486,8 +473,8 @@ def may_reach(points, radii, cand, samples, snn, hs, rho):
     ``j = snn[s, t]`` other than ``i`` (if ``i`` is the nearest, ``snn[s, 0]``, the sample
     is in the cell). Only samples with
     ``|x_i - u_s| <= hs[s] + 2 rho`` can pass (``hs`` bounds the empty-ball reach at the
-    sample, see :func:`xct2kg.voronoi._cannot_reach`); they are found through a bucket grid
-    of side ``max(hs) + 2 rho``.
+    sample, see :func:`boundary_reach`); they are found through a bucket grid of side
+    ``max(hs) + 2 rho``.
 
     Parameters
     ----------
@@ -684,22 +671,35 @@ def boundary_reach(points, radii, cdist, samples, kq, rho, slack, far_tol, glo, 
                    olo, oc, odims, lo, hi, eps, dist_kind, dpar, tol, k0):
     """Whether each cell reaches the domain boundary: the whole bounded-sample reach pass
     of :mod:`xct2kg.voronoi` in one call that holds no GIL (it runs on a thread while voro++
-    computes the volumes).
+    computes the volumes). The one implementation: the serial path asks it of the domain's
+    boundary, each z slab of the parallel path of the boundary within the slab and of its
+    artificial walls.
 
-    The steps, each as :func:`xct2kg.voronoi._cannot_reach` and
-    :func:`xct2kg.voronoi._vertex_extents` describe them: the ``kq`` nearest centres of the
-    boundary ``samples`` (:func:`knn`), the empty-ball bound ``H`` and the certain "yes"
-    cells; the cells farther than ``max H + rho + far_tol`` from the boundary (``cdist``,
-    their centre distances) and those :func:`may_reach` rules out with ``slack`` are
-    settled "no" (Laguerre: except cells that may miss their own centre, found on the grid
-    ``olo, oc, odims``; ``odims[0] == 0``: none can); the rest are built by
-    :func:`cell_extents` from their ``k0`` nearest neighbours, then ``2 k0``, ... until
-    settled.
+    The steps: the ``kq`` nearest centres of the boundary ``samples`` (:func:`knn`; every
+    boundary point within ``rho`` of a sample), the power-nearest of them first. That one
+    holds the sample (it is the nearest of all where no later centre can beat it: power
+    ``>= dist_kq^2 - rmax^2``), a point of the boundary, so a convex cell in a convex domain
+    has a vertex on or beyond it: certain "yes". A cell that reaches the boundary and holds
+    its own centre contains a boundary point ``u``, so ``cdist_i <= |u - x_i| <= H(u)`` with
+    ``H(u) = min_j sqrt(|u - x_j|^2 - r_j^2 + rmax^2)`` (``r = 0`` for Voronoi cells: the
+    distance to the nearest centre). ``H`` is 1-Lipschitz, so its largest value over the
+    samples plus ``rho`` bounds it on the whole boundary; any ``j`` (here the sample's
+    power-nearest listed centre) bounds ``H`` from above. The cells farther than
+    ``max H + rho + far_tol`` from the boundary (``cdist``, their centre distances; ``inf``
+    for a cell whose answer is not needed) are settled "no", and so are those that
+    :func:`may_reach` rules out sample by sample with ``slack`` (a point of the cell within
+    ``tol`` of the boundary lies within ``rho + tol`` of a sample). A Laguerre cell may miss
+    its own centre (``|x_i - x_j|^2 < r_j^2 - r_i^2`` for some ``j``, found on the grid
+    ``olo, oc, odims``; ``odims[0] == 0``: none can): such cells are never ruled out. The
+    rest are built by :func:`cell_reach` from their ``k0`` nearest neighbours, then
+    ``2 k0``, ... until settled. At 117,661 random points in a cylinder, of the 26,154
+    cells within the global bound (11,814 of which reach the boundary) 5,432 are left to
+    build (Laguerre: 6,469 of 27,957).
 
     Returns
     -------
     mind : (n,) float64
-        As ``cell_extents`` returns it for built cells, ``0`` for certain "yes" cells and
+        As ``cell_reach`` returns it for built cells, ``0`` for certain "yes" cells and
         ``cdist`` for cells ruled out: ``mind <= tol`` exactly where the cell reaches the
         boundary.
     built : (n,) int64
@@ -789,8 +789,8 @@ def boundary_reach(points, radii, cdist, samples, kq, rho, slack, far_tol, glo, 
         extra = 1 if kk >= n else 0   # every other point is a neighbour: mark it exhaustive
         nbr = np.full((todo.shape[0], kk - 1 + extra), -1, np.int64)
         nbr[:, :kk - 1] = nbq[:, 1:]
-        md, _, _, status = cell_extents(points, radii, todo, cdist[todo], nbr, lo, hi, eps,
-                                        dist_kind, dpar, tol, False)
+        md, status = cell_reach(points, radii, todo, cdist[todo], nbr, lo, hi, eps, dist_kind,
+                                dpar, tol)
         left = 0
         for c in range(todo.shape[0]):
             built[todo[c]] = kk - 1

@@ -11,17 +11,18 @@ plain walls (voro++: volumes only); whether a cell reaches the boundary is decid
 vertices, rebuilt in numba (:mod:`xct2kg._cell_kernels`) for the cells close enough to the
 boundary to possibly reach it -- the same planes, the same tolerance, and no Python vertex
 lists; a cell whose nearest boundary point is certainly in it is settled without building
-it. The serial path runs this whole reach pass as one numba call that holds no GIL
-(:func:`xct2kg._cell_kernels.boundary_reach`, with its own bucket-grid neighbour search) on
-a second thread while voro++, which holds the GIL for its whole call, computes the volumes:
-the wall time is voro++'s alone (117,661 cells: reach pass 0.19 CPU-s beside voro++'s ~3).
-The slab processes (``workers > 1``) and the reference sequence :func:`_bounded_cells` use
-one k-d tree for the prefilter and the neighbour lists instead; both give the same flags, to
-the bit (``tests/test_voronoi.py``). The prefilter samples the boundary: a sample's nearest
-centre certainly reaches it, and a cell whose centre is farther (in power distance) than the
-sample's nearest centre from every sample near it, by more than the sample spacing allows,
-certainly does not; only the rest are built (117,661 random points in a cylinder: 5,432
-cells built instead of 26,154). A cell enters the statistics only if its bead is not a wall
+it. This whole reach pass is one numba call that holds no GIL
+(:func:`xct2kg._cell_kernels.boundary_reach`, with its own bucket-grid neighbour search),
+run on a second thread while voro++, which holds the GIL for its whole call, computes the
+volumes: the wall time is voro++'s alone (117,661 cells: reach pass 0.19 CPU-s beside
+voro++'s ~3). The slab processes (``workers > 1``) run the same call beside their own voro++,
+twice: for the domain's boundary within the slab, and for the slab's artificial walls (a
+core cell touching one would be clipped by it: the slabs are then refused and the serial
+path runs). The prefilter samples the boundary: a sample's nearest centre certainly reaches
+it, and a cell whose centre is farther (in power distance) than the sample's nearest centre
+from every sample near it, by more than the sample spacing allows, certainly does not; only
+the rest are built (117,661 random points in a cylinder: 5,432 cells built instead of
+26,154). A cell enters the statistics only if its bead is not a wall
 bead, its centre is at least ``margin`` (in bead diameters) from the domain boundary, and no
 vertex of its cell lies on or beyond the boundary -- such interior cells are exactly the
 cells of the unbounded tessellation, whatever the walls. Every other cell keeps its
@@ -106,203 +107,50 @@ def _wrap(points, lengths):
     return np.where(w >= lengths, w - lengths, w)
 
 
-def _kdtree(points):
-    """The k-d tree of the centres for the prefilter's and the cell rebuild's queries
-    (unbalanced, not compacted: at 117,661 points build plus queries 73 ms instead of 86;
-    the queries are exact either way)."""
-    from scipy.spatial import cKDTree
-
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+def _grid2(a0, a1, b0, b1, h):
+    """A grid over ``[a0, a1] x [b0, b1]`` (edges included) with spacing at most ``h``."""
+    na = int(np.ceil((a1 - a0) / h)) + 1
+    nb = int(np.ceil((b1 - b0) / h)) + 1
+    return np.meshgrid(np.linspace(a0, a1, na), np.linspace(b0, b1, nb), indexing="ij")
 
 
-def _bounded_cells(points, radii, bounds, domain, exact=True):
-    """Cells of ``points`` in the walled box ``bounds``, one step after the other (the slab
-    processes' path, and the reference that :func:`_bounded_serial` equals).
+def _surface_samples(domain, h, z_range=None):
+    """Points on ``domain``'s boundary with every boundary point within ``h / sqrt(2)``.
 
-    Returns
-    -------
-    volume : (n,) float64
-    mind : (n,) float64
-        Smallest distance of a cell vertex to ``domain``'s boundary (``inf`` for an empty
-        cell): ``<= 0`` means the cell reaches it.
-    zlo, zhi : (n,) float64
-        Lowest and highest z of the cell's vertices.
+    ``z_range = (za, zb)``: only the part of the boundary with ``za <= z <= zb`` (a z slab's:
+    the floor and the top only where they lie in it); default the whole boundary.
     """
-    cells = tessellate(points, radii, bounds, (False, False, False))
-    n = points.shape[0]
-    mind = np.full(n, np.inf)
-    zlo = np.full(n, np.inf)
-    zhi = np.full(n, -np.inf)
-    idx = np.flatnonzero(cells.present)
-    tol = _REACH_TOL * max(b[1] - b[0] for b in bounds)
-    tree = None
-    if idx.size:
-        tree = _kdtree(points)
-    if not exact and idx.size:
-        # only cells whose centre lies within the largest empty-ball reach of the boundary
-        # can reach it; the others keep their centre distance (> tol) as a stand-in
-        far, sure = _cannot_reach(points, radii, domain, tol, tree)
-        mind[idx[far[idx]]] = domain.distance_to_boundary(points[idx[far[idx]]])
-        mind[idx[sure[idx] & ~far[idx]]] = 0.0     # certainly reaches it
-        idx = idx[~(far[idx] | sure[idx])]
-    if idx.size:
-        mind[idx], zlo[idx], zhi[idx] = _vertex_extents(points, radii, bounds, domain, idx,
-                                                        tol, exact, tree=tree)
-    volume = cells.volume
-    return volume, mind, zlo, zhi
-
-
-def _surface_samples(domain, h):
-    """Points on ``domain``'s boundary with every boundary point within ``h / sqrt(2)``."""
-    def grid(a0, a1, b0, b1):
-        na = int(np.ceil((a1 - a0) / h)) + 1
-        nb = int(np.ceil((b1 - b0) / h)) + 1
-        return np.meshgrid(np.linspace(a0, a1, na), np.linspace(b0, b1, nb), indexing="ij")
-
     out = []
     if isinstance(domain, Cylinder):
         cx, cy = domain.center
         R, z0, z1 = domain.radius, domain.z_min, domain.z_max
+        za, zb = (z0, z1) if z_range is None else z_range
         nt = int(np.ceil(2 * np.pi * R / h)) + 1
         th = np.linspace(0, 2 * np.pi, nt, endpoint=False)
-        z = np.linspace(z0, z1, int(np.ceil((z1 - z0) / h)) + 1)
+        z = np.linspace(za, zb, int(np.ceil((zb - za) / h)) + 1)
         T, Z = np.meshgrid(th, z, indexing="ij")
         out.append(np.column_stack([cx + R * np.cos(T).ravel(), cy + R * np.sin(T).ravel(),
                                     Z.ravel()]))
-        X, Y = grid(cx - R, cx + R, cy - R, cy + R)
+        X, Y = _grid2(cx - R, cx + R, cy - R, cy + R, h)
         keep = np.hypot(X - cx, Y - cy) <= R + h
         for zc in (z0, z1):
-            out.append(np.column_stack([X[keep], Y[keep], np.full(keep.sum(), zc)]))
+            if za <= zc <= zb:
+                out.append(np.column_stack([X[keep], Y[keep], np.full(keep.sum(), zc)]))
     else:
         lo, hi = np.asarray(domain.lower, float), np.asarray(domain.upper, float)
+        slo, shi = lo.copy(), hi.copy()
+        if z_range is not None:
+            slo[2], shi[2] = z_range
         for ax in range(3):
             b, c = (ax + 1) % 3, (ax + 2) % 3
-            B, C = grid(lo[b], hi[b], lo[c], hi[c])
+            B, C = _grid2(slo[b], shi[b], slo[c], shi[c], h)
             for v in (lo[ax], hi[ax]):
+                if not slo[ax] <= v <= shi[ax]:
+                    continue            # the floor or top of a slab that does not hold it
                 pts = np.empty((B.size, 3))
                 pts[:, ax], pts[:, b], pts[:, c] = v, B.ravel(), C.ravel()
                 out.append(pts)
     return np.concatenate(out)
-
-
-def _cannot_reach(points, radii, domain, tol, tree=None):
-    """Cells that certainly do not reach ``domain``'s boundary, and (Voronoi) some that do.
-
-    Returns ``(far, sure)``: boolean masks over ``points``. ``sure`` marks the nearest
-    centre (in power distance) of each boundary sample: its cell holds the sample, a point
-    of the boundary (or beyond it, on a cap's sampling grid), so a convex cell in a convex
-    domain has a vertex on or beyond the boundary.
-
-    A cell that reaches it and holds its own centre contains a boundary point ``u``, so
-    ``dist(x_i) <= |u - x_i| <= H(u)`` with ``H(u) = min_j sqrt(|u - x_j|^2 - r_j^2 +
-    rmax^2)`` (``r = 0`` for Voronoi cells: the distance to the nearest centre). ``H`` is
-    1-Lipschitz, so its largest value over boundary samples plus the sample spacing bounds it
-    on the whole boundary; any ``j`` (here the nearest centre) bounds ``H`` from above. A
-    Laguerre cell may miss its own centre (``|x_i - x_j|^2 < r_j^2 - r_i^2`` for some j):
-    such cells are never ruled out here. The cells within that bound are then tested
-    sample by sample (:func:`xct2kg._cell_kernels.may_reach`): a point of the cell within
-    ``tol`` of the boundary lies within ``h / sqrt(2) + tol`` of a sample, which puts the
-    sample within that distance of each half-space where the cell's centre is nearer (in
-    power distance) than one of the sample's nearest centres. At 117,661 random points in
-    a cylinder, of the 26,154 cells within the global bound (11,814 of which reach the
-    boundary) 5,432 are left to build (Laguerre: 6,469 of 27,957).
-    """
-
-    n = points.shape[0]
-    lengths = [b[1] - b[0] for b in domain.bounds()]
-    h = _SAMPLE_SPACING * (float(np.prod(lengths)) / max(n, 1)) ** (1.0 / 3.0)
-    samples = _surface_samples(domain, h)
-    if tree is None:
-        tree = _kdtree(points)
-    kq = min(_SAMPLE_K_VORONOI if radii is None else _SAMPLE_K, n)
-    dist, nn = tree.query(samples, k=kq)
-    dist = dist.reshape(len(samples), kq)
-    nn = nn.reshape(len(samples), kq)
-    sure = np.zeros(n, bool)
-    if radii is None:
-        H = dist[:, 0]
-        sure[nn[:, 0]] = True
-    else:
-        # the power-nearest of each sample's kq nearest centres (moved to the front); it
-        # is the nearest of all where no later centre can beat it (power >= dist_kq^2 -
-        # rmax^2)
-        r2max = float(np.max(radii)) ** 2
-        pw = dist ** 2 - radii[nn] ** 2
-        b = np.argmin(pw, axis=1)
-        rows = np.arange(len(samples))
-        pmin = pw[rows, b]
-        first = nn[rows, b]
-        nn[rows, b] = nn[:, 0]
-        nn[:, 0] = first
-        H = np.sqrt(pmin + r2max)
-        sure[first[(pmin < dist[:, -1] ** 2 - r2max) | (kq == n)]] = True
-    F = float(H.max()) + h / np.sqrt(2.0)
-    far = domain.distance_to_boundary(points) > F + 4.0 * tol
-    cand = np.flatnonzero(~far)
-    if cand.size:
-        # the same bound sample by sample, through the bisector (radical) plane of the
-        # sample's nearest seed: most of the shell within F is ruled out here
-        from ._cell_kernels import may_reach
-
-        pts = np.ascontiguousarray(points, dtype=np.float64)
-        rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
-              else np.empty(0))
-        near = may_reach(pts, rr, cand.astype(np.int64), np.ascontiguousarray(samples),
-                         np.ascontiguousarray(nn, np.int64), np.ascontiguousarray(H, np.float64),
-                         h / np.sqrt(2.0) + 4.0 * tol)
-        far[cand[~near]] = True
-    if radii is not None:
-        from ._close_pairs import centre_outside_cell
-
-        far[centre_outside_cell(points, radii)] = False   # the centre may miss its cell
-    return far, sure
-
-
-def _vertex_extents(points, radii, bounds, domain, idx, tol, exact, k=24, tree=None):
-    """Smallest boundary distance and z range of the vertices of cells ``idx`` (numba).
-
-    The cells are rebuilt one by one from their ``k`` nearest neighbours (voro++'s planes,
-    see :mod:`xct2kg._cell_kernels`); cells that need more neighbours are redone with 2k.
-    With ``exact=False`` a cell is settled as soon as whether it reaches the boundary
-    (``mind <= tol``) is certain; only that comparison is then meaningful.
-    """
-    from ._cell_kernels import cell_extents
-
-    pts = np.ascontiguousarray(points, dtype=np.float64)
-    n = pts.shape[0]
-    lo = np.array([b[0] for b in bounds], float)
-    hi = np.array([b[1] for b in bounds], float)
-    eps = 1e-12 * float(np.max(hi - lo))
-    if isinstance(domain, Cylinder):
-        kind, par = 1, np.array([*domain.center, domain.radius, domain.z_min, domain.z_max])
-    else:
-        kind, par = 0, np.array([*domain.lower, *domain.upper], float)
-    rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
-          else np.empty(0))
-    if tree is None:
-        tree = _kdtree(pts)
-    cdist = np.ascontiguousarray(domain.distance_to_boundary(pts[idx]), dtype=np.float64)
-    mind = np.full(idx.size, np.inf)
-    zlo = np.full(idx.size, np.inf)
-    zhi = np.full(idx.size, -np.inf)
-    todo = np.arange(idx.size)
-    while todo.size:
-        kk = min(k + 1, n)
-        _, nb = tree.query(pts[idx[todo]], k=kk)
-        nb = np.asarray(nb, np.int64).reshape(todo.size, kk)[:, 1:].copy()
-        nb[nb >= n] = -1
-        if kk >= n:  # every other point is a neighbour: mark the list exhaustive
-            nb = np.hstack([nb, np.full((todo.size, 1), -1, np.int64)])
-        cells = idx[todo].astype(np.int64)
-        md, z0, z1, status = cell_extents(pts, rr, cells, cdist[todo], nb, lo, hi, eps, kind,
-                                          par, float(tol), bool(exact))
-        ok = status > 0
-        mind[todo[ok]], zlo[todo[ok]], zhi[todo[ok]] = md[ok], z0[ok], z1[ok]
-        todo = todo[~ok]
-        if kk >= n and todo.size:  # pragma: no cover - every point was a neighbour
-            raise RuntimeError("cell construction failed for bounded Voronoi cells")
-        k *= 2
-    return mind, zlo, zhi
 
 
 def _bounded(points, radii, domain, d, workers):
@@ -316,19 +164,34 @@ def _bounded(points, radii, domain, d, workers):
     return _bounded_serial(points, radii, domain)
 
 
-def _reach_args(pts, rr, domain, bounds, tol):
+def _kernel_domain(domain):
+    """``(dist_kind, dpar)`` of a box or cylinder, as :mod:`xct2kg._cell_kernels` takes
+    it."""
+    if isinstance(domain, Cylinder):
+        return 1, np.array([*domain.center, domain.radius, domain.z_min, domain.z_max], float)
+    return 0, np.array([*domain.lower, *domain.upper], float)
+
+
+def _reach_scales(bounds, n):
+    """Boundary sample spacing, reach tolerance and plane-test tolerance of a sample of
+    ``n`` centres in the walled box ``bounds``."""
+    lo = np.array([b[0] for b in bounds], float)
+    hi = np.array([b[1] for b in bounds], float)
+    h = _SAMPLE_SPACING * (float(np.prod(hi - lo)) / max(n, 1)) ** (1.0 / 3.0)
+    return h, _REACH_TOL * float(np.max(hi - lo)), 1e-12 * float(np.max(hi - lo))
+
+
+def _reach_args(pts, rr, bounds, dist_kind, dpar, samples, cdist, h, tol, eps):
     """The arguments of :func:`xct2kg._cell_kernels.boundary_reach` (numpy set-up, under
-    the GIL): boundary samples, centre distances, the k-nearest-neighbour grid and the
-    domain, as :func:`_cannot_reach` and :func:`_vertex_extents` use them."""
+    the GIL): the cells of ``pts`` (radii ``rr``, empty for Voronoi cells) in the walled box
+    ``bounds``, against the boundary ``(dist_kind, dpar)`` sampled by ``samples`` at
+    spacing ``h``; ``cdist``: the centres' distances to that boundary (``inf`` for a cell
+    whose answer is not needed: it is settled "no" unbuilt)."""
     from ._close_pairs import _grid
 
     n = pts.shape[0]
-    lengths = [b[1] - b[0] for b in bounds]
-    vol = float(np.prod(lengths))
-    h = _SAMPLE_SPACING * (vol / max(n, 1)) ** (1.0 / 3.0)
-    samples = np.ascontiguousarray(_surface_samples(domain, h), dtype=np.float64)
+    vol = float(np.prod([b[1] - b[0] for b in bounds]))
     kq = min(_SAMPLE_K_VORONOI if rr.size == 0 else _SAMPLE_K, n)
-    cdist = np.ascontiguousarray(domain.distance_to_boundary(pts), dtype=np.float64)
     # ~2 centres per grid cell for the neighbour searches
     glo, gside, gdims = _grid(pts, (_KNN_PER_CELL * vol / max(n, 1)) ** (1.0 / 3.0))
     olo, oc, odims = np.zeros(3), np.ones(3), np.zeros(3, np.int64)
@@ -339,73 +202,117 @@ def _reach_args(pts, rr, domain, bounds, tol):
             olo, oc, odims = _grid(pts, reach)
     lo = np.array([b[0] for b in bounds], float)
     hi = np.array([b[1] for b in bounds], float)
-    eps = 1e-12 * float(np.max(hi - lo))
-    if isinstance(domain, Cylinder):
-        kind, par = 1, np.array([*domain.center, domain.radius, domain.z_min, domain.z_max],
-                                float)
-    else:
-        kind, par = 0, np.array([*domain.lower, *domain.upper], float)
     rho = h / np.sqrt(2.0)
-    return (pts, rr, cdist, samples, int(kq), float(rho), float(rho + 4.0 * tol),
-            float(4.0 * tol), glo, gside, gdims, olo, oc, odims, lo, hi, eps, kind, par,
+    return (pts, rr, np.ascontiguousarray(cdist, dtype=np.float64),
+            np.ascontiguousarray(samples, dtype=np.float64), int(kq), float(rho),
+            float(rho + 4.0 * tol), float(4.0 * tol), glo, gside, gdims, olo, oc, odims, lo, hi,
+            float(eps), int(dist_kind), np.ascontiguousarray(dpar, dtype=np.float64),
             float(tol), 24)
 
 
-def _bounded_serial(points, radii, domain):
-    """Volumes (voro++) and boundary distances (numba) of a bounded sample, at once.
-
-    voro++ holds the GIL for its whole call, so the reach pass
-    (:func:`xct2kg._cell_kernels.boundary_reach`, which holds none) runs on a second thread
-    meanwhile; it equals :func:`_bounded_cells` with ``exact=False`` (the same prefilter,
-    the same neighbours in the same order, the same cell kernel), volumes to the bit and
-    ``mind <= tol`` exactly.
-    """
+def _tessellate_and_reach(pts, radii, bounds, passes):
+    """voro++'s cells of ``pts`` in the walled box ``bounds`` and, meanwhile, one
+    :func:`xct2kg._cell_kernels.boundary_reach` call per argument tuple of ``passes``,
+    each on a thread of its own (voro++ holds the GIL for its whole call, the kernel holds
+    none). Returns the cells and each pass's ``mind``."""
     import threading
+
+    from numba import typeof
 
     from ._cell_kernels import boundary_reach
 
+    # load (or compile) the kernel here: on a thread it would hold the GIL while voro++
+    # starts, and then wait for it
+    for args in passes:
+        boundary_reach.compile(tuple(typeof(a) for a in args))
+    out = [None] * len(passes)
+    errors = []
+    entered = [threading.Event() for _ in passes]
+
+    def reach(q):
+        try:
+            entered[q].set()     # the GIL goes back to voro++ once the kernel is entered
+            out[q] = boundary_reach(*passes[q])
+        except BaseException as exc:  # pragma: no cover - re-raised below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=reach, args=(q,), name="xct2kg-boundary-reach",
+                                daemon=True) for q in range(len(passes))]
+    for t in threads:
+        t.start()
+    for e in entered:
+        e.wait()
+    try:
+        cells = tessellate(pts, radii, bounds, (False, False, False))
+    finally:
+        for t in threads:
+            t.join()
+    if errors:  # pragma: no cover - a kernel failure
+        raise errors[0]
+    for _, built in out:
+        if np.any(cells.present & (built < 0)):  # pragma: no cover - all points neighbours
+            raise RuntimeError("cell construction failed for bounded Voronoi cells")
+    return cells, [mind for mind, _ in out]
+
+
+def _bounded_serial(points, radii, domain):
+    """Volumes (voro++) and boundary distances (numba, on a thread beside it) of a bounded
+    sample; ``mind <= tol`` exactly where the cell reaches the boundary (``inf``: empty)."""
     bounds = domain.bounds()
     pts = np.ascontiguousarray(points, dtype=np.float64)
     rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
           else np.empty(0))
-    tol = _REACH_TOL * max(b[1] - b[0] for b in bounds)
-    args = _reach_args(pts, rr, domain, bounds, tol)
-    # load (or compile) the kernel here: on the worker it would hold the GIL while voro++
-    # starts, and then wait for it
-    from numba import typeof
-
-    boundary_reach.compile(tuple(typeof(a) for a in args))
-    out = {}
-    entered = threading.Event()
-
-    def reach():
-        try:
-            entered.set()        # the GIL goes back to voro++ once the kernel is entered
-            out["reach"] = boundary_reach(*args)
-        except BaseException as exc:  # pragma: no cover - re-raised below
-            out["error"] = exc
-
-    worker = threading.Thread(target=reach, name="xct2kg-boundary-reach", daemon=True)
-    worker.start()
-    entered.wait()
-    try:
-        cells = tessellate(pts, radii, bounds, (False, False, False))
-    finally:
-        worker.join()
-    if "error" in out:  # pragma: no cover - a kernel failure
-        raise out["error"]
-    mind, built = out["reach"]
+    h, tol, eps = _reach_scales(bounds, pts.shape[0])
+    args = _reach_args(pts, rr, bounds, *_kernel_domain(domain), _surface_samples(domain, h),
+                       domain.distance_to_boundary(pts), h, tol, eps)
+    cells, (mind,) = _tessellate_and_reach(pts, radii, bounds, [args])
     mind[~cells.present] = np.inf
-    if np.any(cells.present & (built < 0)):  # pragma: no cover - every point was a neighbour
-        raise RuntimeError("cell construction failed for bounded Voronoi cells")
     return cells.volume, mind
 
 
-def _bounded_slabs(points, radii, domain, d, workers):
-    """Tessellate z slabs (with halos) in parallel processes; None if a halo was too thin."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+def _slab_cells(points, radii, domain, blo, bhi, core):
+    """One z slab of :func:`_bounded_slabs` (a process): the cells of ``points`` in the
+    domain's bounding box cut to ``blo <= z <= bhi``, and for the ``core`` ones (the others
+    are the halo) the volume, the boundary distance as :func:`_bounded_serial` gives it, and
+    whether the cell touches an artificial slab wall (a cut ``blo`` or ``bhi`` inside the
+    domain), where it would be clipped.
 
+    Both questions are :func:`xct2kg._cell_kernels.boundary_reach` passes, on threads beside
+    voro++: the domain's boundary as far as it lies in the slab, and the artificial walls as
+    the boundary of the infinite slab between them (a box with infinite x and y sides; its
+    samples cover the bounding box's whole cross-section, where clipped cells may reach). The
+    halo cells' centre distances are set to ``inf``, so neither pass builds one. A core cell
+    settled "no" unbuilt in the first pass is still asked the second question.
+    """
+    bounds = domain.bounds()
+    sub = (bounds[0], bounds[1], (blo, bhi))
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    rr = (np.ascontiguousarray(radii, dtype=np.float64) if radii is not None
+          else np.empty(0))
+    _, tol, eps = _reach_scales(bounds, pts.shape[0])   # the serial path's tolerances
+    h = _reach_scales(sub, pts.shape[0])[0]
+    cdist = domain.distance_to_boundary(pts)
+    cdist[~core] = np.inf
+    real = _reach_args(pts, rr, sub, *_kernel_domain(domain),
+                       _surface_samples(domain, h, (blo, bhi)), cdist, h, tol, eps)
+    wlo = blo if blo > bounds[2][0] else -np.inf
+    whi = bhi if bhi < bounds[2][1] else np.inf
+    X, Y = _grid2(*bounds[0], *bounds[1], h)
+    planes = np.concatenate([np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, zw)])
+                             for zw in (wlo, whi) if np.isfinite(zw)])
+    wdist = np.minimum(pts[:, 2] - wlo, whi - pts[:, 2])
+    wdist[~core] = np.inf
+    walls = _reach_args(pts, rr, sub, 0, [-np.inf, -np.inf, wlo, np.inf, np.inf, whi],
+                        planes, wdist, h, tol, eps)
+    cells, (mind, wmind) = _tessellate_and_reach(pts, radii, sub, [real, walls])
+    mind[~cells.present] = np.inf
+    return cells.volume[core], mind[core], wmind[core] <= tol
+
+
+def _slab_jobs(points, domain, d, workers):
+    """The z slabs of :func:`_bounded_slabs`: per slab ``(take, core, blo, bhi)``, the
+    indices of its centres (core and halo), which of them are its core, and its z range;
+    None if a slab would be empty."""
     bounds = domain.bounds()
     z = points[:, 2]
     n = points.shape[0]
@@ -418,29 +325,35 @@ def _bounded_slabs(points, radii, domain, d, workers):
         blo, bhi = max(lo - halo, bounds[2][0]), min(hi + halo, bounds[2][1])
         take = np.flatnonzero((z >= blo) & (z <= bhi))
         core = (z[take] >= lo) & ((z[take] < hi) | (hi == cuts[-1]))
-        sub_bounds = (bounds[0], bounds[1], (blo, bhi))
-        jobs.append((take, core, blo, bhi, sub_bounds))
-    if any(b[4][2][1] - b[4][2][0] <= 0 for b in jobs):
+        jobs.append((take, core, blo, bhi))
+    if any(bhi - blo <= 0 for _, _, blo, bhi in jobs):
+        return None
+    return jobs
+
+
+def _bounded_slabs(points, radii, domain, d, workers):
+    """Tessellate z slabs (with halos) in parallel processes; None if a halo was too thin
+    (a core cell touches an artificial slab wall)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    n = points.shape[0]
+    jobs = _slab_jobs(points, domain, d, workers)
+    if jobs is None:
         return None
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
-        futures = [ex.submit(_bounded_cells, points[take],
-                             None if radii is None else radii[take], sb, domain)
-                   for take, _, _, _, sb in jobs]
+        futures = [ex.submit(_slab_cells, points[take],
+                             None if radii is None else radii[take], domain, blo, bhi, core)
+                   for take, core, blo, bhi in jobs]
         results = [f.result() for f in futures]
     volume = np.full(n, np.nan)
     mind = np.full(n, np.nan)
-    tol = 1e-9 * (bounds[2][1] - bounds[2][0])
-    for (take, core, blo, bhi, _), (v, md, zlo, zhi) in zip(jobs, results):
-        c = take[core]
-        # A core cell touching an artificial slab wall would be clipped by it: refuse.
-        inner_lo = blo > bounds[2][0]
-        inner_hi = bhi < bounds[2][1]
-        if (inner_lo and np.any(zlo[core] <= blo + tol)) or \
-                (inner_hi and np.any(zhi[core] >= bhi - tol)):
+    for (take, core, _, _), (v, md, touch) in zip(jobs, results):
+        if touch.any():
             return None
-        volume[c] = v[core]
-        mind[c] = md[core]
+        volume[take[core]] = v
+        mind[take[core]] = md
     if np.isnan(volume).any():
         return None
     return volume, mind
