@@ -245,16 +245,19 @@ def test_reach_prefilter_is_sound_against_voro_vertex_lists(random_sample):
     assert (settled & s.reaches).any() and (settled & ~s.reaches).any()
 
 
-def _slab_touch_by_voro(pts, rr, dom, job):
-    """Which core cells of one slab touch its artificial walls, by voro++'s vertex lists of
-    the slab's own tessellation (and its volumes and boundary distances)."""
-    take, core, blo, bhi = job
+def _slab_near_wall_by_voro(pts, rr, dom, job):
+    """Which core cells of one slab reach within ``tau`` of its artificial walls and which
+    touch them, by voro++'s vertex lists of the slab's own tessellation (and its volumes and
+    boundary distances)."""
+    take, core, blo, bhi, tau = job
     b = dom.bounds()
     tol = 1e-9 * max(x1 - x0 for x0, x1 in b)
     v, mind, zlo, zhi = _voro_vertex_extents(pts[take], None if rr is None else rr[take],
                                              (b[0], b[1], (blo, bhi)), dom)
-    touch = ((blo > b[2][0]) & (zlo <= blo + tol)) | ((bhi < b[2][1]) & (zhi >= bhi - tol))
-    return v[core], mind[core], touch[core]
+    inner_lo, inner_hi = blo > b[2][0], bhi < b[2][1]
+    near = (inner_lo & (zlo <= blo + tau + tol)) | (inner_hi & (zhi >= bhi - tau - tol))
+    touch = (inner_lo & (zlo <= blo + tol)) | (inner_hi & (zhi >= bhi - tol))
+    return v[core], mind[core], near[core], touch[core]
 
 
 def _hollow_sample(domain_kind):
@@ -283,12 +286,13 @@ def _hollow_sample(domain_kind):
 @pytest.mark.parametrize("laguerre", [False, True])
 @pytest.mark.parametrize("case", ["random-cylinder", "random-box", "hollow-cylinder",
                                   "hollow-box"])
-def test_slab_wall_touch_equals_voro_vertex_lists(case, laguerre):
-    # The slab processes refuse (fall back to the serial path) when a core cell touches an
-    # artificial slab wall, where the wall would clip it. Which core cells do is asked of
-    # the reach kernel (the walls as the boundary, also for core cells that the boundary
-    # question settles unbuilt); it must be exactly what voro++'s vertex lists of the slab
-    # say, and so must the slab's volumes and boundary flags.
+def test_slab_wall_reach_equals_voro_vertex_lists(case, laguerre):
+    # The slab processes refuse (fall back to the serial path) when a core cell reaches
+    # within tau (half the halo) of an artificial slab wall; touching it, the wall would
+    # clip the cell. Which core cells do is asked of the reach kernel (the planes tau inside
+    # the walls as the boundary, also for core cells that the boundary question settles
+    # unbuilt); it must be exactly what voro++'s vertex lists of the slab say, and so must
+    # the slab's volumes and boundary flags.
     from xct2kg.voronoi import _bounded_slabs, _slab_cells, _slab_jobs
 
     kind, domain_kind = case.split("-")
@@ -304,19 +308,19 @@ def test_slab_wall_touch_equals_voro_vertex_lists(case, laguerre):
         pts, radii, dom = _hollow_sample(domain_kind)
     rr = radii if laguerre else None
     tol = 1e-9 * max(x1 - x0 for x0, x1 in dom.bounds())
-    jobs = _slab_jobs(pts, dom, 1.0, 2)
-    n_touch = n_far_touch = 0
-    for job in jobs:
-        v, md, touch = _slab_cells(pts[job[0]], None if rr is None else rr[job[0]], dom,
-                                   job[2], job[3], job[1])
-        v_ref, md_ref, touch_ref = _slab_touch_by_voro(pts, rr, dom, job)
-        np.testing.assert_array_equal(touch, touch_ref)
+    n_near = n_far_touch = 0
+    for job in _slab_jobs(pts, dom, 1.0, 2):
+        take, core, blo, bhi, tau = job
+        v, md, near = _slab_cells(pts[take], None if rr is None else rr[take], dom, blo, bhi,
+                                  core, tau)
+        v_ref, md_ref, near_ref, touch_ref = _slab_near_wall_by_voro(pts, rr, dom, job)
+        np.testing.assert_array_equal(near, near_ref)
         np.testing.assert_array_equal(md <= tol, md_ref <= tol)
         np.testing.assert_allclose(v, v_ref, rtol=1e-12, atol=0)
-        n_touch += touch.sum()
-        # touching cells whose centre is far from the domain boundary
-        n_far_touch += (touch & (dom.distance_to_boundary(pts[job[0]][job[1]]) > 4.0)).sum()
-    assert (n_touch == 0) == (kind == "random")
+        n_near += near.sum()
+        # cells touching the wall whose centre is far from the domain boundary
+        n_far_touch += (touch_ref & (dom.distance_to_boundary(pts[take][core]) > 4.0)).sum()
+    assert (n_near == 0) == (kind == "random")
     assert (n_far_touch >= 3) == (kind == "hollow")
     # refused slabs fall back to the serial path
     assert (_bounded_slabs(pts, rr, dom, 1.0, 2) is None) == (kind == "hollow")
@@ -325,6 +329,61 @@ def test_slab_wall_touch_equals_voro_vertex_lists(case, laguerre):
     slabs = cell_volumes(pk, laguerre=laguerre, workers=2)
     np.testing.assert_allclose(slabs.volume, serial.volume, rtol=1e-12, atol=0)
     assert np.array_equal(slabs.reason, serial.reason)
+
+
+def _bubble_sample():
+    """Random points in a box with an empty ball (radius ~4, about half the halo) across the
+    upper slab's artificial wall: a core centre on its top, a ring of halo centres above its
+    equator, and beyond the wall a centre just inside it. The core cell's lowest vertex is
+    the ball's centre, 0.3 above the wall: it touches no wall, yet the centre beyond it
+    cuts it."""
+    L, H, n = 14.0, 24.0, 4400
+    dom = Box((0.0, 0.0, 0.0), (L, L, H))
+    rng = np.random.default_rng(3)
+    base = rng.random((n, 3)) * [L, L, H]
+    sph = rng.normal(size=(60, 3))
+    sph /= np.linalg.norm(sph, axis=1)[:, None]
+
+    def build(blo, halo):
+        rho = halo - 0.3 + 0.15
+        c = np.array([L / 2, L / 2, blo + 0.3])
+        return np.vstack([base[np.linalg.norm(base - c, axis=1) > rho + 0.3],
+                          c + rho * sph[(sph[:, 2] > 0.0) & (sph[:, 2] < 0.6)],
+                          c + [0, 0, rho], c - [0, 0, rho - 0.2],
+                          c + rho * sph[sph[:, 2] < -0.75]])
+
+    blo, halo = 8.0, 4.0
+    for _ in range(50):     # where the slabs' cut and halo fall for these very points
+        pts = build(blo, halo)
+        halo = max(3.0, 4.0 * (L * L * H / len(pts)) ** (1 / 3))
+        blo, old = float(np.median(pts[:, 2])) - halo, blo
+        if abs(blo - old) < 1e-9:
+            break
+    return pts, dom
+
+
+def test_slabs_refuse_a_core_cell_cut_from_beyond_the_wall():
+    # The case touching alone misses (the slabs' rule before): by voro++ itself, a core cell
+    # of the slab touches no wall and yet differs from the whole sample's cell. The empty-
+    # ball bound on the plane tau inside the wall (_slab_secure) refuses it.
+    from xct2kg._voro_adapter import tessellate
+    from xct2kg.voronoi import _bounded_slabs, _slab_jobs, _slab_secure
+
+    pts, dom = _bubble_sample()
+    b = dom.bounds()
+    whole = tessellate(pts, None, b, (False,) * 3).volume
+    jobs = _slab_jobs(pts, dom, 1.0, 2)
+    take, core, blo, bhi, tau = jobs[1]
+    v, _, _, touch = _slab_near_wall_by_voro(pts, None, dom, jobs[1])
+    assert not touch.any()
+    wrong = np.abs(v / whole[take][core] - 1) > 1e-9
+    assert wrong.sum() == 1
+    assert not _slab_secure(pts[take], None, dom, blo, bhi, tau, 0.0)
+    assert _bounded_slabs(pts, None, dom, 1.0, 2) is None
+    serial = cell_volumes(Packing(pts, 0.0, dom, diameter=1.0), workers=1)
+    slabs = cell_volumes(Packing(pts, 0.0, dom, diameter=1.0), workers=2)
+    assert np.array_equal(slabs.volume, serial.volume)
+    np.testing.assert_allclose(serial.volume, whole, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("laguerre", [False, True])

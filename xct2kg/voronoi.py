@@ -15,18 +15,19 @@ it. This whole reach pass is one numba call that holds no GIL
 (:func:`xct2kg._cell_kernels.boundary_reach`, with its own bucket-grid neighbour search),
 run on a second thread while voro++, which holds the GIL for its whole call, computes the
 volumes: the wall time is voro++'s alone (117,661 cells: reach pass 0.19 CPU-s beside
-voro++'s ~3). The slab processes (``workers > 1``) run the same call beside their own voro++,
-twice: for the domain's boundary within the slab, and for the slab's artificial walls (a
-core cell touching one would be clipped by it: the slabs are then refused and the serial
-path runs). The prefilter samples the boundary: a sample's nearest centre certainly reaches
-it, and a cell whose centre is farther (in power distance) than the sample's nearest centre
-from every sample near it, by more than the sample spacing allows, certainly does not; only
-the rest are built (117,661 random points in a cylinder: 5,432 cells built instead of
-26,154). A cell enters the statistics only if its bead is not a wall
-bead, its centre is at least ``margin`` (in bead diameters) from the domain boundary, and no
-vertex of its cell lies on or beyond the boundary -- such interior cells are exactly the
-cells of the unbounded tessellation, whatever the walls. Every other cell keeps its
-(clipped) volume and a reason.
+voro++'s ~3). The slab processes (``workers > 1``) run the same call beside their own
+voro++, twice: for the domain's boundary within the slab, and for planes half a halo inside
+the slab's artificial walls; a core cell reaching one, or an empty ball on it wider than
+half a halo (through which a centre beyond the wall could cut a core cell that touches no
+wall, :func:`_slab_secure`), refuses the slabs and the serial path runs. The prefilter
+samples the boundary: a sample's nearest centre certainly reaches it, and a cell whose
+centre is farther (in power distance) than the sample's nearest centre from every sample
+near it, by more than the sample spacing allows, certainly does not; only the rest are built
+(117,661 random points in a cylinder: 5,432 cells built instead of 26,154). A cell enters
+the statistics only if its bead is not a wall bead, its centre is at least ``margin`` (in
+bead diameters) from the domain boundary, and no vertex of its cell lies on or beyond the
+boundary -- such interior cells are exactly the cells of the unbounded tessellation,
+whatever the walls. Every other cell keeps its (clipped) volume and a reason.
 """
 
 from __future__ import annotations
@@ -114,6 +115,20 @@ def _grid2(a0, a1, b0, b1, h):
     return np.meshgrid(np.linspace(a0, a1, na), np.linspace(b0, b1, nb), indexing="ij")
 
 
+def _footprint(domain, z, h):
+    """Points of the plane ``z`` with every point of the domain's cross-section (x, y)
+    within ``h / sqrt(2)`` of one (a cylinder: a grid over its disk and a margin ``h``)."""
+    if isinstance(domain, Cylinder):
+        cx, cy = domain.center
+        R = domain.radius
+        X, Y = _grid2(cx - R, cx + R, cy - R, cy + R, h)
+        keep = np.hypot(X - cx, Y - cy) <= R + h
+        X, Y = X[keep], Y[keep]
+    else:
+        X, Y = _grid2(domain.lower[0], domain.upper[0], domain.lower[1], domain.upper[1], h)
+    return np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, float(z))])
+
+
 def _surface_samples(domain, h, z_range=None):
     """Points on ``domain``'s boundary with every boundary point within ``h / sqrt(2)``.
 
@@ -131,11 +146,9 @@ def _surface_samples(domain, h, z_range=None):
         T, Z = np.meshgrid(th, z, indexing="ij")
         out.append(np.column_stack([cx + R * np.cos(T).ravel(), cy + R * np.sin(T).ravel(),
                                     Z.ravel()]))
-        X, Y = _grid2(cx - R, cx + R, cy - R, cy + R, h)
-        keep = np.hypot(X - cx, Y - cy) <= R + h
         for zc in (z0, z1):
             if za <= zc <= zb:
-                out.append(np.column_stack([X[keep], Y[keep], np.full(keep.sum(), zc)]))
+                out.append(_footprint(domain, zc, h))
     else:
         lo, hi = np.asarray(domain.lower, float), np.asarray(domain.upper, float)
         slo, shi = lo.copy(), hi.copy()
@@ -270,19 +283,20 @@ def _bounded_serial(points, radii, domain):
     return cells.volume, mind
 
 
-def _slab_cells(points, radii, domain, blo, bhi, core):
+def _slab_cells(points, radii, domain, blo, bhi, core, tau):
     """One z slab of :func:`_bounded_slabs` (a process): the cells of ``points`` in the
     domain's bounding box cut to ``blo <= z <= bhi``, and for the ``core`` ones (the others
     are the halo) the volume, the boundary distance as :func:`_bounded_serial` gives it, and
-    whether the cell touches an artificial slab wall (a cut ``blo`` or ``bhi`` inside the
-    domain), where it would be clipped.
+    whether the cell reaches within ``tau`` of an artificial slab wall (a cut ``blo`` or
+    ``bhi`` inside the domain; see :func:`_slab_secure` for why ``tau``).
 
     Both questions are :func:`xct2kg._cell_kernels.boundary_reach` passes, on threads beside
-    voro++: the domain's boundary as far as it lies in the slab, and the artificial walls as
-    the boundary of the infinite slab between them (a box with infinite x and y sides; its
-    samples cover the bounding box's whole cross-section, where clipped cells may reach). The
-    halo cells' centre distances are set to ``inf``, so neither pass builds one. A core cell
-    settled "no" unbuilt in the first pass is still asked the second question.
+    voro++: the domain's boundary as far as it lies in the slab, and the planes ``tau``
+    inside the artificial walls as the boundary of the infinite slab between them (a box
+    with infinite x and y sides; its samples cover the bounding box's whole cross-section,
+    where clipped cells may reach). The halo cells' centre distances are set to ``inf``, so
+    neither pass builds one. A core cell settled "no" unbuilt in the first pass is still
+    asked the second question.
     """
     bounds = domain.bounds()
     sub = (bounds[0], bounds[1], (blo, bhi))
@@ -295,8 +309,8 @@ def _slab_cells(points, radii, domain, blo, bhi, core):
     cdist[~core] = np.inf
     real = _reach_args(pts, rr, sub, *_kernel_domain(domain),
                        _surface_samples(domain, h, (blo, bhi)), cdist, h, tol, eps)
-    wlo = blo if blo > bounds[2][0] else -np.inf
-    whi = bhi if bhi < bounds[2][1] else np.inf
+    wlo = blo + tau if blo > bounds[2][0] else -np.inf
+    whi = bhi - tau if bhi < bounds[2][1] else np.inf
     X, Y = _grid2(*bounds[0], *bounds[1], h)
     planes = np.concatenate([np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, zw)])
                              for zw in (wlo, whi) if np.isfinite(zw)])
@@ -310,9 +324,9 @@ def _slab_cells(points, radii, domain, blo, bhi, core):
 
 
 def _slab_jobs(points, domain, d, workers):
-    """The z slabs of :func:`_bounded_slabs`: per slab ``(take, core, blo, bhi)``, the
-    indices of its centres (core and halo), which of them are its core, and its z range;
-    None if a slab would be empty."""
+    """The z slabs of :func:`_bounded_slabs`: per slab ``(take, core, blo, bhi, tau)``, the
+    indices of its centres (core and halo), which of them are its core, its z range, and
+    half its halo; None if a slab would be empty."""
     bounds = domain.bounds()
     z = points[:, 2]
     n = points.shape[0]
@@ -325,15 +339,59 @@ def _slab_jobs(points, domain, d, workers):
         blo, bhi = max(lo - halo, bounds[2][0]), min(hi + halo, bounds[2][1])
         take = np.flatnonzero((z >= blo) & (z <= bhi))
         core = (z[take] >= lo) & ((z[take] < hi) | (hi == cuts[-1]))
-        jobs.append((take, core, blo, bhi))
-    if any(bhi - blo <= 0 for _, _, blo, bhi in jobs):
+        jobs.append((take, core, blo, bhi, 0.5 * halo))
+    if any(bhi - blo <= 2.0 * tau for _, _, blo, bhi, tau in jobs):
         return None
     return jobs
 
 
+def _slab_secure(points, radii, domain, blo, bhi, tau, rmax):
+    """Whether the empty (power) balls of the slab's centres ``points`` stay below ``tau``
+    on the planes ``tau`` inside its artificial walls, over the domain's cross-section.
+
+    A core cell of the slab equals the cell of the whole sample unless a centre ``q`` beyond
+    a wall, say below ``blo``, is nearer (in power distance) to one of its vertices ``v``
+    than its own centre: ``pi_q(v) >= (z_v - blo)^2 - rmax^2`` and ``pi_i(v)`` is the
+    slab's power function there, so that needs ``H(v) > z_v - blo`` with ``H(u) =
+    min_j sqrt(|u - x_j|^2 - r_j^2 + rmax^2)`` over the slab's centres (``rmax``: the
+    largest radius of all). ``H`` is 1-Lipschitz: if ``v`` lies above ``blo + tau``,
+    ``H > tau`` at the point of that plane below it. So when no core cell reaches within
+    ``tau`` of the wall (the second pass of :func:`_slab_cells`) and ``H <= tau`` on the
+    plane, no centre beyond the wall cuts a core cell, and the slab's cells are the
+    sample's: a core cell may touch no wall and still be cut by a centre beyond it (an
+    empty bubble across the cut), which touching alone would miss. ``H`` is bounded on the
+    plane by its values at samples (``kq`` nearest centres, the power-nearest of them) plus
+    the sample spacing. Only the domain's cross-section is sampled: in a cylinder's
+    bounding-box corners, which no centre fills, ``H`` is large; cells with a vertex there
+    (cells that reach the boundary) are held to the second pass alone.
+    """
+    from ._cell_kernels import knn
+    from ._close_pairs import _grid
+
+    bounds = domain.bounds()
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    n = pts.shape[0]
+    sub = (bounds[0], bounds[1], (blo, bhi))
+    h = _reach_scales(sub, n)[0]
+    walls = [z for z, inner in ((blo + tau, blo > bounds[2][0]),
+                                (bhi - tau, bhi < bounds[2][1])) if inner]
+    if not walls:
+        return True
+    samples = np.concatenate([_footprint(domain, z, h) for z in walls])
+    vol = float(np.prod([b[1] - b[0] for b in sub]))
+    glo, gside, gdims = _grid(pts, (_KNN_PER_CELL * vol / max(n, 1)) ** (1.0 / 3.0))
+    k = min(1 if radii is None else _SAMPLE_K, n)
+    nj, nd2 = knn(pts, samples, k, glo, gside, gdims)
+    if radii is None:
+        H = np.sqrt(nd2[:, 0])
+    else:
+        H = np.sqrt(np.min(nd2 - np.asarray(radii, float)[nj] ** 2, axis=1) + rmax ** 2)
+    return bool(H.max() + h / np.sqrt(2.0) < tau)
+
+
 def _bounded_slabs(points, radii, domain, d, workers):
     """Tessellate z slabs (with halos) in parallel processes; None if a halo was too thin
-    (a core cell touches an artificial slab wall)."""
+    for the slabs' cells to be certainly the sample's (:func:`_slab_secure`)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -341,16 +399,22 @@ def _bounded_slabs(points, radii, domain, d, workers):
     jobs = _slab_jobs(points, domain, d, workers)
     if jobs is None:
         return None
+    rmax = 0.0 if radii is None else float(np.max(radii))
+    for take, _, blo, bhi, tau in jobs:
+        if not _slab_secure(points[take], None if radii is None else radii[take], domain,
+                            blo, bhi, tau, rmax):
+            return None
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
         futures = [ex.submit(_slab_cells, points[take],
-                             None if radii is None else radii[take], domain, blo, bhi, core)
-                   for take, core, blo, bhi in jobs]
+                             None if radii is None else radii[take], domain, blo, bhi, core,
+                             tau)
+                   for take, core, blo, bhi, tau in jobs]
         results = [f.result() for f in futures]
     volume = np.full(n, np.nan)
     mind = np.full(n, np.nan)
-    for (take, core, _, _), (v, md, touch) in zip(jobs, results):
-        if touch.any():
+    for (take, core, _, _, _), (v, md, near) in zip(jobs, results):
+        if near.any():
             return None
         volume[take[core]] = v
         mind[take[core]] = md
@@ -380,8 +444,8 @@ def cell_volumes(packing: Packing, *, laguerre: bool = False, margin: float = 2.
     workers : int, optional
         Bounded domains only: processes for the tessellation (slabs along z with a halo;
         the result equals the serial one, and the code falls back to serial if a halo is
-        ever too thin; each slab builds its cells completely, which costs more CPU than the
-        serial path). Default 1.
+        ever too thin; the halos and the processes cost ~25 % more CPU than the serial
+        path). Default 1.
 
     Returns
     -------
