@@ -239,13 +239,41 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
                      "given --diameter, or --crop to the sample")
 
 
+def _model_container(norm, fit, outside, log):
+    """Find the container (:func:`~.container.find_container`) and map ``norm`` in place
+    onto the sphere model where its wall and floor raise the void level
+    (:mod:`.containermodel`); returns what was found (None: no container in view)."""
+    from .container import find_container
+    from .containermodel import apply_container_levels, container_levels
+
+    alive = fit.alive
+    rmed = float(np.median(fit.radii[alive]))
+    cont = find_container(norm, fit.centres[alive], 2.0 * rmed, (fit.void, fit.grain))
+    if cont is None:
+        return None
+    S = render_model(norm.shape, fit.centres[alive], fit.radii[alive], fit.s)
+    lev = container_levels(norm, S, cont, (fit.void, fit.grain), fit.s, outside)
+    del S
+    if lev is None:
+        return None
+    apply_container_levels(norm, lev, (fit.void, fit.grain), outside)
+    fl = lev["floor"][lev["floor"] > 0]
+    out = {"container": cont.to_dict(),
+           "floor_level": float(np.max(fl) / (fit.grain - fit.void)) if fl.size else 0.0,
+           "floor_slices": int(fl.size)}
+    log("floor modelled: level {floor_level:.3f} of the contrast in {floor_slices} "
+        "slices".format(**out))
+    return out
+
+
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
            levels=None, threshold=None, max_iter: int = 40, tol: float = 5e-3,
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
            correlated_noise: bool = True, beam_hardening: str = "off",
-           fbp_filter: str = "ramp", progress: bool = False) -> Detection:
+           fbp_filter: str = "ramp", container_model: bool = True,
+           progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -314,6 +342,15 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         and two FBPs per slice, one more fit).
     fbp_filter : {"ramp", "shepp-logan", "hann"}
         The filter the scan was reconstructed with (for ``beam_hardening``).
+    container_model : bool
+        On CT scans (a field of view found and ``beam_hardening`` not ``"off"``): find the
+        container (:func:`~.container.find_container`) after the first fits and model its
+        floor as a grey phase (:mod:`.containermodel`) instead of masking it: beads that
+        sink into the floor keep their edge voxels there. On the DEM pour of issue 12
+        (pour_d12 rescans, the loose bottom beads sunk up to 0.33 d into the floor plate)
+        the bottom layer's centre RMS 0.0041 -> 0.0018 d. The tube wall stays masked
+        (modelled as an annulus of its own level per slice, or as a free radial profile,
+        the noise-free small_d12 rescan got worse: 0.00115 -> 0.00165 / 0.00138 d).
     correlated_noise : bool
         Scale the white-noise centre errors by the effect of the residual's measured
         autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
@@ -469,6 +506,12 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                          **common)
             log(f"refit (globals frozen): {fit.n_iter} iterations")
     excl = outside
+    if container_model and outside is not None and beam_hardening != "off" and \
+            fit.alive.any() and not fit.diverged:
+        # CT scans: the tube wall and floor as a grey phase of the model (not only masked)
+        t0c = time.perf_counter()
+        info["container_model"] = _model_container(norm, fit, outside, log)
+        times["container_model"] = time.perf_counter() - t0c
     # an unmodelled phase (container wall, floor): mask it out and refit
     bad = unmodelled_mask(norm, fit, outside=outside) if mask_unmodelled and not \
         fit.diverged else None
