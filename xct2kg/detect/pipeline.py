@@ -239,16 +239,21 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
                      "given --diameter, or --crop to the sample")
 
 
-def _model_container(norm, fit, outside, log):
-    """Find the container (:func:`~.container.find_container`) and map ``norm`` in place
-    onto the sphere model where its wall and floor raise the void level
-    (:mod:`.containermodel`); returns what was found (None: no container in view)."""
+def _model_container(norm, volume, raw_levels, fit, outside, log):
+    """Find the container (:func:`~.container.find_container`, on the input ``volume`` of
+    grey levels ``raw_levels`` = the normalisation's void and grain) and map ``norm`` in
+    place onto the sphere model where its floor raises the void level
+    (:mod:`.containermodel`); returns what was found (None: no container or no floor)."""
     from .container import find_container
     from .containermodel import apply_container_levels, container_levels
 
     alive = fit.alive
     rmed = float(np.median(fit.radii[alive]))
-    cont = find_container(norm, fit.centres[alive], 2.0 * rmed, (fit.void, fit.grain))
+    v0, g0 = raw_levels
+    # the input, not ``norm``: there the field of view's outside (whole empty slices under
+    # a floor, too) holds a fill grey that reads as the floor's
+    cont = find_container(volume, fit.centres[alive], 2.0 * rmed,
+                          (v0 + (g0 - v0) * fit.void, v0 + (g0 - v0) * fit.grain))
     if cont is None:
         return None
     S = render_model(norm.shape, fit.centres[alive], fit.radii[alive], fit.s)
@@ -506,19 +511,27 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                          **common)
             log(f"refit (globals frozen): {fit.n_iter} iterations")
     excl = outside
-    if container_model and outside is not None and beam_hardening != "off" and \
-            fit.alive.any() and not fit.diverged:
-        # CT scans: the tube wall and floor as a grey phase of the model (not only masked)
-        t0c = time.perf_counter()
-        info["container_model"] = _model_container(norm, fit, outside, log)
-        times["container_model"] = time.perf_counter() - t0c
     # an unmodelled phase (container wall, floor): mask it out and refit
     bad = unmodelled_mask(norm, fit, outside=outside) if mask_unmodelled and not \
         fit.diverged else None
     if bad is not None and bad.any():
+        excl = bad if outside is None else (bad | outside)
+    # the corrections fitted over the whole volume (beam hardening, level drift) keep this
+    # mask: the container's own hardening is not in their bases
+    excl_c, bad_c = excl, bad
+    if container_model and outside is not None and beam_hardening != "off" and \
+            fit.alive.any() and not fit.diverged:
+        # CT scans: the floor as a grey phase of the model (not only masked), for the fits
+        t0c = time.perf_counter()
+        info["container_model"] = _model_container(norm, volume, (void, grain), fit,
+                                                   outside, log)
+        times["container_model"] = time.perf_counter() - t0c
+        if info["container_model"] is not None and mask_unmodelled:
+            bad = unmodelled_mask(norm, fit, outside=outside)
+            excl = bad if outside is None else (bad | outside)
+    if bad is not None and bad.any():
         info["masked_fraction"] = float(bad.mean())
         log(f"masking {100 * info['masked_fraction']:.2f} % unmodelled voxels")
-        excl = bad if outside is None else (bad | outside)
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
     flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
@@ -529,13 +542,13 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         t0b = time.perf_counter()
         S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
         info["beam_hardening"], bh_corr = correct_beam_hardening(
-            norm, S, fit, excl, outside, mode=beam_hardening,
+            norm, S, fit, excl_c, outside, mode=beam_hardening,
             filt=fbp_filter, log=log, progress=progress)
         times["beam_hardening"] = time.perf_counter() - t0b
     if level_drift and fit.alive.any() and not fit.diverged:
         if S is None:
             S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
-        field = level_field(norm, S, excl, suspect=bad, block=max(16.0, 4.0 * float(
+        field = level_field(norm, S, excl_c, suspect=bad_c, block=max(16.0, 4.0 * float(
             np.median(fit.radii[fit.alive]))))
         if field is not None:
             quality["level_spread"] = field["spread"]
@@ -548,7 +561,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                 apply_level_field(norm, field, outside)
                 info["levels_flattened"] = True
                 flat_b, flat_a = field["mean"]
-    del bad, S
+    del bad, bad_c, S, excl_c
     keep = fit.alive
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
