@@ -219,3 +219,42 @@ def test_correction_on_a_wide_tube_d12():
     assert bh["applied"]
     assert rms_cor < SLOW_RATIO * rms_off
     assert abs(cor.diameter - d) < 2.0 * cor.diameter_std
+
+
+def test_rows_term_is_the_fbp_of_the_row_differences():
+    """The detector rows' basis image (``rows=True``) is ``FBP(sum (P(z) - P(z +- 1))^2)``
+    slice by slice, a missing or empty neighbour counting as a zero path; the powers' images
+    are the same bits with and without it."""
+    import math
+
+    from xct2kg.detect.beamhardening import _Projector
+
+    S, outside = _disc_model(64, 66, 31.5, 31.5, 27.0)
+    S[5] = 0.0  # an empty slice inside the stack
+    with_rows = basis_images(S, outside, filt="hann", powers=(2, 3), rows=True)
+    plain = basis_images(S, outside, filt="hann", powers=(2, 3))
+    assert len(with_rows) == 3 and len(plain) == 2
+    for a, b in zip(with_rows[:2], plain):
+        assert np.array_equal(a, b)
+    # independently: the same square, projector and path units
+    R = math.sqrt((~outside[0]).sum() / math.pi) + 0.5
+    m = 2 * int(math.ceil(R)) + 3
+    m += (63 - (m - 1)) % 2  # the axis (31.5, 31.5) at the square's centre
+    o = (63 - (m - 1)) // 2
+    assert o >= 0 and o + m <= 64
+    proj = _Projector(m, "hann")
+    try:
+        P = []
+        for z in range(S.shape[0]):
+            sl = np.where(outside[z], 0.0, S[z]).astype(np.float32)
+            P.append(proj.project(np.ascontiguousarray(sl[o:o + m, o:o + m])) / (2.0 * R))
+        for z in range(S.shape[0]):
+            d = sum((P[z] - P[q]) ** 2 if 0 <= q < S.shape[0] else P[z] ** 2
+                    for q in (z - 1, z + 1))
+            want = np.zeros(S.shape[1:], np.float32)
+            want[o:o + m, o:o + m] = proj.fbp(d)
+            want[outside[z]] = 0.0
+            assert np.abs(with_rows[2][z] - want).max() <= 1e-5 * np.abs(want).max()
+            assert np.abs(want).max() > 0  # every slice has a neighbour with beads
+    finally:
+        proj.close()

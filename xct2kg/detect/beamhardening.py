@@ -74,6 +74,18 @@ MIN_STREAKS = 0.015
 ANGLES_PER_PIXEL = math.pi / 4.0
 #: the fit uses voxels where the model is flat: S above CORE (grain) or below 1 - CORE
 CORE = 0.98
+#: one more basis image, ``FBP(D)`` with ``D = sum_{z' = z +- 1} (P(z) - P(z'))^2``: the
+#: detector's blur acts on the transmission, before the log, so to second order the line
+#: integral of a row drops by half the variance of its own and its neighbour rows'
+#: integrals under the blur's weights (the exponential edge-gradient effect; strongest where
+#: the rows' paths change fast along z: the free surface, the floor, and every bead's caps).
+#: Its coefficient is fitted with the hardening's. Measured (``psf="anisotropic"``, d = 12,
+#: with the floor model): noise-free small_d12 rescan 0.00111 -> 0.00090 d (z 0.00080 ->
+#: 0.00054 d); the same term across the detector's columns changed nothing there (0.00090
+#: d), and the container's path as a second material (``FBP(P Pw)``, ``FBP(Pw^2)``, Pw
+#: from the masked phase) made it worse (alone 0.00111 -> 0.00117 d, with the rows' term
+#: 0.00090 -> 0.00093 d), so neither is in the basis. One more FBP per slice
+DETECTOR_ROWS = True
 
 
 class BeamHardening(dict):
@@ -140,7 +152,8 @@ class _Projector:
         a.projector.delete(self._pid)
 
 
-def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progress=False):
+def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progress=False,
+                 rows: bool = False):
     """``FBP(P^k)`` of the model's path lengths ``P``, slice by slice.
 
     Parameters
@@ -156,12 +169,16 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
         Default :data:`POWERS`.
     progress : bool
         A progress bar (tqdm) on stderr.
+    rows : bool
+        One more image after the powers: ``FBP(D)``, ``D`` the squared differences of each
+        row's path to its neighbour rows' (z +- 1; the detector blur's non-linearity,
+        :data:`DETECTOR_ROWS`).
 
     Returns
     -------
     list of (nz, ny, nx) float32
-        Basis images, one per power; the path ``P`` is in units of the field-of-view
-        diameter ``2 R``.
+        Basis images, one per power (and the rows' term); the path ``P`` is in units of
+        the field-of-view diameter ``2 R``.
     """
     from tqdm import tqdm
 
@@ -186,20 +203,44 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
     proj = _Projector(m, filt)
     sq = np.zeros((m, m), np.float32)
     scale = np.float32(1.0 / (2.0 * R))
+    if rows:
+        out.append(np.zeros((nz, ny, nx), np.float32))
+
+    def sino(z):
+        if z >= nz:
+            return None
+        sl = np.array(model[z], np.float32)
+        if outside is not None:
+            sl[outside[z]] = 0.0
+        if not sl.any():
+            return None
+        sq[win] = sl[sy0:sy1, sx0:sx1]
+        return proj.project(sq) * scale
+
     try:
+        prev, cur = None, sino(0)
         for z in tqdm(range(nz), desc="beam hardening", unit="slice", disable=not progress,
                       leave=False):
-            sl = np.array(model[z], np.float32)
-            if outside is not None:
-                sl[outside[z]] = 0.0
-            if not sl.any():
-                continue
-            sq[win] = sl[sy0:sy1, sx0:sx1]
-            P = proj.project(sq) * scale
-            for i, k in enumerate(powers):
-                out[i][z, sy0:sy1, sx0:sx1] = proj.fbp(P ** k)[win]
+            nxt = sino(z + 1) if rows else None
+            imgs = [None if cur is None else cur ** k for k in powers]
+            if rows:
+                near = [q for q in (cur, prev, nxt) if q is not None]
+                if near:
+                    p0 = cur if cur is not None else np.zeros_like(near[0])
+                    dz = np.zeros_like(p0)
+                    for q in (prev, nxt):
+                        dz += (p0 - q) ** 2 if q is not None else p0 ** 2
+                    imgs.append(dz)
+            for i, img in enumerate(imgs):
+                if img is None:
+                    continue
+                out[i][z, sy0:sy1, sx0:sx1] = proj.fbp(img)[win]
                 if outside is not None:
                     out[i][z][outside[z]] = 0.0
+            if rows:
+                prev, cur = cur, nxt
+            elif z + 1 < nz:
+                cur = sino(z + 1)
     finally:
         proj.close()
     return out
@@ -329,7 +370,7 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
     use = (model > CORE) | (model < 1.0 - CORE)
     if exclude is not None:
         use &= ~exclude
-    basis = basis_images(model, outside, filt=filt, progress=progress)
+    basis = basis_images(model, outside, filt=filt, progress=progress, rows=DETECTOR_ROWS)
     res = fit_beam_hardening(norm, model, levels, basis, use)
     # the decision from the low-order fit (significance and streaks: DECISION_POWERS)
     dec = fit_beam_hardening(norm, model, levels, basis[:DECISION_POWERS], use)
