@@ -129,9 +129,10 @@ def test_correction_on_a_hardened_scan_and_none_without_hardening():
     assert cor.diameter_std >= abs(bh["diameter_shift"]) > 0
     assert abs(cor.diameter - d) < 2.0 * cor.diameter_std
     # the same phantom, monochromatic beam: auto leaves it alone, the centres unchanged
+    # (the floor model, a stage of its own on the CT path, left out here)
     vol, truth = _tube(False)
     off = detect(vol, d)
-    auto = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
+    auto = detect(vol, d, beam_hardening="auto", fbp_filter="hann", container_model=False)
     bh = auto.info["beam_hardening"]
     print(f"monochromatic: streaks {bh['rms_streaks']:.4f}, coefficients "
           f"{bh['coefficients']}")
