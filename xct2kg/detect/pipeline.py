@@ -239,13 +239,46 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
                      "given --diameter, or --crop to the sample")
 
 
+def _model_container(norm, volume, raw_levels, fit, outside, log):
+    """Find the container (:func:`~.container.find_container`, on the input ``volume`` of
+    grey levels ``raw_levels`` = the normalisation's void and grain) and map ``norm`` in
+    place onto the sphere model where its floor raises the void level
+    (:mod:`.containermodel`); returns what was found (None: no container or no floor)."""
+    from .container import find_container
+    from .containermodel import apply_container_levels, container_levels
+
+    alive = fit.alive
+    rmed = float(np.median(fit.radii[alive]))
+    v0, g0 = raw_levels
+    # the input, not ``norm``: there the field of view's outside (whole empty slices under
+    # a floor, too) holds a fill grey that reads as the floor's
+    cont = find_container(volume, fit.centres[alive], 2.0 * rmed,
+                          (v0 + (g0 - v0) * fit.void, v0 + (g0 - v0) * fit.grain))
+    if cont is None:
+        return None
+    S = render_model(norm.shape, fit.centres[alive], fit.radii[alive], fit.s)
+    lev = container_levels(norm, S, cont, (fit.void, fit.grain), fit.s, outside)
+    del S
+    if lev is None:
+        return None
+    apply_container_levels(norm, lev, (fit.void, fit.grain), outside)
+    fl = lev["floor"][lev["floor"] > 0]
+    out = {"container": cont.to_dict(),
+           "floor_level": float(np.max(fl) / (fit.grain - fit.void)) if fl.size else 0.0,
+           "floor_slices": int(fl.size)}
+    log("floor modelled: level {floor_level:.3f} of the contrast in {floor_slices} "
+        "slices".format(**out))
+    return out
+
+
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
            levels=None, threshold=None, max_iter: int = 40, tol: float = 5e-3,
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
            correlated_noise: bool = True, beam_hardening: str = "off",
-           fbp_filter: str = "ramp", progress: bool = False) -> Detection:
+           fbp_filter: str = "ramp", container_model: bool = True,
+           progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
     Parameters
@@ -314,6 +347,15 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         and two FBPs per slice, one more fit).
     fbp_filter : {"ramp", "shepp-logan", "hann"}
         The filter the scan was reconstructed with (for ``beam_hardening``).
+    container_model : bool
+        On CT scans (a field of view found and ``beam_hardening`` not ``"off"``): find the
+        container (:func:`~.container.find_container`) after the first fits and model its
+        floor as a grey phase (:mod:`.containermodel`) instead of masking it: beads that
+        sink into the floor keep their edge voxels there. On the DEM pour of issue 12
+        (pour_d12 rescans, the loose bottom beads sunk up to 0.33 d into the floor plate)
+        the bottom layer's centre RMS 0.0041 -> 0.0018 d. The tube wall stays masked
+        (modelled as an annulus of its own level per slice, or as a free radial profile,
+        the noise-free small_d12 rescan got worse: 0.00115 -> 0.00165 / 0.00138 d).
     correlated_noise : bool
         Scale the white-noise centre errors by the effect of the residual's measured
         autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
@@ -488,9 +530,23 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     bad = unmodelled_mask(norm, fit, outside=outside, model=S) if mask_unmodelled and not \
         fit.diverged else None
     if bad is not None and bad.any():
+        excl = bad if outside is None else (bad | outside)
+    # the corrections fitted over the whole volume (beam hardening, level drift) keep this
+    # mask: the container's own hardening is not in their bases
+    excl_c, bad_c = excl, bad
+    if container_model and outside is not None and beam_hardening != "off" and \
+            fit.alive.any() and not fit.diverged:
+        # CT scans: the floor as a grey phase of the model (not only masked), for the fits
+        t0c = time.perf_counter()
+        info["container_model"] = _model_container(norm, volume, (void, grain), fit,
+                                                   outside, log)
+        times["container_model"] = time.perf_counter() - t0c
+        if info["container_model"] is not None and mask_unmodelled:
+            bad = unmodelled_mask(norm, fit, outside=outside, model=S)
+            excl = bad if outside is None else (bad | outside)
+    if bad is not None and bad.any():
         info["masked_fraction"] = float(bad.mean())
         log(f"masking {100 * info['masked_fraction']:.2f} % unmodelled voxels")
-        excl = bad if outside is None else (bad | outside)
     # slowly varying levels: regress them on the model block by block, flatten, refit
     quality["level_spread"] = None
     flat_b, flat_a = 0.0, 1.0  # mean levels of the flattened volume, normalised units
@@ -500,11 +556,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
 
         t0b = time.perf_counter()
         info["beam_hardening"], bh_corr = correct_beam_hardening(
-            norm, S, fit, excl, outside, mode=beam_hardening,
+            norm, S, fit, excl_c, outside, mode=beam_hardening,
             filt=fbp_filter, log=log, progress=progress)
         times["beam_hardening"] = time.perf_counter() - t0b
     if level_drift and fit.alive.any() and not fit.diverged:
-        field = level_field(norm, S, excl, suspect=bad, block=max(16.0, 4.0 * float(
+        field = level_field(norm, S, excl_c, suspect=bad_c, block=max(16.0, 4.0 * float(
             np.median(fit.radii[fit.alive]))))
         if field is not None:
             quality["level_spread"] = field["spread"]
@@ -517,7 +573,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                 apply_level_field(norm, field, outside)
                 info["levels_flattened"] = True
                 flat_b, flat_a = field["mean"]
-    del bad, S
+    del bad, bad_c, S, excl_c
     keep = fit.alive
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
