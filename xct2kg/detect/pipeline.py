@@ -239,11 +239,13 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
                      "given --diameter, or --crop to the sample")
 
 
-def _model_container(norm, volume, raw_levels, fit, outside, log):
+def _model_container(norm, volume, raw_levels, fit, S, outside, log):
     """Find the container (:func:`~.container.find_container`, on the input ``volume`` of
     grey levels ``raw_levels`` = the normalisation's void and grain) and map ``norm`` in
     place onto the sphere model where its floor raises the void level
-    (:mod:`.containermodel`); returns what was found (None: no container or no floor)."""
+    (:mod:`.containermodel`); ``S`` the fit's sphere sum of its live grains (levels 0 and 1,
+    as :func:`~.model.render_model` draws it); returns what was found (None: no container or
+    no floor)."""
     from .container import find_container
     from .containermodel import apply_container_levels, container_levels
 
@@ -256,9 +258,7 @@ def _model_container(norm, volume, raw_levels, fit, outside, log):
                           (v0 + (g0 - v0) * fit.void, v0 + (g0 - v0) * fit.grain))
     if cont is None:
         return None
-    S = render_model(norm.shape, fit.centres[alive], fit.radii[alive], fit.s)
     lev = container_levels(norm, S, cont, (fit.void, fit.grain), fit.s, outside)
-    del S
     if lev is None:
         return None
     apply_container_levels(norm, lev, (fit.void, fit.grain), outside)
@@ -538,7 +538,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             fit.alive.any() and not fit.diverged:
         # CT scans: the floor as a grey phase of the model (not only masked), for the fits
         t0c = time.perf_counter()
-        info["container_model"] = _model_container(norm, volume, (void, grain), fit,
+        info["container_model"] = _model_container(norm, volume, (void, grain), fit, S,
                                                    outside, log)
         times["container_model"] = time.perf_counter() - t0c
         if info["container_model"] is not None and mask_unmodelled:
