@@ -167,7 +167,10 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
     margin : float
         Bounded packings: empty voxels added around the domain (and container), per side.
     container : bool
-        Cylinder domains: render the container (side wall and floor) as its own phase.
+        Cylinder domains: render the container (side wall and floor) as its own phase. The
+        domain bounds the bead centres, so the container's inner surface is drawn one
+        largest bead radius beyond it (radius ``domain.radius + max(r)``, floor top at
+        ``domain.z_min - max(r)``): beads touch it but never overlap it.
     box_walls : bool
         Box domains: render four side walls and a floor (open top) around the box, of
         thickness ``wall_thickness``, as the container phase (default off: a box is often
@@ -224,8 +227,12 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
                 raise InputError(f"wall thickness must be >= 0, got {wall_thickness}")
             t = t if container else 0.0
             cx, cy = dom.center
-            lo = np.array([cx - dom.radius - t, cy - dom.radius - t, dom.z_min - t])
-            hi = np.array([cx + dom.radius + t, cy + dom.radius + t, dom.z_max])
+            # the domain bounds the bead centres; the container's inner surface lies one
+            # (largest) bead radius beyond it, where the beads touch it (the DEM's backstop)
+            r_in = dom.radius + (float(rad.max()) if rad.size else 0.0)
+            z_in = dom.z_min - (float(rad.max()) if rad.size else 0.0)
+            lo = np.array([cx - r_in - t, cy - r_in - t, z_in - t])
+            hi = np.array([cx + r_in + t, cy + r_in + t, dom.z_max])
         else:
             t = 0.25 * d if wall_thickness is None else float(wall_thickness)
             if not t >= 0:
@@ -255,9 +262,9 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
         if isinstance(dom, Cylinder) and container and t > 0:
             cont = {"kind": "cylinder",
                     "center_yx": [float((cy - origin[1]) / s), float((cx - origin[0]) / s)],
-                    "r_in": float(dom.radius / s), "r_out": float((dom.radius + t) / s),
-                    "z_floor": float((dom.z_min - t - origin[2]) / s),
-                    "z_in": float((dom.z_min - origin[2]) / s),
+                    "r_in": float(r_in / s), "r_out": float((r_in + t) / s),
+                    "z_floor": float((z_in - t - origin[2]) / s),
+                    "z_in": float((z_in - origin[2]) / s),
                     "z_top": float((dom.z_max - origin[2]) / s)}
     shape_xyz = n
     # --- spheres in voxels (x, y, z columns first)

@@ -27,8 +27,7 @@ TOL_REPROJECT = 0.03
 #: of the contrast over 4 10^4 voxels
 TOL_COEF = 0.05
 #: the correction must cut the centre RMS of the hardened scan by at least 15 %
-#: (measured 28 %: 0.0107 -> 0.0077 d; small_d12 0.0057 -> 0.0042 d, pour_d12 0.0059 ->
-#: 0.0039 d with --psf anisotropic)
+#: (measured with one pass 28 %: 0.0107 -> 0.0077 d, with three 44 %: -> 0.0060 d)
 MIN_GAIN = 0.15
 
 
@@ -94,7 +93,7 @@ def _tube_plan(hardening: bool):
 
     rng = np.random.default_rng(3)
     Rt, H = 4.5, 3.0
-    pk = Packing(random_beads_in_tube(rng, Rt, H), 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H),
+    pk = Packing(random_beads_in_tube(rng, Rt, H), 0.5, Cylinder((0.0, 0.0), Rt - 0.5, 0.5, H),
                  units="mm", diameter=1.0)
     plan = R.plan_render(pk, 10, wall_thickness=0.3, margin=1.0)
     beam = S.Beam.two_energy(0.03, 3.5) if hardening else S.Beam.monochromatic(0.03, 0.012)
@@ -129,10 +128,9 @@ def test_correction_on_a_hardened_scan_and_none_without_hardening():
     assert cor.diameter_std >= abs(bh["diameter_shift"]) > 0
     assert abs(cor.diameter - d) < 2.0 * cor.diameter_std
     # the same phantom, monochromatic beam: auto leaves it alone, the centres unchanged
-    # (the floor model, a stage of its own on the CT path, left out here)
     vol, truth = _tube(False)
     off = detect(vol, d)
-    auto = detect(vol, d, beam_hardening="auto", fbp_filter="hann", container_model=False)
+    auto = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
     bh = auto.info["beam_hardening"]
     print(f"monochromatic: streaks {bh['rms_streaks']:.4f}, coefficients "
           f"{bh['coefficients']}")
@@ -201,7 +199,7 @@ def test_correction_on_a_wide_tube_d12():
     d = 12.0
     rng = np.random.default_rng(11)
     Rt, H = 6.5, 3.0
-    pk = Packing(random_beads_in_tube(rng, Rt, H), 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H),
+    pk = Packing(random_beads_in_tube(rng, Rt, H), 0.5, Cylinder((0.0, 0.0), Rt - 0.5, 0.5, H),
                  units="mm", diameter=1.0)
     plan = R.plan_render(pk, d, wall_thickness=0.3, margin=1.0)
     sc = S.Scanner(S.Beam.two_energy(0.016, 3.5), flux=1e3, gain_error=0.003,
@@ -259,3 +257,44 @@ def test_rows_term_is_the_fbp_of_the_row_differences():
             assert np.abs(want).max() > 0  # every slice has a neighbour with beads
     finally:
         proj.close()
+
+
+def test_weighted_basis_is_the_weighted_sum_of_the_powers():
+    """``basis_images(weights=w)`` gives ``FBP(sum_k w_k P^k)`` as one image, which is
+    ``sum_k w_k FBP(P^k)`` (the FBP is linear), and the rows' image unchanged."""
+    S, outside = _disc_model(64, 66, 31.5, 31.5, 27.0)
+    w = (2.5, -1.25, 0.4)
+    full = basis_images(S, outside, filt="hann", powers=(2, 3, 4), rows=True)
+    comb = basis_images(S, outside, filt="hann", powers=(2, 3, 4), rows=True, weights=w)
+    assert len(comb) == 2
+    want = sum(np.float64(c) * b.astype(np.float64) for c, b in zip(w, full[:3]))
+    assert np.abs(comb[0] - want).max() <= 1e-5 * np.abs(want).max()
+    assert np.array_equal(comb[1], full[3])
+    with pytest.raises(ValueError):
+        basis_images(S, outside, filt="hann", powers=(2, 3), weights=(1.0,))
+
+
+#: the tube of 9 d at d = 10 (flux 2e3), beam hardening auto, measured: one pass centre RMS
+#: 0.00757 d, diameter +1.42 %; three passes 0.00598 d, +0.13 %
+def test_later_passes_take_the_paths_from_the_corrected_fit(monkeypatch):
+    """The first pass's path lengths come from grains the hardening shrank; the later passes
+    (from the fit to the corrected volume) bring the diameter nearer the truth and do not
+    worsen the centres."""
+    from xct2kg.detect import pipeline
+
+    d = 10.0
+    vol, truth = _tube(True)
+    many = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
+    n = pipeline.BEAM_HARDENING_PASSES
+    monkeypatch.setattr(pipeline, "BEAM_HARDENING_PASSES", 1)
+    one = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
+    r1, _ = _rms(one, truth, d)
+    rn, _ = _rms(many, truth, d)
+    bh = many.info["beam_hardening"]
+    print(f"\none pass: RMS {r1:.5f} d, diameter {100 * (one.diameter / d - 1):+.3f} %; "
+          f"{bh['passes']} passes: RMS {rn:.5f} d, diameter "
+          f"{100 * (many.diameter / d - 1):+.3f} % (scale {bh['scale']:.3f})")
+    assert "passes" not in one.info["beam_hardening"]
+    assert bh["passes"] == n > 1
+    assert abs(many.diameter - d) < abs(one.diameter - d)
+    assert rn <= 1.02 * r1

@@ -165,7 +165,7 @@ def _fan_scan_d20():
     rng = np.random.default_rng(7)
     Rt, H = 2.6, 3.4
     pts = random_beads_in_tube(rng, Rt, H)
-    pk = Packing(pts, 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H), units="mm",
+    pk = Packing(pts, 0.5, Cylinder((0.0, 0.0), Rt - 0.5, 0.5, H), units="mm",
                  diameter=1.0)
     plan = R.plan_render(pk, 20, wall_thickness=0.2, margin=0.6)
     sc = S.Scanner(S.Beam.two_energy(0.01, 3.5), geometry="fan", flux=1e3, gain_error=0.003,

@@ -134,7 +134,7 @@ def _tube_scan():
     rng = np.random.default_rng(3)
     Rt, H = 3.2, 3.0  # tube radius and fill height, bead diameters
     pos = random_beads_in_tube(rng, Rt, H)
-    pk = Packing(pos, 0.5, Cylinder((0.0, 0.0), Rt, 0.0, H), units="mm", diameter=1.0)
+    pk = Packing(pos, 0.5, Cylinder((0.0, 0.0), Rt - 0.5, 0.5, H), units="mm", diameter=1.0)
     plan = R.plan_render(pk, 10, wall_thickness=0.3, margin=1.0)
     sc = S.Scanner(S.Beam.two_energy(0.02, 3.0), flux=2e3, gain_error=0.003,
                    detector_blur=0.5, filter="hann")
@@ -219,6 +219,13 @@ def test_cli_detect_writes_the_tube_as_cylinder_domain(tube, tmp_path):
     info = plan.container
     assert math.dist(found["center_yx"], info["center_yx"]) < TOL_AXIS
     assert found["radius"] == pytest.approx(info["r_in"], rel=TOL_RADIUS)
+    # the domain is where centres can lie, as the truth's: a bead radius inside the tube
+    # and above the floor (the measured tube stays in "container")
+    dom = side["domain"]
+    d = side["detection"]["diameter"]
+    assert dom["radius"] >= found["radius"] - d / 2 - 1e-9
+    assert dom["radius"] == pytest.approx(info["r_in"] - 5.0, abs=0.5)
+    assert dom["z_min"] == pytest.approx(info["z_in"] + 5.0, abs=1.0)
 
 
 def test_no_container_in_a_box_render():

@@ -240,12 +240,13 @@ def test_crop_phi(reference):
 
 def test_cylinder_container_and_truth(tmp_path):
     rng = np.random.default_rng(3)
-    # a few beads on a lattice in a cylinder of radius 3 d, mm units, d = 1 mm
+    # a few beads on a lattice in a tube of inner radius 3 d (centres within 2.5 d), floor
+    # top at z = 0, mm units, d = 1 mm
     xs = [(x, y, z) for x in (-1.5, 0, 1.5) for y in (-1.5, 0, 1.5) for z in (0.6, 1.9)]
     pos = np.array(xs) + rng.uniform(-0.05, 0.05, (len(xs), 3))
     wall = np.zeros(len(xs), bool)
     wall[0] = True
-    p = Packing(pos, 0.5, Cylinder((0.0, 0.0), 3.0, 0.0, 2.5), units="mm", diameter=1.0,
+    p = Packing(pos, 0.5, Cylinder((0.0, 0.0), 2.5, 0.5, 2.5), units="mm", diameter=1.0,
                 wall=wall, extras={"id": np.arange(len(xs)) + 100})
     plan = R.plan_render(p, 10, wall_thickness=0.3)
     vol = R.render(plan, clean=True)           # void 0, grain 1, wall 0.5
@@ -266,7 +267,10 @@ def test_cylinder_container_and_truth(tmp_path):
     np.testing.assert_array_equal(truth.extras["id"], p.extras["id"])
     np.testing.assert_allclose(truth.positions, (p.positions - plan.origin_xyz) / s, atol=1e-12)
     np.testing.assert_allclose(truth.radii, 0.5 / s)
-    assert isinstance(truth.domain, Cylinder) and truth.domain.radius == pytest.approx(3 / s)
+    # the domain bounds the centres; the tube's inner surface is a bead radius beyond it
+    assert isinstance(truth.domain, Cylinder) and truth.domain.radius == pytest.approx(2.5 / s)
+    assert plan.container["r_in"] == pytest.approx(3 / s)
+    assert plan.container["z_in"] == pytest.approx((0.0 - plan.origin_xyz[2]) / s)
     np.testing.assert_allclose(truth.extras["in_volume"], 1.0)
     stack = read_stack(out)
     assert isinstance(stack.data, np.memmap) and stack.data.shape == plan.shape

@@ -317,16 +317,19 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         "stack_units": meta.get("units")})
     cyl = _find_tube(arr, det, progress) if container else None
     if cyl is not None:
-        # the domain holds every centre (a packing's rule): glued wall beads centred in the
-        # wall and beads above the free surface widen it; the measured values stay in
-        # metadata["container"]
+        # the domain is where the centres can lie (a packing's rule, as the DEM writes it):
+        # a bead radius inside the tube's inner surface and above the floor's top, widened
+        # to hold every centre (beads above the free surface); the tube as measured stays
+        # in metadata["container"]
         from dataclasses import replace
 
         xyz = np.asarray(pk.positions)
         rho = np.hypot(xyz[:, 0] - cyl.center_yx[1], xyz[:, 1] - cyl.center_yx[0])
         eps = 1e-6 * max(arr.shape)
-        dom = replace(cyl, radius=max(cyl.radius, float(rho.max()) + eps),
-                      z_min=min(cyl.z_min, float(xyz[:, 2].min()) - eps),
+        r_b = 0.5 * float(det.diameter)
+        z_in = cyl.z_min + r_b if cyl.floor_found else cyl.z_min
+        dom = replace(cyl, radius=max(cyl.radius - r_b, float(rho.max()) + eps),
+                      z_min=min(z_in, float(xyz[:, 2].min()) - eps),
                       z_max=max(cyl.z_max, float(xyz[:, 2].max()) + eps))
         pk = pk.replace(domain=dom.to_cylinder(),
                         metadata=dict(pk.metadata, container=cyl.to_dict()))

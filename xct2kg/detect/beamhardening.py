@@ -33,7 +33,8 @@ import math
 import numpy as np
 
 __all__ = ["FILTERS", "MIN_SIGNIFICANCE", "MIN_STREAKS", "BeamHardening", "basis_images",
-           "fit_beam_hardening", "correction_image", "correct_beam_hardening"]
+           "fit_beam_hardening", "correction_image", "correct_beam_hardening",
+           "recorrect_beam_hardening"]
 
 #: FBP filters, named as the CLI names them -> astra-toolbox's names
 FILTERS = {"ramp": "ram-lak", "shepp-logan": "shepp-logan", "hann": "hann"}
@@ -80,7 +81,8 @@ CORE = 0.98
 #: integrals under the blur's weights (the exponential edge-gradient effect; strongest where
 #: the rows' paths change fast along z: the free surface, the floor, and every bead's caps).
 #: Its coefficient is fitted with the hardening's. Measured (``psf="anisotropic"``, d = 12,
-#: with the floor model): noise-free small_d12 rescan 0.00111 -> 0.00090 d (z 0.00080 ->
+#: with the floor model of stop 22, since removed; the tube drawn through the glued beads):
+#: noise-free small_d12 rescan 0.00111 -> 0.00090 d (z 0.00080 ->
 #: 0.00054 d); the same term across the detector's columns changed nothing there (0.00090
 #: d), and the container's path as a second material (``FBP(P Pw)``, ``FBP(Pw^2)``, Pw
 #: from the masked phase) made it worse (alone 0.00111 -> 0.00117 d, with the rows' term
@@ -153,7 +155,7 @@ class _Projector:
 
 
 def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progress=False,
-                 rows: bool = False):
+                 rows: bool = False, weights=None):
     """``FBP(P^k)`` of the model's path lengths ``P``, slice by slice.
 
     Parameters
@@ -173,12 +175,15 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
         One more image after the powers: ``FBP(D)``, ``D`` the squared differences of each
         row's path to its neighbour rows' (z +- 1; the detector blur's non-linearity,
         :data:`DETECTOR_ROWS`).
+    weights : sequence of float, optional
+        One weight per power: the powers' images come as one, ``FBP(sum_k w_k P^k)`` (one
+        FBP per slice for all of them; the rows' image stays its own).
 
     Returns
     -------
     list of (nz, ny, nx) float32
-        Basis images, one per power (and the rows' term); the path ``P`` is in units of
-        the field-of-view diameter ``2 R``.
+        Basis images, one per power (one for all with ``weights``), then the rows' term;
+        the path ``P`` is in units of the field-of-view diameter ``2 R``.
     """
     from tqdm import tqdm
 
@@ -186,8 +191,10 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
         from ..errors import InputError
         raise InputError(f"FBP filter must be one of {sorted(FILTERS)}, got {filt!r}")
     powers = POWERS if powers is None else tuple(powers)
+    if weights is not None and len(weights) != len(powers):
+        raise ValueError(f"{len(weights)} weights for {len(powers)} powers")
     nz, ny, nx = model.shape
-    out = [np.zeros((nz, ny, nx), np.float32) for _ in powers]
+    out = [np.zeros((nz, ny, nx), np.float32) for _ in (powers if weights is None else (1,))]
     cy, cx, R = _circle(None if outside is None else outside[nz // 2], (ny, nx))
     # an m x m square centred on the axis (astra's rotation axis is its centre): exact for
     # the axis at a voxel centre or corner; a y/x half-voxel mismatch is rounded in x
@@ -231,6 +238,11 @@ def basis_images(model, outside=None, *, filt: str = "ramp", powers=None, progre
                     for q in (prev, nxt):
                         dz += (p0 - q) ** 2 if q is not None else p0 ** 2
                     imgs.append(dz)
+            if weights is not None:
+                k = len(powers)
+                comb = None if imgs[0] is None else \
+                    sum(np.float32(w) * q for w, q in zip(weights, imgs[:k]))
+                imgs = [comb] + imgs[k:]
             for i, img in enumerate(imgs):
                 if img is None:
                     continue
@@ -395,3 +407,57 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
                 res["rms_residual_before"], res["rms_fit"],
                 "corrected" if apply else "not applied"))
     return res, corr
+
+
+def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
+                             filt: str = "ramp", log=None, progress=False):
+    """Correct ``norm`` (in place, uncorrected) again with the hardening that
+    :func:`correct_beam_hardening` fitted (``previous``), on the path lengths of a new
+    model.
+
+    The powers' coefficients are the beam's (its spectrum and the grains' material), so
+    they are kept in their ratios: the powers come as one image, ``FBP(sum_k c_k P^k)``, and
+    only its scale, the rows' term and the grey levels are fitted again (one FBP per slice
+    for the powers instead of one per power). Measured on the noise-free small_d12 rescan
+    (d = 12, three passes): centre RMS 0.00099 d, diameter -0.033 %, 53 CPU-s; with every
+    power refitted in each pass 0.00103 d, -0.017 %, 71 CPU-s. With every coefficient of
+    the powers fixed, the rows' term's too, the z error grew 0.00063 -> 0.00087 d.
+
+    Parameters
+    ----------
+    norm, model, fit, exclude, outside, filt, log, progress
+        As :func:`correct_beam_hardening`; ``model`` the sphere sum of ``fit``.
+    previous : BeamHardening
+        The first fit (its ``coefficients``: the powers', then the rows' term's).
+
+    Returns
+    -------
+    info : BeamHardening
+        ``previous`` with ``scale`` (of the powers' image) and ``rows_coefficient`` of this
+        pass (``coefficients`` rescaled to them).
+    correction : (nz, ny, nx) float32
+        The image subtracted from ``norm``.
+    """
+    coef = list(previous["coefficients"])
+    k = len(POWERS)
+    rows = len(coef) > k
+    basis = basis_images(model, outside, filt=filt, progress=progress, rows=rows,
+                         weights=coef[:k])
+    use = (model > CORE) | (model < 1.0 - CORE)
+    if exclude is not None:
+        use &= ~exclude
+    res = fit_beam_hardening(norm, model, (fit.void, fit.grain), basis, use)
+    lam = res["coefficients"]
+    corr = correction_image(basis, lam)
+    norm -= corr
+    out = BeamHardening(previous)
+    out["scale"] = float(lam[0])
+    out["coefficients"] = [c * float(lam[0]) for c in coef[:k]] + \
+        ([float(lam[1])] if rows else [])
+    if rows:
+        out["rows_coefficient"] = float(lam[1])
+    out["rms_fit"] = res["rms_fit"]
+    if log is not None:
+        log("beam hardening again on the refitted model: scale {:.4f}{}, residual RMS "
+            "{:.4f}".format(lam[0], f", rows {lam[1]:.4f}" if rows else "", res["rms_fit"]))
+    return out, corr

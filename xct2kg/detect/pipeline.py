@@ -27,6 +27,17 @@ __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FL
            "FLAG_POOR_FIT", "FLAG_ADDED", "FLAG_UNMODELLED"]
 
 #: flag bits
+#: beam-hardening passes on the CT path (``beam_hardening`` auto or on, when applied): the
+#: first fits the correction on the model of the fit to the uncorrected volume, whose radii
+#: the hardening biases (the cupping darkens the grains' insides: -3 % on the noise-free
+#: small_d12 rescan, tube drawn at the glued beads' backs), and a basis of too-small grains
+#: under-corrects; each later pass builds the paths from the fit to the corrected volume
+#: (:func:`~.beamhardening.recorrect_beam_hardening`) and fits again. Measured (d = 12,
+#: ``psf="anisotropic"``, centre RMS of the interior non-wall beads and diameter error),
+#: passes 1 / 2 / 3: noise-free small_d12 rescan 0.00125 d +0.44 % / 0.00109 d -0.17 % /
+#: 0.00099 d -0.03 % (the true spheres' paths in one pass: 0.00118 d, -0.04 %); CPU 25 / 42
+#: / 53 s
+BEAM_HARDENING_PASSES = 3
 FLAG_CUT = 1        # sphere cut by a volume face (centre closer than R to a face)
 FLAG_OUTSIDE = 2    # centre outside the volume (kept in the model, not in tables)
 FLAG_POOR_FIT = 4   # local residual well above the noise
@@ -239,45 +250,13 @@ def _refine_with_fallbacks(norm, cen, rad0, *, blur, fit_radius, max_iter, tol, 
                      "given --diameter, or --crop to the sample")
 
 
-def _model_container(norm, volume, raw_levels, fit, S, outside, log):
-    """Find the container (:func:`~.container.find_container`, on the input ``volume`` of
-    grey levels ``raw_levels`` = the normalisation's void and grain) and map ``norm`` in
-    place onto the sphere model where its floor raises the void level
-    (:mod:`.containermodel`); ``S`` the fit's sphere sum of its live grains (levels 0 and 1,
-    as :func:`~.model.render_model` draws it); returns what was found (None: no container or
-    no floor)."""
-    from .container import find_container
-    from .containermodel import apply_container_levels, container_levels
-
-    alive = fit.alive
-    rmed = float(np.median(fit.radii[alive]))
-    v0, g0 = raw_levels
-    # the input, not ``norm``: there the field of view's outside (whole empty slices under
-    # a floor, too) holds a fill grey that reads as the floor's
-    cont = find_container(volume, fit.centres[alive], 2.0 * rmed,
-                          (v0 + (g0 - v0) * fit.void, v0 + (g0 - v0) * fit.grain))
-    if cont is None:
-        return None
-    lev = container_levels(norm, S, cont, (fit.void, fit.grain), fit.s, outside)
-    if lev is None:
-        return None
-    apply_container_levels(norm, lev, (fit.void, fit.grain), outside)
-    fl = lev["floor"][lev["floor"] > 0]
-    out = {"container": cont.to_dict(),
-           "floor_level": float(np.max(fl) / (fit.grain - fit.void)) if fl.size else 0.0,
-           "floor_slices": int(fl.size)}
-    log("floor modelled: level {floor_level:.3f} of the contrast in {floor_slices} "
-        "slices".format(**out))
-    return out
-
-
 def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = False,
            levels=None, threshold=None, max_iter: int = 40, tol: float = 5e-3,
            residual_pass: bool = True, mask_unmodelled: bool = True,
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
            correlated_noise: bool = True, beam_hardening: str = "off",
-           fbp_filter: str = "ramp", container_model: bool = True,
+           fbp_filter: str = "ramp",
            progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
@@ -343,19 +322,12 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         rebinned fan) rays about the centre of the field of view. ``info["beam_hardening"]``
         holds the coefficients and ``diameter_shift`` (the diameter fitted on the corrected
         volume minus that on the uncorrected one, from the same start: a model systematic,
-        included in ``diameter_std``). About doubles the cost on a CT scan (one projection
-        and two FBPs per slice, one more fit).
+        included in ``diameter_std``). Applied, it runs :data:`BEAM_HARDENING_PASSES`
+        times, each from the fit to the volume the pass before corrected. About triples
+        the cost on a CT scan (per pass one projection and up to nine FBPs per slice, one
+        more fit).
     fbp_filter : {"ramp", "shepp-logan", "hann"}
         The filter the scan was reconstructed with (for ``beam_hardening``).
-    container_model : bool
-        On CT scans (a field of view found and ``beam_hardening`` not ``"off"``): find the
-        container (:func:`~.container.find_container`) after the first fits and model its
-        floor as a grey phase (:mod:`.containermodel`) instead of masking it: beads that
-        sink into the floor keep their edge voxels there. On the DEM pour of issue 12
-        (pour_d12 rescans, the loose bottom beads sunk up to 0.33 d into the floor plate)
-        the bottom layer's centre RMS 0.0041 -> 0.0018 d. The tube wall stays masked
-        (modelled as an annulus of its own level per slice, or as a free radial profile,
-        the noise-free small_d12 rescan got worse: 0.00115 -> 0.00165 / 0.00138 d).
     correlated_noise : bool
         Scale the white-noise centre errors by the effect of the residual's measured
         autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
@@ -534,16 +506,6 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # the corrections fitted over the whole volume (beam hardening, level drift) keep this
     # mask: the container's own hardening is not in their bases
     excl_c, bad_c = excl, bad
-    if container_model and outside is not None and beam_hardening != "off" and \
-            fit.alive.any() and not fit.diverged:
-        # CT scans: the floor as a grey phase of the model (not only masked), for the fits
-        t0c = time.perf_counter()
-        info["container_model"] = _model_container(norm, volume, (void, grain), fit, S,
-                                                   outside, log)
-        times["container_model"] = time.perf_counter() - t0c
-        if info["container_model"] is not None and mask_unmodelled:
-            bad = unmodelled_mask(norm, fit, outside=outside, model=S)
-            excl = bad if outside is None else (bad | outside)
     if bad is not None and bad.any():
         info["masked_fraction"] = float(bad.mean())
         log(f"masking {100 * info['masked_fraction']:.2f} % unmodelled voxels")
@@ -573,7 +535,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                 apply_level_field(norm, field, outside)
                 info["levels_flattened"] = True
                 flat_b, flat_a = field["mean"]
-    del bad, bad_c, S, excl_c
+    del bad, bad_c, S
     keep = fit.alive
     cen, sc, added = fit.centres[keep], sc[keep], added[keep]
     rad0 = fit.radii[keep] if fit_radius else float(np.median(fit.radii[keep]))
@@ -595,6 +557,29 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                                  levels=lev, exclude=excl, radius_bounds=r_bounds,
                                  blur_bounds=b_bounds, fallbacks=fallbacks, log=log,
                                  globals_region=greg)
+    for _ in range(BEAM_HARDENING_PASSES - 1):
+        if bh_corr is None or not _fit_holds(fit) or not fit.alive.any():
+            break
+        # the correction's path lengths came from the fit on the uncorrected volume, whose
+        # radii the hardening biases: again from the fit on the corrected one
+        from .beamhardening import recorrect_beam_hardening
+
+        S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
+        norm += bh_corr
+        del bh_corr
+        info["beam_hardening"], bh_corr = recorrect_beam_hardening(
+            norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter, log=log,
+            progress=progress)
+        del S
+        info["beam_hardening"]["passes"] = info["beam_hardening"].get("passes", 1) + 1
+        fit = _refine_with_fallbacks(norm, fit.centres, fit.radii if fit_radius else
+                                     float(np.median(fit.radii[fit.alive])),
+                                     blur=psf_sigma(fit.s, 0.01), fit_radius=fit_radius,
+                                     max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
+                                     exclude=excl, radius_bounds=r_bounds,
+                                     blur_bounds=b_bounds, fallbacks=fallbacks, log=log,
+                                     globals_region=greg)
+    del excl_c
     if bh_corr is not None:
         # the diameter's dependence on the correction (a model systematic the jackknife
         # cannot see: the correction also takes part of the point-spread mismatch): the
