@@ -239,8 +239,10 @@ def test_container_wall_is_masked():
     rho = np.hypot(p[:, 0] - c[0], p[:, 1] - c[1])
     keep = (rho < rc - 0.5 * dmin) & (p[:, 2] > z0 + 0.5 * dmin) & (p[:, 2] < z1 - 0.5 * dmin)
     cyl = pk.replace(positions=p[keep], radii=np.full(keep.sum(), 0.5 * dmin), diameter=dmin,
-                     domain=Cylinder(c, rc, z0, z1), extras={}, wall=None)
-    plan = plan_render(cyl, voxels_per_diameter=16.0)          # wall and floor rendered
+                     domain=Cylinder(c, rc - 0.5 * dmin, z0 + 0.5 * dmin, z1), extras={},
+                     wall=None)
+    # wall and floor rendered a bead radius beyond the centres' domain: at rc and z0
+    plan = plan_render(cyl, voxels_per_diameter=16.0)
     vol = render(plan, imaging=Imaging(blur=1.0, snr=10.0), seed=1)
     det = D.detect(vol, 16.0)
     truth = plan.centres_zyx
