@@ -26,7 +26,6 @@ from .radii import GLOBAL_MARGIN_S, MIN_INTERIOR_FRACTION, per_grain_radii
 __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FLAG_OUTSIDE",
            "FLAG_POOR_FIT", "FLAG_ADDED", "FLAG_UNMODELLED"]
 
-#: flag bits
 #: beam-hardening passes on the CT path (``beam_hardening`` auto or on, when applied): the
 #: first fits the correction on the model of the fit to the uncorrected volume, whose radii
 #: the hardening biases (the cupping darkens the grains' insides: -3 % on the noise-free
@@ -35,9 +34,12 @@ __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FL
 #: (:func:`~.beamhardening.recorrect_beam_hardening`) and fits again. Measured (d = 12,
 #: ``psf="anisotropic"``, centre RMS of the interior non-wall beads and diameter error),
 #: passes 1 / 2 / 3: noise-free small_d12 rescan 0.00125 d +0.44 % / 0.00109 d -0.17 % /
-#: 0.00099 d -0.03 % (the true spheres' paths in one pass: 0.00118 d, -0.04 %); CPU 25 / 42
-#: / 53 s
+#: 0.00099 d -0.03 % (the true spheres' paths in one pass: 0.00118 d, -0.04 %); pour at flux
+#: 1e4 0.00162 d (1 pass) / 0.00152 d (3). Cost, quiet-timed, 1 -> 3 passes: 29 -> 41 CPU-s
+#: there, 200 -> 343 CPU-s on the pour (16.8 Mvoxel)
 BEAM_HARDENING_PASSES = 3
+
+#: flag bits
 FLAG_CUT = 1        # sphere cut by a volume face (centre closer than R to a face)
 FLAG_OUTSIDE = 2    # centre outside the volume (kept in the model, not in tables)
 FLAG_POOR_FIT = 4   # local residual well above the noise
