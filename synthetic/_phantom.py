@@ -174,7 +174,9 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
     box_walls : bool
         Box domains: render four side walls and a floor (open top) around the box, of
         thickness ``wall_thickness``, as the container phase (default off: a box is often
-        a cut-out of a larger sample).
+        a cut-out of a larger sample). As for a cylinder, the box bounds the centres and
+        the walls' inner faces lie one largest bead radius beyond it (the top stays at the
+        box's top).
     wall_thickness : float, optional
         Container wall and floor thickness in packing units (default 0.25 diameter).
 
@@ -238,8 +240,12 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
             if not t >= 0:
                 raise InputError(f"wall thickness must be >= 0, got {wall_thickness}")
             t = t if box_walls else 0.0
-            lo = np.asarray(dom.lower, dtype=np.float64) - np.array([t, t, t])
-            hi = np.asarray(dom.upper, dtype=np.float64) + np.array([t, t, 0.0])
+            # walls as for a cylinder: a bead radius beyond the box that bounds the centres
+            rb = float(rad.max()) if (rad.size and t > 0) else 0.0
+            b_lo = np.asarray(dom.lower, dtype=np.float64) - rb
+            b_hi = np.asarray(dom.upper, dtype=np.float64) + np.array([rb, rb, 0.0])
+            lo = b_lo - np.array([t, t, t])
+            hi = b_hi + np.array([t, t, 0.0])
         if packing.n:
             dist = dom.distance_to_boundary(pos)
             if np.any(dist < -1e-9 * d):
@@ -255,8 +261,8 @@ def plan_render(packing: Packing, voxels_per_diameter: float | None = None,
         n = np.maximum(1, np.ceil((hi - lo) / s - 1e-9)).astype(np.int64)
         origin = lo + 0.5 * s
         if isinstance(dom, Box) and box_walls and t > 0:
-            bl = (np.asarray(dom.lower) - origin) / s
-            bu = (np.asarray(dom.upper) - origin) / s
+            bl = (b_lo - origin) / s
+            bu = (b_hi - origin) / s
             cont = {"kind": "box", "lower_xyz": [float(v) for v in bl],
                     "upper_xyz": [float(v) for v in bu], "thickness": float(t / s)}
         if isinstance(dom, Cylinder) and container and t > 0:

@@ -292,7 +292,8 @@ def test_box_walls():
     p = Packing([[2.0, 2.0, 1.0]], 0.5, Box((0, 0, 0), (4, 3, 2.5)), units="mm", diameter=1.0)
     plan = R.plan_render(p, 7.3, box_walls=True, wall_thickness=0.3)
     f, w = R._occupancy(plan, 0, plan.shape[0])
-    shell = 4.6 * 3.6 * 2.8 - 4 * 3 * 2.5  # open top: walls and floor
+    # open top: walls and floor, their inner faces a bead radius beyond the centres' box
+    shell = 5.6 * 4.6 * 3.3 - 5 * 4 * 3
     assert w.sum(dtype=np.float64) * plan.voxel_size**3 == pytest.approx(shell, rel=1e-5)
     assert f.sum(dtype=np.float64) * plan.voxel_size**3 == pytest.approx(np.pi / 6, rel=1e-5)
     assert R.plan_render(p, 7.3).container is None  # off by default for boxes
