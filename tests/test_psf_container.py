@@ -264,3 +264,21 @@ def test_voxel_size_resamples_and_reports_physical_units():
         parse_voxel_size("1,0,1")
     with pytest.raises(InputError):
         parse_voxel_size("a,b")
+
+
+def test_point_spread_refit_that_moves_the_diameter_is_not_trusted(monkeypatch):
+    """A point-spread refit whose diameter leaves the Gaussian fit's by more than
+    PSF_MAX_DIAMETER_CHANGE is dropped: the Gaussian fit is kept (the same centres as
+    ``psf="gaussian"``) and the fallback says so (``psf="learned"`` gave +16 % on an
+    anisotropic CT rescan)."""
+    from xct2kg.detect import detect, pipeline
+
+    vol, _ = make_case(40, 10.0, 1.0, 10.0)
+    base = detect(vol, 10.0)
+    kept = detect(vol, 10.0, psf="anisotropic")
+    assert not any("moved the diameter" in f for f in kept.info["quality"]["fallbacks"])
+    monkeypatch.setattr(pipeline, "PSF_MAX_DIAMETER_CHANGE", 0.0)
+    dropped = detect(vol, 10.0, psf="anisotropic")
+    assert any("moved the diameter" in f for f in dropped.info["quality"]["fallbacks"])
+    assert np.array_equal(dropped.centres, base.centres)
+    assert dropped.diameter == base.diameter

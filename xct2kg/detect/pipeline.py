@@ -38,6 +38,13 @@ __all__ = ["Detection", "detect", "face_distance", "face_flags", "FLAG_CUT", "FL
 #: 1e4 0.00162 d (1 pass) / 0.00152 d (3). Cost, quiet-timed, 1 -> 3 passes: 29 -> 41 CPU-s
 #: there, 200 -> 343 CPU-s on the pour (16.8 Mvoxel)
 BEAM_HARDENING_PASSES = 3
+#: a point-spread refit (``psf`` not ``"gaussian"``) that moves the diameter by more than
+#: this fraction from the Gaussian fit's is not trusted: the Gaussian fit is kept and the
+#: fallback is reported. Measured: ``psf="learned"`` on an anisotropic CT rescan (small_d12,
+#: ramp FBP, extra point spread 2.0 / 0.8 / 0.8 voxels) gave 13.96 for a true 12 (+16 %);
+#: with it, the Gaussian fit's 12.04 (+0.32 %). It leaves the anisotropic refits of the
+#: rescans of issue 12 and of the tests alone (the same digits)
+PSF_MAX_DIAMETER_CHANGE = 0.05
 
 #: flag bits
 FLAG_CUT = 1        # sphere cut by a volume face (centre closer than R to a face)
@@ -625,7 +632,16 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         gauss = fit
         fit, psf_used, pinfo = fit_point_spread(norm, fit, _refit, kind=psf, exclude=excl,
                                                 log=log)
-        if _fit_holds(fit):
+        jump = (float(np.median(fit.radii[fit.alive])) /
+                float(np.median(gauss.radii[gauss.alive])) - 1.0) if _fit_holds(fit) else 0.0
+        if _fit_holds(fit) and abs(jump) > PSF_MAX_DIAMETER_CHANGE:
+            psf_used = None
+            log(f"point-spread refit ({psf}) moved the diameter by {100 * jump:+.1f} %: "
+                f"Gaussian fit kept")
+            fallbacks.append(f"psf {psf} moved the diameter by {100 * jump:+.1f} % (over "
+                             f"{100 * PSF_MAX_DIAMETER_CHANGE:.0f} %): Gaussian kept")
+            fit = gauss
+        elif _fit_holds(fit):
             info.update(pinfo)
         else:
             psf_used = None  # keep the Gaussian fit that held, and say so
