@@ -339,6 +339,15 @@ def correction_image(basis, coefficients):
     return out
 
 
+def _fit_voxels(model, exclude):
+    """Grain cores and open void of ``model`` (``S`` above :data:`CORE` or below
+    ``1 - CORE``), less ``exclude``: the voxels the coefficients are fitted on."""
+    use = (model > CORE) | (model < 1.0 - CORE)
+    if exclude is not None:
+        use &= ~exclude
+    return use
+
+
 def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "auto",
                            filt: str = "ramp", log=None, progress=False):
     """Fit the beam-hardening basis to the residual of a fit and subtract it from ``norm``
@@ -379,9 +388,7 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
     levels = (fit.void, fit.grain)
     # grain cores and open void only: at the grains' edges the residual is dominated by the
     # model's point spread (FBP overshoot), which the basis must not absorb
-    use = (model > CORE) | (model < 1.0 - CORE)
-    if exclude is not None:
-        use &= ~exclude
+    use = _fit_voxels(model, exclude)
     basis = basis_images(model, outside, filt=filt, progress=progress, rows=DETECTOR_ROWS)
     res = fit_beam_hardening(norm, model, levels, basis, use)
     # the decision from the low-order fit (significance and streaks: DECISION_POWERS)
@@ -433,8 +440,9 @@ def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
     Returns
     -------
     info : BeamHardening
-        ``previous`` with ``scale`` (of the powers' image) and ``rows_coefficient`` of this
-        pass (``coefficients`` rescaled to them).
+        ``previous`` with this pass's ``scale`` of the powers' image, ``coefficients``
+        (the powers' rescaled by it, then the refitted rows' term), ``rms_fit`` and
+        ``passes`` (counting the first).
     correction : (nz, ny, nx) float32
         The image subtracted from ``norm``.
     """
@@ -443,10 +451,8 @@ def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
     rows = len(coef) > k
     basis = basis_images(model, outside, filt=filt, progress=progress, rows=rows,
                          weights=coef[:k])
-    use = (model > CORE) | (model < 1.0 - CORE)
-    if exclude is not None:
-        use &= ~exclude
-    res = fit_beam_hardening(norm, model, (fit.void, fit.grain), basis, use)
+    res = fit_beam_hardening(norm, model, (fit.void, fit.grain), basis,
+                             _fit_voxels(model, exclude))
     lam = res["coefficients"]
     corr = correction_image(basis, lam)
     norm -= corr
@@ -454,9 +460,8 @@ def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
     out["scale"] = float(lam[0])
     out["coefficients"] = [c * float(lam[0]) for c in coef[:k]] + \
         ([float(lam[1])] if rows else [])
-    if rows:
-        out["rows_coefficient"] = float(lam[1])
     out["rms_fit"] = res["rms_fit"]
+    out["passes"] = previous.get("passes", 1) + 1
     if log is not None:
         log("beam hardening again on the refitted model: scale {:.4f}{}, residual RMS "
             "{:.4f}".format(lam[0], f", rows {lam[1]:.4f}" if rows else "", res["rms_fit"]))

@@ -561,11 +561,14 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # blur 0.96 -> 0.85, poor fits 0.13 -> 1.6 %, k vs the interior truth +0.12 -> -3.6 %)
     greg = None if outside is None or beam_hardening == "off" else _interior(
         norm.shape, outside, float(np.median(fit.radii[keep])), fit.s, info)
-    fit = _refine_with_fallbacks(norm, cen, rad0, blur=psf_sigma(fit.s, 0.01),
-                                 fit_radius=fit_radius, max_iter=max_iter, tol=tol,
-                                 levels=lev, exclude=excl, radius_bounds=r_bounds,
-                                 blur_bounds=b_bounds, fallbacks=fallbacks, log=log,
-                                 globals_region=greg)
+    def final_fit(cen_, rad_, s_, lev_):
+        return _refine_with_fallbacks(norm, cen_, rad_, blur=psf_sigma(s_, 0.01),
+                                      fit_radius=fit_radius, max_iter=max_iter, tol=tol,
+                                      levels=lev_, exclude=excl, radius_bounds=r_bounds,
+                                      blur_bounds=b_bounds, fallbacks=fallbacks, log=log,
+                                      globals_region=greg)
+
+    fit = final_fit(cen, rad0, fit.s, lev)
     for _ in range(BEAM_HARDENING_PASSES - 1):
         if bh_corr is None or not _fit_holds(fit) or not fit.alive.any():
             break
@@ -580,14 +583,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter, log=log,
             progress=progress)
         del S
-        info["beam_hardening"]["passes"] = info["beam_hardening"].get("passes", 1) + 1
-        fit = _refine_with_fallbacks(norm, fit.centres, fit.radii if fit_radius else
-                                     float(np.median(fit.radii[fit.alive])),
-                                     blur=psf_sigma(fit.s, 0.01), fit_radius=fit_radius,
-                                     max_iter=max_iter, tol=tol, levels=(fit.void, fit.grain),
-                                     exclude=excl, radius_bounds=r_bounds,
-                                     blur_bounds=b_bounds, fallbacks=fallbacks, log=log,
-                                     globals_region=greg)
+        fit = final_fit(fit.centres, fit.radii if fit_radius else
+                        float(np.median(fit.radii[fit.alive])), fit.s, (fit.void, fit.grain))
     del excl_c
     if bh_corr is not None:
         # the diameter's dependence on the correction (a model systematic the jackknife
