@@ -298,3 +298,39 @@ def test_later_passes_take_the_paths_from_the_corrected_fit(monkeypatch):
     assert bh["passes"] == n > 1
     assert abs(many.diameter - d) < abs(one.diameter - d)
     assert rn <= 1.02 * r1
+
+
+def test_coefficients_come_from_the_region(monkeypatch):
+    """What the basis cannot explain near the field of view's edge (there: a point spread
+    applied after the reconstruction meets the circle's zeros) biases the coefficients fitted
+    over every voxel; fitted over the interior region they are those put in."""
+    from types import SimpleNamespace
+
+    import xct2kg.detect.beamhardening as bhm
+
+    monkeypatch.setattr(bhm, "POWERS", (2, 3))  # the two put in, no rows' term
+    monkeypatch.setattr(bhm, "DETECTOR_ROWS", False)
+    g = np.arange(-24.0, 25.0, 12.0)
+    zz, yy, xx = np.meshgrid([3.0, 9.0], g, g, indexing="ij")
+    cen = np.c_[zz.ravel(), yy.ravel() + 31.5, xx.ravel() + 31.5]
+    cen = cen[np.hypot(cen[:, 1] - 31.5, cen[:, 2] - 31.5) < 26.0]
+    S = render_model((12, 64, 64), cen, 5.5, 0.8)
+    yy, xx = np.mgrid[:64, :64]
+    r = np.hypot(yy - 31.5, xx - 31.5)
+    outside = np.broadcast_to(r > 31.5, S.shape).copy()
+    B = basis_images(S, outside, filt="hann", powers=(2, 3))
+    truth = np.array([-60.0, 15.0])
+    rng = np.random.default_rng(4)
+    clean = 0.97 * S + truth[0] * B[0] + truth[1] * B[1] + rng.normal(0.0, 0.03, S.shape)
+    edge = np.broadcast_to((r > 28.0) & (r <= 31.5), S.shape)
+    dirty = (clean - 0.3 * edge).astype(np.float32)  # a dark rim the model lacks
+    inner = np.broadcast_to(r < 26.0, S.shape).copy()
+    fit = SimpleNamespace(void=0.0, grain=1.0)
+    got = {}
+    for name, reg in (("all", None), ("interior", inner)):
+        res, _ = bhm.correct_beam_hardening(dirty.copy(), S, fit, None, outside, mode="on",
+                                        filt="hann", region=reg)
+        got[name] = np.asarray(res["coefficients"][:2])
+    print(f"\ncoefficients: all voxels {got['all']}, interior {got['interior']}")
+    assert got["interior"] == pytest.approx(truth, rel=TOL_COEF)
+    assert not np.allclose(got["all"], truth, rtol=TOL_COEF)

@@ -339,17 +339,19 @@ def correction_image(basis, coefficients):
     return out
 
 
-def _fit_voxels(model, exclude):
+def _fit_voxels(model, exclude, region=None):
     """Grain cores and open void of ``model`` (``S`` above :data:`CORE` or below
     ``1 - CORE``), less ``exclude``: the voxels the coefficients are fitted on."""
     use = (model > CORE) | (model < 1.0 - CORE)
     if exclude is not None:
         use &= ~exclude
+    if region is not None:
+        use &= region
     return use
 
 
 def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "auto",
-                           filt: str = "ramp", log=None, progress=False):
+                           filt: str = "ramp", log=None, progress=False, region=None):
     """Fit the beam-hardening basis to the residual of a fit and subtract it from ``norm``
     (in place) when ``mode`` is ``"on"``, or ``"auto"`` and some coefficient is significant
     (:data:`MIN_SIGNIFICANCE` jackknife standard errors) and the streaks' RMS reaches
@@ -377,6 +379,17 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
     mode : {"auto", "on"}
     filt : {"ramp", "shepp-logan", "hann"}
         The filter the scan was reconstructed with.
+    region : (nz, ny, nx) bool, optional
+        Fit the coefficients on these voxels only (the detector passes the interior its
+        final fits take their globals from: clear of the faces and of the field of view's
+        edge by a grain's reach). Measured on small_d12 (ramp FBP, flux 1000) with an extra
+        point spread after the reconstruction: there a fifth of the fit voxels lay in the
+        ring between the tube and the edge of the field of view and in the end slices, where
+        the point spread meets the circle's zeros and the volume's faces; the residual
+        they left (0.17 of the contrast against 0.014 in the interior) hid the hardening,
+        which went uncorrected. With the region: centres 0.0075 -> 0.0047 d (z blur 1.6,
+        in-plane 0.8 voxels) and 0.0081 -> 0.0040 d (2.0 / 0.8); on the isotropic rescans
+        the same within 6 % (pour at flux 1e4 0.00152 -> 0.00153 d).
 
     Returns
     -------
@@ -388,7 +401,7 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
     levels = (fit.void, fit.grain)
     # grain cores and open void only: at the grains' edges the residual is dominated by the
     # model's point spread (FBP overshoot), which the basis must not absorb
-    use = _fit_voxels(model, exclude)
+    use = _fit_voxels(model, exclude, region)
     basis = basis_images(model, outside, filt=filt, progress=progress, rows=DETECTOR_ROWS)
     res = fit_beam_hardening(norm, model, levels, basis, use)
     # the decision from the low-order fit (significance and streaks: DECISION_POWERS)
@@ -417,7 +430,7 @@ def correct_beam_hardening(norm, model, fit, exclude, outside, *, mode: str = "a
 
 
 def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
-                             filt: str = "ramp", log=None, progress=False):
+                             filt: str = "ramp", log=None, progress=False, region=None):
     """Correct ``norm`` (in place, uncorrected) again with the hardening that
     :func:`correct_beam_hardening` fitted (``previous``), on the path lengths of a new
     model.
@@ -436,6 +449,8 @@ def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
         As :func:`correct_beam_hardening`; ``model`` the sphere sum of ``fit``.
     previous : BeamHardening
         The first fit (its ``coefficients``: the powers', then the rows' term's).
+    region : (nz, ny, nx) bool, optional
+        As :func:`correct_beam_hardening`.
 
     Returns
     -------
@@ -452,7 +467,7 @@ def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
     basis = basis_images(model, outside, filt=filt, progress=progress, rows=rows,
                          weights=coef[:k])
     res = fit_beam_hardening(norm, model, (fit.void, fit.grain), basis,
-                             _fit_voxels(model, exclude))
+                             _fit_voxels(model, exclude, region))
     lam = res["coefficients"]
     corr = correction_image(basis, lam)
     norm -= corr

@@ -501,6 +501,13 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                          exclude=outside, max_moving=0.01, fit_global=False, quality=False,
                          **common)
             log(f"refit (globals frozen): {fit.n_iter} iterations")
+    # the beam hardening's coefficients from the interior only: clear of the faces (a point
+    # spread applied after the reconstruction reflects there) and of the field of view's
+    # edge (the circle's own blur), as the final fits' globals
+    bh_region = None
+    if beam_hardening != "off" and outside is not None and fit.alive.any():
+        bh_region = _interior(norm.shape, outside, float(np.median(fit.radii[fit.alive])),
+                              fit.s, {})
     excl = outside
     # the fit's model, drawn once for the unmodelled mask, the beam hardening and the levels
     # (without the latter two the mask draws it slab by slab: no full-volume model)
@@ -528,7 +535,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         t0b = time.perf_counter()
         info["beam_hardening"], bh_corr = correct_beam_hardening(
             norm, S, fit, excl_c, outside, mode=beam_hardening,
-            filt=fbp_filter, log=log, progress=progress)
+            filt=fbp_filter, log=log, progress=progress, region=bh_region)
         times["beam_hardening"] = time.perf_counter() - t0b
     if level_drift and fit.alive.any() and not fit.diverged:
         field = level_field(norm, S, excl_c, suspect=bad_c, block=max(16.0, 4.0 * float(
@@ -581,7 +588,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         del bh_corr
         info["beam_hardening"], bh_corr = recorrect_beam_hardening(
             norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter, log=log,
-            progress=progress)
+            progress=progress, region=bh_region)
         del S
         fit = final_fit(fit.centres, fit.radii if fit_radius else
                         float(np.median(fit.radii[fit.alive])), fit.s, (fit.void, fit.grain))
