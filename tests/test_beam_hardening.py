@@ -62,16 +62,22 @@ def test_fbp_of_the_path_is_the_model(cy, cx):
     assert (B[outside] == 0).all()
 
 
-def test_coefficients_recovered_from_a_known_volume():
-    """A slab of balls on a grid in a circle, plus known multiples of the basis (the sizes
-    measured on small_d12) and white noise: the least squares returns them."""
+def _ball_slab():
+    """A 12 x 64 x 64 slab of balls (R 5.5, width 0.8) on a grid inside a circle of radius
+    26: the sphere sum ``S`` and the in-plane radius ``r`` of each (y, x)."""
     g = np.arange(-24.0, 25.0, 12.0)
     zz, yy, xx = np.meshgrid([3.0, 9.0], g, g, indexing="ij")
     cen = np.c_[zz.ravel(), yy.ravel() + 31.5, xx.ravel() + 31.5]
     cen = cen[np.hypot(cen[:, 1] - 31.5, cen[:, 2] - 31.5) < 26.0]
-    S = render_model((12, 64, 64), cen, 5.5, 0.8)
     yy, xx = np.mgrid[:64, :64]
-    outside = np.broadcast_to(np.hypot(yy - 31.5, xx - 31.5) > 31.5, S.shape).copy()
+    return render_model((12, 64, 64), cen, 5.5, 0.8), np.hypot(yy - 31.5, xx - 31.5)
+
+
+def test_coefficients_recovered_from_a_known_volume():
+    """A slab of balls on a grid in a circle, plus known multiples of the basis (the sizes
+    measured on small_d12) and white noise: the least squares returns them."""
+    S, r = _ball_slab()
+    outside = np.broadcast_to(r > 31.5, S.shape).copy()
     B = basis_images(S, outside, filt="hann", powers=(2, 3))
     truth = np.array([-60.0, 15.0])
     rng = np.random.default_rng(4)
@@ -310,13 +316,7 @@ def test_coefficients_come_from_the_region(monkeypatch):
 
     monkeypatch.setattr(bhm, "POWERS", (2, 3))  # the two put in, no rows' term
     monkeypatch.setattr(bhm, "DETECTOR_ROWS", False)
-    g = np.arange(-24.0, 25.0, 12.0)
-    zz, yy, xx = np.meshgrid([3.0, 9.0], g, g, indexing="ij")
-    cen = np.c_[zz.ravel(), yy.ravel() + 31.5, xx.ravel() + 31.5]
-    cen = cen[np.hypot(cen[:, 1] - 31.5, cen[:, 2] - 31.5) < 26.0]
-    S = render_model((12, 64, 64), cen, 5.5, 0.8)
-    yy, xx = np.mgrid[:64, :64]
-    r = np.hypot(yy - 31.5, xx - 31.5)
+    S, r = _ball_slab()
     outside = np.broadcast_to(r > 31.5, S.shape).copy()
     B = basis_images(S, outside, filt="hann", powers=(2, 3))
     truth = np.array([-60.0, 15.0])
