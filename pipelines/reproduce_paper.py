@@ -35,6 +35,7 @@ from pipelines._common import (as_periodic, ls_packing, periodic_plan, pyplot,
 from tqdm.auto import tqdm
 
 from xct2kg import kgamma as kg
+from xct2kg.errors import InputError
 from xct2kg.io import write_json
 from xct2kg.packing import read_packing, write_packing
 from xct2kg.report import write_stats
@@ -166,9 +167,19 @@ def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
             write_stack(plan, tif, imaging=Imaging(blur=blur, snr=snr, dtype="uint16"),
                         seed=cfg.seed, progress=False)
         centres = cache / "xct" / f"{stem}.centres.csv"
+        params = f"LS G={g:g} CV={cv:g}, d={vpd:g} vox, blur {blur:g}, SNR {snr:g}"
+        truth_out = cache / "stats" / (src.stem + (".laguerre" if cv > 0 else ""))
         if not centres.exists():
-            det = detect(np.asarray(read_stack(tif).data), vpd, blur=blur,
-                         fit_radius=cv > 0)
+            try:
+                det = detect(np.asarray(read_stack(tif).data), vpd, blur=blur,
+                             fit_radius=cv > 0)
+            except InputError as exc:
+                # the detector's own refusal (a fit that cannot be trusted): a row that says
+                # so, not a stopped run; nothing cached, so the next run tries again
+                st = _stats(src, truth_out, cfg.n_boot, cfg.seed, laguerre=cv > 0)
+                rows.append(_failed_row("XCT (synthetic)", params, tif, str(exc), st))
+                bar.update()
+                continue
             write_packing(as_periodic(det, plan, packing), centres)
         from xct2kg.detect.radii import laguerre_decision
 
@@ -176,11 +187,9 @@ def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
         lag = radii["used"]
         out = cache / "stats" / f"{stem}.detected"
         s = _stats(centres, out, cfg.n_boot, cfg.seed, laguerre=lag)
-        truth_out = cache / "stats" / (src.stem + (".laguerre" if cv > 0 else ""))
         st = _stats(src, truth_out, cfg.n_boot, cfg.seed, laguerre=cv > 0)
         rows.append({"family": "XCT (synthetic)",
-                     "params": f"LS G={g:g} CV={cv:g}, d={vpd:g} vox, blur {blur:g}, SNR {snr:g}"
-                               + (", Laguerre" if lag else ", Voronoi" if cv > 0 else ""),
+                     "params": params + (", Laguerre" if lag else ", Voronoi" if cv > 0 else ""),
                      "radii": radii,
                      "packing": centres, "stats": out, "summary": s,
                      "truth_k": st.get("k"), "truth_phi": st.get("phi"),
@@ -188,6 +197,16 @@ def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
                      "command": _command(centres, out, cfg.n_boot, cfg.seed, laguerre=lag)})
         bar.update()
     return rows
+
+
+def _failed_row(family: str, params: str, source: Path, why: str, truth: dict) -> dict:
+    """A table row for a sample whose detection refused to give a result (``why``)."""
+    empty = {"n_used": 0, "phi": None, "k": None, "k_ci95": None, "sigma_V_over_Vs": None,
+             "ks_statistic": None}
+    return {"family": family, "params": params + ", DETECTION FAILED", "failed": why,
+            "packing": source, "stats": None, "summary": empty,
+            "truth_k": truth.get("k"), "truth_phi": truth.get("phi"),
+            "crystal_fraction": None, "command": f"xct2kg detect {source} (failed: {why})"}
 
 
 def _used_volumes(stats_dir: Path) -> np.ndarray:
@@ -358,7 +377,9 @@ def verdicts(rows: list[dict]) -> list[str]:
     return out
 
 
-def table(rows: list[dict], out: Path) -> dict:
+def table(rows: list[dict], out: Path, done: list[dict] | None = None) -> dict:
+    """Write OUT/table.{csv,md,json} of every row, and the verdicts of ``done`` (the rows
+    that gave a result; default all); a failed row's reason is listed under them."""
     cols = {k: [] for k in ("family", "params", "n_used", "phi", "k", "k_ci95_lo",
                             "k_ci95_hi", "sigma_V_over_Vs", "ks_statistic", "k_truth_chain",
                             "crystal_fraction", "packing", "regenerate")}
@@ -380,7 +401,11 @@ def table(rows: list[dict], out: Path) -> dict:
         cols["regenerate"].append(r["command"].replace(",", ";"))
     write_tables(out, "table", cols)
     lines = (out / "table.md").read_text().splitlines()
-    lines += ["", "## Verdicts", ""] + [f"- {v}" for v in verdicts(rows)]
+    lines += ["", "## Verdicts", ""] + [f"- {v}" for v in verdicts(rows if done is None else done)]
+    fails = [r for r in rows if r.get("failed")]
+    if fails:
+        lines += ["", "## Failed samples", ""] + [f"- {r['family']} {r['params']}: {r['failed']}"
+                                                  for r in fails]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     return cols
 
@@ -406,8 +431,10 @@ def run(cfg: Config, out: Path, cache: Path, families=("ls", "dem", "xct"),
     if "xct" in families:
         rows += xct_samples(cfg, cache, bar)
     bar.set_postfix_str("figures and table")
-    figures(rows, out)
-    cols = table(rows, out)
+    done = [r for r in rows if not r.get("failed")]
+    failed = [f"{r['family']} {r['params']}: {r['failed']}" for r in rows if r.get("failed")]
+    figures(done, out)
+    cols = table(rows, out, done)
     bar.update()
     bar.close()
     seconds = time.perf_counter() - t0
@@ -416,7 +443,7 @@ def run(cfg: Config, out: Path, cache: Path, families=("ls", "dem", "xct"),
     from xct2kg.html_report import write_run_report
 
     write_run_report(out / "report.html", title=f"Reproducing the paper ({cfg.name})",
-                     columns=cols, verdicts=verdicts(rows), command=command,
+                     columns=cols, verdicts=verdicts(done) + failed, command=command,
                      notes={"preset": cfg.name, "seconds": round(seconds, 1),
                             "families": ", ".join(families), "samples": len(rows)},
                      figures=[out / f for f in FIGURES])
@@ -440,7 +467,13 @@ def main(argv=None):
     rows = run(cfg, args.out, args.cache or args.out / "cache", fams, command=command)
     print((args.out / "table.md").read_text())
     print(f"{len(rows)} samples; figures fig1..fig5 and report.html in {args.out}")
+    failed = [r for r in rows if r.get("failed")]
+    if failed:
+        print(f"reproduce_paper: {len(failed)} sample(s) failed (listed in {args.out}/table.md)",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

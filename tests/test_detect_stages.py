@@ -140,6 +140,29 @@ def test_unmodelled_mask_keeps_a_thin_wall_and_drops_a_small_blob():
     assert not bad[inner].any()
 
 
+def test_unmodelled_mask_takes_each_grains_radius_mismatch_out():
+    """Polydisperse grains fitted with one common radius leave a shell of residual at each
+    edge: without the per-grain radius shells 5 % of the voxels away from a plate (a wall)
+    are masked (at d = 20, CV 3 % the same masked 8.4 % of a container-free scan, and the
+    final fit did not converge); with them, none, and the plate still is."""
+    rng = np.random.default_rng(3)
+    g = np.arange(4) * 17.0 + 12.0
+    c = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    c += rng.uniform(-1, 1, c.shape)
+    radii = 8.0 * (1 + 0.04 * rng.standard_normal(len(c)))   # CV 3.7 % measured
+    n = 82
+    img = D.render_model((n, n, n), c, radii, D.model_width(1.0))
+    img[:, :, 76] += 0.8                     # the plate, 4.5 voxels from the nearest edge
+    fit = D.refine(img, c, 8.0, blur=1.0, tol=1e-3)
+    assert fit.converged and np.ptp(fit.radii) == 0
+    away = (slice(None), slice(None), slice(0, 68))
+    bad0 = D.unmodelled_mask(img, fit, radius_shells=0.0)
+    assert bad0[away].mean() > 0.03
+    bad = D.unmodelled_mask(img, fit)
+    assert not bad[away].any()
+    assert bad[:, :, 76].all()
+
+
 def test_fit_not_final_has_the_same_fields(one_sphere):
     img, c = one_sphere
     fit = D.refine(img, c + 0.2, 5.0, final=False)

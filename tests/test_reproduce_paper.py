@@ -79,3 +79,38 @@ def test_run_report_html(tiny_run):
         assert f"{r['summary']['k']:.5g}" in text
     # crystal-like fractions: fast LS glasses and DEM pours are amorphous
     assert all(0 <= r["crystal_fraction"] < 0.05 for r in rows if r["family"] == "LS")
+
+
+def test_a_refused_detection_is_a_row_not_a_traceback(tiny_run, tmp_path, monkeypatch):
+    # the detector's InputError (a fit it cannot trust) becomes a table row that says so;
+    # the other samples, the figures and the report are still made, nothing is cached for
+    # the failed one, and the command exits 1
+    import shutil
+
+    from pipelines import reproduce_paper as rp
+    from xct2kg.errors import InputError
+
+    out0, _ = tiny_run
+    cache = tmp_path / "cache"
+    shutil.copytree(out0 / "cache", cache)
+    for f in (cache / "xct").glob("*.centres.*"):
+        f.unlink()
+
+    def refuse(*args, **kwargs):
+        raise InputError("the grain fit failed (refused in a test)")
+
+    monkeypatch.setattr("xct2kg.detect.detect", refuse)
+    out = tmp_path / "out"
+    assert rp.main(["--tiny", "--families", "ls,xct", "--out", str(out),
+                    "--cache", str(cache)]) == 1
+    with open(out / "table.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 3
+    bad = [r for r in table if "DETECTION FAILED" in r["params"]]
+    assert len(bad) == 1 and bad[0]["n_used"] == "0" and bad[0]["k"] in ("", "nan")
+    assert float(bad[0]["k_truth_chain"]) > 5          # the truth chain is still reported
+    md = (out / "table.md").read_text()
+    assert "## Failed samples" in md and "refused in a test" in md
+    assert "refused in a test" in (out / "report.html").read_text()
+    assert not list((cache / "xct").glob("*.centres.csv"))
+    assert (out / "fig4_k_phi.png").read_bytes()[:4] == b"\x89PNG"

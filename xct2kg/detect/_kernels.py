@@ -1352,3 +1352,87 @@ def _far_from(inside, margin):
         for z in range(nz):
             out[z, y, x] = math.sqrt(float(dst[z])) >= margin
     return out
+
+
+# =========================================================================== radius shells
+
+@njit(cache=True, nogil=True)
+def _shell_sums(r, rs, z_off, k_lo, k_hi, cen, rad, s, skip, num, den, gs, ss):
+    """Per-grain sums of the radius derivative ``g = dP/dR`` times the residual ``r`` and of
+    ``g^2``, over rows ``k_lo..k_hi-1`` of the volume (``r``'s row 0 is row ``z_off``) and the
+    shell ``|dist - R| < _NSIG_J s``; voxels with ``skip`` (the slab's rows) left out.
+    Also the sums of ``g rs`` and ``rs^2`` of a smoothed residual ``rs`` (the same rows): how
+    much of the shell's residual the radius explains. Exact isotropic profile; the radius
+    mismatch of one grain alone (neighbours ignored)."""
+    n1 = r.shape[1]
+    n2 = r.shape[2]
+    for p in range(cen.shape[0]):
+        R = rad[p]
+        ext = R + _NSIG_J * s
+        if cen[p, 0] + ext < k_lo - 1.0 or cen[p, 0] - ext > k_hi:
+            continue
+        inner = R - _NSIG_J * s
+        inner2 = inner * inner if inner > 0.0 else -1.0
+        ext2 = ext * ext
+        k0, k1 = _span(cen[p, 0], ext, k_hi)
+        if k0 < k_lo:
+            k0 = k_lo
+        j0, j1 = _span(cen[p, 1], ext, n1)
+        a = 0.0
+        b = 0.0
+        c = 0.0
+        e = 0.0
+        for k in range(k0, k1 + 1):
+            dz2 = (k - cen[p, 0]) ** 2
+            for j in range(j0, j1 + 1):
+                d2 = dz2 + (j - cen[p, 1]) ** 2
+                if d2 >= ext2:
+                    continue
+                i0, i1 = _span(cen[p, 2], math.sqrt(ext2 - d2), n2)
+                for i in range(i0, i1 + 1):
+                    r2 = d2 + (i - cen[p, 2]) ** 2
+                    if r2 < inner2 or r2 >= ext2 or skip[k - z_off, j, i]:
+                        continue
+                    g = _prof_d(math.sqrt(r2), R, s)[2]
+                    a += g * r[k - z_off, j, i]
+                    b += g * g
+                    q = rs[k - z_off, j, i]
+                    c += g * q
+                    e += q * q
+        num[p] += a
+        den[p] += b
+        gs[p] += c
+        ss[p] += e
+
+
+@njit(cache=True, nogil=True)
+def _shell_subtract(r, z_off, cen, rad, s, dR):
+    """Subtract ``dR_p * dP/dR`` of every grain from the residual slab ``r`` (row 0 is row
+    ``z_off`` of the volume), in place: the linearised change of the model when each grain's
+    radius moves by ``dR_p``."""
+    n0, n1, n2 = r.shape
+    for p in range(cen.shape[0]):
+        if dR[p] == 0.0:
+            continue
+        R = rad[p]
+        ext = R + _NSIG_J * s
+        cz = cen[p, 0] - z_off
+        if cz + ext < -1.0 or cz - ext > n0:
+            continue
+        inner = R - _NSIG_J * s
+        inner2 = inner * inner if inner > 0.0 else -1.0
+        ext2 = ext * ext
+        k0, k1 = _span(cz, ext, n0)
+        j0, j1 = _span(cen[p, 1], ext, n1)
+        for k in range(k0, k1 + 1):
+            dz2 = (k - cz) ** 2
+            for j in range(j0, j1 + 1):
+                d2 = dz2 + (j - cen[p, 1]) ** 2
+                if d2 >= ext2:
+                    continue
+                i0, i1 = _span(cen[p, 2], math.sqrt(ext2 - d2), n2)
+                for i in range(i0, i1 + 1):
+                    r2 = d2 + (i - cen[p, 2]) ** 2
+                    if r2 < inner2 or r2 >= ext2:
+                        continue
+                    r[k, j, i] -= np.float32(dR[p] * _prof_d(math.sqrt(r2), R, s)[2])

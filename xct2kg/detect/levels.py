@@ -18,7 +18,20 @@ from .model import render_model
 from .sample_stats import SampleStats
 
 __all__ = ["validate_volume", "field_of_view", "normalise", "unmodelled_mask", "level_field",
-           "apply_level_field"]
+           "apply_level_field", "RADIUS_SHELLS", "SHELL_FIT"]
+
+#: :func:`unmodelled_mask`: the largest radius change, over the radius, that a grain's own
+#: shell of residual is taken out with before the threshold (a radius CV of 3 % puts 1 in
+#: 20 grains beyond 6 %; 10 % leaves a wall, floor or debris next to a grain in the mask).
+RADIUS_SHELLS = 0.1
+
+#: :func:`unmodelled_mask`: a grain's radius shell is taken out only where it explains at
+#: least this fraction (squared correlation) of the smoothed residual on the shell. A radius
+#: mismatch does: 0.53-0.79 (10-90 %) for the grains off by more than 3 % at d = 20, blur 1,
+#: SNR 15, CV 3 %. A point spread the model lacks does not: 0.24-0.34 on a CT scan blurred
+#: 1.6 / 0.8 voxels along z / in-plane, 0.18-0.25 at the tube wall of an isotropic one, whose
+#: masks stay as they were.
+SHELL_FIT = 0.45
 
 
 def _slabs(n0, n1, n2, target=4_000_000):
@@ -287,7 +300,8 @@ def _grow(mask, grow: int):
 
 def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow: int = 2,
                     min_fraction: float = 0.02, min_grains: float = 1.0, outside=None,
-                    model=None):
+                    model=None, radius_shells: float = RADIUS_SHELLS,
+                    shell_fit: float = SHELL_FIT):
     """Voxels the sphere model cannot explain (a container wall or floor, debris).
 
     The residual of the fit, in units of the contrast, smoothed by a Gaussian of ``smooth``
@@ -313,6 +327,21 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         when it holds at least ``min_grains`` grain volumes ``4/3 pi R^3`` of voxels and a
         quarter of one deeper than ``R + 2 smooth + 1`` inside the field of view and the
         volume's faces.
+    radius_shells : float
+        Before the threshold, each grain's own radius mismatch is taken out of the residual:
+        the least-squares radius change ``dR`` of the grain alone on its shell
+        ``|r - R| < 3 s`` (neighbours ignored), at most ``radius_shells R`` either way, and
+        ``dR dP/dR`` subtracted. A polydisperse packing fitted with one common radius leaves
+        a shell of residual at each grain's edge, ``dR`` times the edge's slope (``1 / (s
+        sqrt(2 pi))``); at d = 20, blur 1 and a radius CV of 3 % that is over ``level`` at
+        the larger and smaller grains, and 8.4 % of the voxels of a packing with no
+        container were masked (the final fit, its grains cut by the mask, did not converge).
+        A wall, floor or debris is not a grain's shell and stays. 0 turns it off.
+    shell_fit : float
+        Only the shells that explain at least this fraction of the grain's smoothed residual
+        on the shell (the squared correlation of ``dP/dR`` with it) are taken out: a residual
+        of another shape (a point spread the model lacks, long in z; a wall next to the
+        grain) is left to the mask.
 
     Returns
     -------
@@ -336,9 +365,9 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
     step = max(16, int(4e6 // max(1, norm.shape[1] * norm.shape[2])))  # ~16 MB slabs
     bad = np.zeros(norm.shape, bool)
     inv = np.float32(1.0 / (fit.grain - fit.void))
-    for z0 in range(0, nz, step):          # slab by slab: no full-volume temporaries
-        z1 = min(nz, z0 + step)
-        a0, a1 = max(0, z0 - halo), min(nz, z1 + halo)
+
+    def residual(a0, a1):
+        """The fit's residual on rows a0..a1-1, in units of the contrast (0 outside)."""
         if model is None:
             near = (cen[:, 0] > a0 - rad - 6 * fit.s) & (cen[:, 0] < a1 + rad + 6 * fit.s)
             shifted = cen[near] - np.array([a0, 0.0, 0.0])
@@ -351,6 +380,42 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         r *= inv
         if outside is not None:
             r[outside[a0:a1]] = 0.0
+        return r
+
+    dR = None
+    if radius_shells > 0 and len(cen):
+        from ._kernels import _shell_sums
+
+        c64 = np.ascontiguousarray(cen, dtype=np.float64)
+        r64 = np.ascontiguousarray(rad, dtype=np.float64)
+        num, den, gs, ss = (np.zeros(len(cen)) for _ in range(4))
+        for z0 in range(0, nz, step):
+            z1 = min(nz, z0 + step)
+            a0, a1 = max(0, z0 - halo), min(nz, z1 + halo)
+            r = residual(a0, a1)
+            rs = r.copy()
+            _gaussian_nearest(rs, smooth)
+            skip = np.zeros(r.shape, bool) if outside is None else \
+                np.ascontiguousarray(outside[a0:a1])
+            _shell_sums(r, rs, a0, z0, z1, c64, r64, float(fit.s), skip, num, den, gs, ss)
+            del r, rs, skip
+        ok = den > 0
+        dR = np.where(ok, num / np.where(ok, den, 1.0), 0.0)
+        np.clip(dR, -radius_shells * r64, radius_shells * r64, out=dR)
+        fits = ok & (ss > 0)
+        corr2 = np.zeros(len(cen))
+        corr2[fits] = gs[fits] ** 2 / (den[fits] * ss[fits])
+        dR[corr2 < shell_fit] = 0.0
+    for z0 in range(0, nz, step):          # slab by slab: no full-volume temporaries
+        z1 = min(nz, z0 + step)
+        a0, a1 = max(0, z0 - halo), min(nz, z1 + halo)
+        r = residual(a0, a1)
+        if dR is not None:
+            from ._kernels import _shell_subtract
+
+            _shell_subtract(r, a0, c64, r64, float(fit.s), dR)
+            if outside is not None:
+                r[outside[a0:a1]] = 0.0
         _gaussian_nearest(r, smooth)
         bad[z0:z1] = np.abs(r[z0 - a0:z1 - a0]) > level
         del r
