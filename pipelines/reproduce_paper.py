@@ -163,10 +163,10 @@ def xct_samples(cfg: Config, cache: Path, bar) -> list[dict]:
         stem = f"xct_n{cfg.n_xct}_g{g:g}_cv{cv:g}_d{vpd:g}_b{blur:g}_snr{snr:g}_s{cfg.seed}"
         tif = cache / "xct" / f"{stem}.tif"
         plan = periodic_plan(packing, vpd)
-        if not tif.exists():
+        centres = cache / "xct" / f"{stem}.centres.csv"
+        if not centres.exists() and not tif.exists():  # the tomogram only to detect from
             write_stack(plan, tif, imaging=Imaging(blur=blur, snr=snr, dtype="uint16"),
                         seed=cfg.seed, progress=False)
-        centres = cache / "xct" / f"{stem}.centres.csv"
         params = f"LS G={g:g} CV={cv:g}, d={vpd:g} vox, blur {blur:g}, SNR {snr:g}"
         truth_out = cache / "stats" / (src.stem + (".laguerre" if cv > 0 else ""))
         if not centres.exists():
@@ -370,10 +370,19 @@ def verdicts(rows: list[dict]) -> list[str]:
                    f"{np.nanmax(phis[ls]) if ls.any() else np.nan:.3f}; --full grows down to "
                    f"G = 2e-5)")
     n = np.array([r["summary"]["n_used"] for r in rows], dtype=float)
-    crit = 1.36 / np.sqrt(n)
-    small = np.nanmax(ksd / crit)
-    out.append(f"KS distance small: max KS = {np.nanmax(ksd):.4f}, at most {small:.2f}x the "
-               f"5 % critical value 1.36/sqrt(N) ({'YES' if small <= 1.5 else 'NO'})")
+    ratio = ksd / (1.36 / np.sqrt(n))
+    # the law is claimed for the amorphous packings; the crystallising ones (LS above
+    # CRYSTAL_PHI) are where the paper says it fails, so they are reported beside it
+    amo = fin & (phis <= 0.64)
+    sel = amo if amo.any() else fin
+    small = np.nanmax(ratio[sel])
+    line = (f"KS distance small (phi <= 0.64): max KS = {np.nanmax(ksd[sel]):.4f}, at most "
+            f"{small:.2f}x the 5 % critical value 1.36/sqrt(N) "
+            f"({'YES' if small <= 1.5 else 'NO'})")
+    if dense.any():
+        line += (f"; LS above {CRYSTAL_PHI}: max KS {np.nanmax(ksd[dense]):.4f}, "
+                 f"{np.nanmax(ratio[dense]):.2f}x")
+    out.append(line)
     return out
 
 

@@ -647,6 +647,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             fit = gauss
         elif _fit_holds(fit):
             info.update(pinfo)
+            info["psf_diameter_change"] = jump
         else:
             psf_used = None  # keep the Gaussian fit that held, and say so
             log(f"point-spread refit ({psf}) failed: {_why(fit)}; Gaussian fit kept")
