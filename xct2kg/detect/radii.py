@@ -32,7 +32,14 @@ RESOLVED_RATIO = 3.0
 #: in the decision: the largest ratio measured against truth in the bulk, 1.30 (crops of
 #: four packings at d = 14, blur 1.2, SNR 8: 1.08-1.30; periodic renders at d = 12-16, blur
 #: 1-1.5, SNR 5-15: 0.8-1.1), rounded up. The stated error holds the neighbours and the
-#: globals fixed; their share is what the ratio covers.
+#: globals fixed; their share is what the ratio covers. Not the largest any more: the
+#: ``--full`` run's N = 10^4 periodic renders measured 1.06 (d = 12, blur 1.5, SNR 5, CV 1 %),
+#: 1.34 (d = 16, blur 1.2, SNR 10, CV 2 %) and 2.52 (d = 20, blur 1, SNR 15, CV 3 %: an actual
+#: scatter of 0.127 % for a stated 0.050 %, where the noise is small and the rest shows);
+#: all three fit ``actual^2 = stated^2 + f^2`` with a floor ``f`` of 0.09-0.13 % of the
+#: radius, a model error the noise-only figure cannot see. Kept at 1.4 for now: the
+#: decision it enters is far from its threshold in all three (at d = 20 a true CV of 2.97 %,
+#: 23 times the actual error); a floor term is the better model (pipelines/results/full/).
 RADIUS_ERROR_CALIBRATION = 1.4
 
 #: The radius error of a grain centred within a diameter of a volume face, over its
