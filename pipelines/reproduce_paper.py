@@ -209,6 +209,11 @@ def _failed_row(family: str, params: str, source: Path, why: str, truth: dict) -
             "crystal_fraction": None, "command": f"xct2kg detect {source} (failed: {why})"}
 
 
+def _failures(rows: list[dict]) -> list[str]:
+    """One line per failed row: the sample and why its detection refused."""
+    return [f"{r['family']} {r['params']}: {r['failed']}" for r in rows if r.get("failed")]
+
+
 def _used_volumes(stats_dir: Path) -> np.ndarray:
     """Used cell volumes of one sample in units of Vs (from its cells.csv)."""
     import csv
@@ -411,10 +416,9 @@ def table(rows: list[dict], out: Path, done: list[dict] | None = None) -> dict:
     write_tables(out, "table", cols)
     lines = (out / "table.md").read_text().splitlines()
     lines += ["", "## Verdicts", ""] + [f"- {v}" for v in verdicts(rows if done is None else done)]
-    fails = [r for r in rows if r.get("failed")]
+    fails = _failures(rows)
     if fails:
-        lines += ["", "## Failed samples", ""] + [f"- {r['family']} {r['params']}: {r['failed']}"
-                                                  for r in fails]
+        lines += ["", "## Failed samples", ""] + [f"- {f}" for f in fails]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     return cols
 
@@ -441,7 +445,7 @@ def run(cfg: Config, out: Path, cache: Path, families=("ls", "dem", "xct"),
         rows += xct_samples(cfg, cache, bar)
     bar.set_postfix_str("figures and table")
     done = [r for r in rows if not r.get("failed")]
-    failed = [f"{r['family']} {r['params']}: {r['failed']}" for r in rows if r.get("failed")]
+    failed = _failures(rows)
     figures(done, out)
     cols = table(rows, out, done)
     bar.update()

@@ -1356,6 +1356,25 @@ def _far_from(inside, margin):
 
 # =========================================================================== radius shells
 
+@njit(cache=True, nogil=True, inline="always")
+def _prof_dR(r, R, s):
+    """dP/dR alone (as :func:`_prof_d` computes it, without the error functions)."""
+    if r < 1e-6:
+        r = 1e-6
+    a = 1.0 / (_SQRT2 * s)
+    u = (R - r) * a
+    v = (R + r) * a
+    return (R / r) * (1.0 / (s * _SQRT2PI)) * (math.exp(-u * u) - math.exp(-v * v))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _shell_extent(R, s):
+    """Outer reach, squared inner and outer radii of the shell ``|r - R| < _NSIG_J s``."""
+    ext = R + _NSIG_J * s
+    inner = R - _NSIG_J * s
+    return ext, inner * inner if inner > 0.0 else -1.0, ext * ext
+
+
 @njit(cache=True, nogil=True)
 def _shell_sums(r, rs, z_off, k_lo, k_hi, cen, rad, s, skip, num, den, gs, ss):
     """Per-grain sums of the radius derivative ``g = dP/dR`` times the residual ``r`` and of
@@ -1368,12 +1387,9 @@ def _shell_sums(r, rs, z_off, k_lo, k_hi, cen, rad, s, skip, num, den, gs, ss):
     n2 = r.shape[2]
     for p in range(cen.shape[0]):
         R = rad[p]
-        ext = R + _NSIG_J * s
+        ext, inner2, ext2 = _shell_extent(R, s)
         if cen[p, 0] + ext < k_lo - 1.0 or cen[p, 0] - ext > k_hi:
             continue
-        inner = R - _NSIG_J * s
-        inner2 = inner * inner if inner > 0.0 else -1.0
-        ext2 = ext * ext
         k0, k1 = _span(cen[p, 0], ext, k_hi)
         if k0 < k_lo:
             k0 = k_lo
@@ -1393,7 +1409,7 @@ def _shell_sums(r, rs, z_off, k_lo, k_hi, cen, rad, s, skip, num, den, gs, ss):
                     r2 = d2 + (i - cen[p, 2]) ** 2
                     if r2 < inner2 or r2 >= ext2 or skip[k - z_off, j, i]:
                         continue
-                    g = _prof_d(math.sqrt(r2), R, s)[2]
+                    g = _prof_dR(math.sqrt(r2), R, s)
                     a += g * r[k - z_off, j, i]
                     b += g * g
                     q = rs[k - z_off, j, i]
@@ -1415,13 +1431,10 @@ def _shell_subtract(r, z_off, cen, rad, s, dR):
         if dR[p] == 0.0:
             continue
         R = rad[p]
-        ext = R + _NSIG_J * s
+        ext, inner2, ext2 = _shell_extent(R, s)
         cz = cen[p, 0] - z_off
         if cz + ext < -1.0 or cz - ext > n0:
             continue
-        inner = R - _NSIG_J * s
-        inner2 = inner * inner if inner > 0.0 else -1.0
-        ext2 = ext * ext
         k0, k1 = _span(cz, ext, n0)
         j0, j1 = _span(cen[p, 1], ext, n1)
         for k in range(k0, k1 + 1):
@@ -1435,4 +1448,4 @@ def _shell_subtract(r, z_off, cen, rad, s, dR):
                     r2 = d2 + (i - cen[p, 2]) ** 2
                     if r2 < inner2 or r2 >= ext2:
                         continue
-                    r[k, j, i] -= np.float32(dR[p] * _prof_d(math.sqrt(r2), R, s)[2])
+                    r[k, j, i] -= np.float32(dR[p] * _prof_dR(math.sqrt(r2), R, s))

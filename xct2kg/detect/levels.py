@@ -384,7 +384,7 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
 
     dR = None
     if radius_shells > 0 and len(cen):
-        from ._kernels import _shell_sums
+        from ._kernels import _shell_subtract, _shell_sums
 
         c64 = np.ascontiguousarray(cen, dtype=np.float64)
         r64 = np.ascontiguousarray(rad, dtype=np.float64)
@@ -411,8 +411,6 @@ def unmodelled_mask(norm, fit, *, level: float = 0.12, smooth: float = 1.5, grow
         a0, a1 = max(0, z0 - halo), min(nz, z1 + halo)
         r = residual(a0, a1)
         if dR is not None:
-            from ._kernels import _shell_subtract
-
             _shell_subtract(r, a0, c64, r64, float(fit.s), dR)
             if outside is not None:
                 r[outside[a0:a1]] = 0.0
