@@ -168,7 +168,8 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
                  container: bool = True, psf: str = "gaussian", voxel_size=None,
                  units: str | None = None, progress: bool = False, cache=None,
                  resume: bool = False, tile: int | None = None, memory_gib: float = 4.0,
-                 beam_hardening: str = "off", fbp_filter: str | None = None):
+                 beam_hardening: str = "off", fbp_filter: str | None = None,
+                 rings: str = "auto"):
     """Detect the grains of a stack; centres as a packing in voxels of the whole stack.
 
     Parameters
@@ -198,6 +199,9 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
     fbp_filter : {"ramp", "shepp-logan", "hann"}, optional
         The scan's reconstruction filter; default the stack metadata's
         ``imaging.filter`` where our scanner wrote one, else ``ramp``.
+    rings : {"auto", "on", "off"}
+        Ring-artefact correction of a CT scan (see :func:`xct2kg.detect.detect`; in slabs
+        with ``chunk_slices``: each slab measures its own slices' rings).
     voxel_size : "dz,dy,dx" or (dz, dy, dx), optional
         Voxel edges in physical units: the stack is resampled to cubic voxels of the
         smallest edge for detection (:mod:`xct2kg.detect.voxels`; ``diameter`` is then in
@@ -300,12 +304,13 @@ def detect_stack(volume, diameter, *, crop=None, blur: float | None = None,
         det = detect_chunked(source, diameter, chunk_slices=chunk_slices, scheduler=scheduler,
                              blur=1.0 if blur is None else blur, fit_radius=fit_radius,
                              threshold=threshold, backend=backend, progress=progress,
-                             cache=cache, resume=resume, tile=tile,
+                             cache=cache, resume=resume, tile=tile, rings=rings,
                              memory_limit=None if memory_gib is None else memory_gib * 2**30)
     else:
         det = detect(np.asarray(arr), diameter, blur=blur, fit_radius=fit_radius, psf=psf,
                      threshold=threshold, backend=backend, progress=progress,
-                     beam_hardening=beam_hardening, fbp_filter=fbp_filter or "ramp")
+                     beam_hardening=beam_hardening, fbp_filter=fbp_filter or "ramp",
+                     rings=rings)
     crop_zyx = meta.get("crop_zyx")
     pk = det.to_packing(voxel_size=None if vsize else st.voxel_size, metadata={
         "source": {"kind": "xct2kg.detect", "stack": str(name), "crop_zyx": crop_zyx,
@@ -380,7 +385,7 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
             label=None, psf: str = "gaussian", container: bool = True, voxel_size=None,
             units: str | None = None, progress: bool = False, tile: int | None = None,
             memory_gib: float = 4.0, beam_hardening: str = "off",
-            fbp_filter: str | None = None) -> Analysis:
+            fbp_filter: str | None = None, rings: str = "auto") -> Analysis:
     """Detect, tessellate and summarise: the chain of ``xct2kg analyse`` in one call.
 
     Parameters
@@ -389,7 +394,7 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
     diameter : float or "auto"
         Bead diameter, voxels.
     crop, blur, fit_radius, threshold, backend, chunk_slices, scheduler, label, psf, container,
-    voxel_size, units, tile, memory_gib, beam_hardening, fbp_filter :
+    voxel_size, units, tile, memory_gib, beam_hardening, fbp_filter, rings :
         See :func:`detect_stack`.
     margin : float, optional
         Leave out cells within this many diameters of the domain's boundary (the volume
@@ -432,7 +437,7 @@ def analyse(volume, diameter, *, crop=None, blur: float | None = None,
                            scheduler=scheduler, label=label, psf=psf, container=container,
                            voxel_size=voxel_size, units=units, progress=progress,
                            tile=tile, memory_gib=memory_gib, beam_hardening=beam_hardening,
-                           fbp_filter=fbp_filter)
+                           fbp_filter=fbp_filter, rings=rings)
     if int(pk.n) < 2:
         raise InputError(f"only {pk.n} grain(s) found inside the volume: no statistics")
     from .detect.radii import laguerre_decision

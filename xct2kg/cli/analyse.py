@@ -40,7 +40,7 @@ def run(args) -> int:
                   margin=args.margin, laguerre=args.laguerre, n_boot=args.bootstrap,
                   seed=args.seed, out=args.out, psf=args.psf,
                   beam_hardening=args.beam_hardening, fbp_filter=args.fbp_filter,
-                  container=not args.no_container, voxel_size=args.voxel_size,
+                  rings=args.rings, container=not args.no_container, voxel_size=args.voxel_size,
                   units=args.voxel_units, progress=not args.quiet)
     from ..html_report import write_report
     write_report(args.out, command=getattr(args, "command_line", None))

@@ -47,6 +47,11 @@ def add_common(p):
                    help="CT scans: correct beam-hardening streaks and cupping from the fitted "
                         "grains (slice-wise FBP of parallel or rebinned fan rays assumed); "
                         "auto = only where the fit's residual shows them")
+    p.add_argument("--rings", choices=("auto", "on", "off"), default="auto",
+                   help="CT scans: measure the ring artefacts on the fit's residual (half "
+                        "rings about the centre of the reconstruction circle, one per "
+                        "detector row) and take them out; auto = on scans with a field of "
+                        "view, where they are found (default)")
     p.add_argument("--fbp-filter", choices=("ramp", "shepp-logan", "hann"), default=None,
                    help="the scan's reconstruction filter, for --beam-hardening (default: "
                         "the stack's metadata where our scanner wrote it, else ramp)")
@@ -140,7 +145,7 @@ def run(args) -> int:
         det, pk = detect_stack(vol, args.diameter, blur=args.blur, fit_radius=args.fit_radius,
                                psf=args.psf, container=not args.no_container,
                                beam_hardening=args.beam_hardening, fbp_filter=args.fbp_filter,
-                               voxel_size=args.voxel_size, units=args.voxel_units,
+                               rings=args.rings, voxel_size=args.voxel_size, units=args.voxel_units,
                                threshold=args.threshold,
                                backend=None if args.fft == "auto" else args.fft,
                                chunk_slices=args.chunk_slices, scheduler=args.scheduler,

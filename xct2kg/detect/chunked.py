@@ -394,6 +394,10 @@ def _detect_slab(source, core, read, shape, diameter, kwargs, cache=None):
     else:
         block = read_block(_open(source), sl)
     try:
+        if tuple(block.shape[1:]) != tuple(shape[1:]) and kwargs.get("rings", "auto") != "off":
+            # a tile's field of view is not the slice's: its centre is not the rotation
+            # axis the rings are about
+            kwargs = dict(kwargs, rings="off")
         det = detect(block, diameter, **kwargs)
     except NoGrainsError:  # an empty slab (e.g. above a poured bed): nothing to own
         part = _empty_part(core, read)

@@ -265,7 +265,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
            field_of_view_mask: bool = True, level_drift: bool = True,
            drift_min: float = 0.015, backend=None, psf: str = "gaussian",
            correlated_noise: bool = True, beam_hardening: str = "off",
-           fbp_filter: str = "ramp",
+           fbp_filter: str = "ramp", rings: str = "auto",
            progress: bool = False) -> Detection:
     """Find grain centres in a tomogram (the whole pipeline).
 
@@ -337,6 +337,14 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         more fit).
     fbp_filter : {"ramp", "shepp-logan", "hann"}
         The filter the scan was reconstructed with (for ``beam_hardening``).
+    rings : {"auto", "on", "off"}
+        Take ring artefacts out (:mod:`~.rings`): after the first final fit, the half-ring
+        pattern of each slice is measured as the (shrunk) mean of the residual in thin
+        annuli about the centre of the field of view, subtracted, and the fit repeated
+        (with the beam-hardening passes where those run, measured again on each).
+        ``auto`` does so on scans with a field of view when the pattern takes at least
+        :data:`~.rings.MIN_RING_GAIN` of the residual's variance; ``on`` always (about
+        the slice's centre without a field of view). ``info["rings"]`` says what it found.
     correlated_noise : bool
         Scale the white-noise centre errors by the effect of the residual's measured
         autocorrelation (:func:`~.noise.centre_std_inflation`; FBP noise and scanner
@@ -378,6 +386,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     validate_volume(volume, diameter)
     if beam_hardening not in ("off", "auto", "on"):
         raise InputError(f"beam hardening must be off, auto or on, got {beam_hardening!r}")
+    if rings not in ("off", "auto", "on"):
+        raise InputError(f"rings must be off, auto or on, got {rings!r}")
     from .beamhardening import FILTERS
     if fbp_filter not in FILTERS:
         raise InputError(f"FBP filter must be one of {sorted(FILTERS)}, got {fbp_filter!r}")
@@ -576,20 +586,30 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                                       globals_region=greg)
 
     fit = final_fit(cen, rad0, fit.s, lev)
-    for _ in range(BEAM_HARDENING_PASSES - 1):
-        if bh_corr is None or not _fit_holds(fit) or not fit.alive.any():
+    ring = None
+    ring_passes = 0 if rings == "off" or (rings == "auto" and outside is None) else \
+        max(1, BEAM_HARDENING_PASSES - 1 if bh_corr is not None else 1)
+    for k_pass in range(max(BEAM_HARDENING_PASSES - 1, ring_passes)):
+        do_bh = bh_corr is not None and k_pass < BEAM_HARDENING_PASSES - 1
+        do_ring = k_pass < ring_passes
+        if not (do_bh or do_ring) or not _fit_holds(fit) or not fit.alive.any():
             break
-        # the correction's path lengths came from the fit on the uncorrected volume, whose
-        # radii the hardening biases: again from the fit on the corrected one
-        from .beamhardening import recorrect_beam_hardening
-
         S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
-        norm += bh_corr
-        del bh_corr
-        info["beam_hardening"], bh_corr = recorrect_beam_hardening(
-            norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter, log=log,
-            progress=progress, region=bh_region)
+        if do_bh:
+            # the correction's path lengths came from the fit on the uncorrected volume,
+            # whose radii the hardening biases: again from the fit on the corrected one
+            from .beamhardening import recorrect_beam_hardening
+
+            norm += bh_corr
+            del bh_corr
+            info["beam_hardening"], bh_corr = recorrect_beam_hardening(
+                norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter,
+                log=log, progress=progress, region=bh_region)
+        if do_ring:
+            ring = _correct_rings(norm, S, fit, excl_c, outside, ring, rings, info, log)
         del S
+        if not do_bh and not (ring is not None and ring["applied"]):
+            break
         fit = final_fit(fit.centres, fit.radii if fit_radius else
                         float(np.median(fit.radii[fit.alive])), fit.s, (fit.void, fit.grain))
     del excl_c
@@ -735,6 +755,29 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         blur=blur_fit, void_level=void + fit.void * scale, grain_level=void + fit.grain * scale,
         noise=fit.noise * scale, shape=tuple(int(v) for v in norm.shape), info=info,
         radius_std=radius_std[alive] if per_grain else None)
+
+
+def _correct_rings(norm, S, fit, exclude, outside, previous, mode, info, log):
+    """Measure the ring pattern on the residual of ``fit`` (:func:`~.rings.ring_field`)
+    and take it out of ``norm`` in place, putting back ``previous`` (the pattern measured
+    on an earlier fit) first. Applied when ``mode`` is ``"on"`` or its gain reaches
+    :data:`~.rings.MIN_RING_GAIN`; the result (without the field) in ``info["rings"]``."""
+    from .beamhardening import _circle
+    from .rings import MIN_RING_GAIN, ring_field, subtract_ring_field
+
+    if previous is not None and previous["applied"]:
+        subtract_ring_field(norm, previous, skip=outside, sign=-1.0)
+    mid = None if outside is None else outside[outside.shape[0] // 2]
+    cy, cx, rad = _circle(mid, norm.shape[1:])
+    ring = ring_field(norm, S, (fit.void, fit.grain), centre_yx=(cy, cx), exclude=exclude,
+                      radius=rad if outside is not None else None, outside=mid)
+    ring["applied"] = mode == "on" or ring["gain"] >= MIN_RING_GAIN
+    if ring["applied"]:
+        subtract_ring_field(norm, ring, skip=outside)
+    log(f"rings: {100 * ring['gain']:.2f} % of the residual's variance, RMS "
+        f"{ring['rms']:.4f}; {'subtracted' if ring['applied'] else 'left'}")
+    info["rings"] = {k: v for k, v in ring.items() if k != "field"}
+    return ring
 
 
 def _check_auto_diameter(d0, d_fit, d_gr, centres, radius_frozen):
