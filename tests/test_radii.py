@@ -6,12 +6,13 @@ XCT setting d = 14, blur 1.2, SNR 8 (the case where the radii fitted jointly wit
 and levels came out +1 % with extra scatter).
 """
 
+import math
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from xct2kg.detect import FLAG_CUT, detect
-from xct2kg.detect.radii import (RADIUS_ERROR_CALIBRATION, RESOLVED_RATIO,
+from xct2kg.detect.radii import (RADIUS_ERROR_CALIBRATION, RADIUS_ERROR_FLOOR, RESOLVED_RATIO,
                                  laguerre_decision, shrink_radii)
 
 #: |mean relative radius error| of whole grains. Measured -0.012, -0.035, +0.016 and
@@ -176,8 +177,17 @@ def test_laguerre_decision():
     flagged = laguerre_decision({"cv_measured": cv_true, "cv_noise": cv_noise,
                                  "cv_true": cv_true, "resolved": True, "reason": "y"})
     assert not flagged["used"]
-    assert flagged["cv_error"] == pytest.approx(RADIUS_ERROR_CALIBRATION * cv_noise)
+    assert flagged["cv_error"] == pytest.approx(math.hypot(RADIUS_ERROR_CALIBRATION * cv_noise,
+                                                           RADIUS_ERROR_FLOOR))
     assert "actual/stated" in flagged["reason"]
+    # where the stated error is tiny, the floor decides: a 0.35 % spread over a stated 0.02 %
+    # is within 3x the 0.13 % floor (the d = 20 renders of the --full run measured 0.127 %
+    # actual for 0.050 % stated)
+    tiny = laguerre_decision({"cv_measured": 0.0035, "cv_noise": 0.0002, "cv_true": 0.0035,
+                              "resolved": True, "reason": "y"})
+    assert not tiny["used"] and "floor" in tiny["reason"]
+    assert laguerre_decision({"cv_measured": 0.03, "cv_noise": 0.0002, "cv_true": 0.03,
+                              "resolved": True, "reason": "y"})["used"]
     # a per-grain fit that did not converge is not used, whatever its spread
     stuck = laguerre_decision({"cv_measured": 0.02, "cv_noise": 0.002, "cv_true": 0.02,
                                "resolved": True, "reason": "y", "converged": False,

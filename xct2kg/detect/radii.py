@@ -22,7 +22,8 @@ import numpy as np
 
 __all__ = ["RadiusEstimate", "fit_radii", "radius_errors", "per_grain_radii",
            "laguerre_decision", "shrink_radii", "assess_radii", "RESOLVED_RATIO",
-           "NEAR_FACE_ERROR_FACTOR", "GLOBAL_MARGIN_S", "RADIUS_ERROR_CALIBRATION"]
+           "NEAR_FACE_ERROR_FACTOR", "GLOBAL_MARGIN_S", "RADIUS_ERROR_CALIBRATION",
+           "RADIUS_ERROR_FLOOR", "radius_error"]
 
 #: Per-grain radii are used (Laguerre) only where the estimated true CV of the radii is more
 #: than this many times the median relative standard error of one radius.
@@ -32,15 +33,17 @@ RESOLVED_RATIO = 3.0
 #: in the decision: the largest ratio measured against truth in the bulk, 1.30 (crops of
 #: four packings at d = 14, blur 1.2, SNR 8: 1.08-1.30; periodic renders at d = 12-16, blur
 #: 1-1.5, SNR 5-15: 0.8-1.1), rounded up. The stated error holds the neighbours and the
-#: globals fixed; their share is what the ratio covers. Not the largest any more: the
-#: ``--full`` run's N = 10^4 periodic renders measured 1.06 (d = 12, blur 1.5, SNR 5, CV 1 %),
-#: 1.34 (d = 16, blur 1.2, SNR 10, CV 2 %) and 2.52 (d = 20, blur 1, SNR 15, CV 3 %: an actual
-#: scatter of 0.127 % for a stated 0.050 %, where the noise is small and the rest shows);
-#: all three fit ``actual^2 = stated^2 + f^2`` with a floor ``f`` of 0.09-0.13 % of the
-#: radius, a model error the noise-only figure cannot see. Kept at 1.4 for now: the
-#: decision it enters is far from its threshold in all three (at d = 20 a true CV of 2.97 %,
-#: 23 times the actual error); a floor term is the better model (pipelines/results/full/).
+#: globals fixed; their share is what the ratio covers. Where the noise is small, a model
+#: error the noise-only figure cannot see shows: :data:`RADIUS_ERROR_FLOOR`.
 RADIUS_ERROR_CALIBRATION = 1.4
+
+#: The floor of the actual relative radius error, added in quadrature to the calibrated one
+#: (:func:`radius_error`): the ``--full`` run's N = 10^4 periodic renders measured actual /
+#: stated 1.06 (d = 12, blur 1.5, SNR 5, CV 1 %: 0.389 % for 0.366 %), 1.34 (d = 16, blur
+#: 1.2, SNR 10, CV 2 %: 0.131 % for 0.098 %) and 2.52 (d = 20, blur 1, SNR 15, CV 3 %:
+#: 0.127 % for 0.050 %), which ``actual^2 = stated^2 + f^2`` fits with ``f`` 0.13, 0.087 and
+#: 0.117 % of the radius; the largest (pipelines/results/full/).
+RADIUS_ERROR_FLOOR = 0.0013
 
 #: The radius error of a grain centred within a diameter of a volume face, over its
 #: noise-only standard error: its neighbours across the face are cut grains, fitted less well,
@@ -321,10 +324,19 @@ def _hyper(r, v, iters=200):
     return mu, tau2
 
 
+def radius_error(cv_noise: float, calibration: float = RADIUS_ERROR_CALIBRATION,
+                 floor: float = RADIUS_ERROR_FLOOR) -> float:
+    """The actual relative error of one radius allowed for, from its stated (noise-only)
+    one: ``sqrt((calibration * cv_noise)^2 + floor^2)`` (:data:`RADIUS_ERROR_CALIBRATION`,
+    :data:`RADIUS_ERROR_FLOOR`)."""
+    return math.hypot(calibration * cv_noise, floor)
+
+
 def assess_radii(cv_true: float, cv_noise: float, ratio: float = RESOLVED_RATIO,
-                 calibration: float = RADIUS_ERROR_CALIBRATION):
+                 calibration: float = RADIUS_ERROR_CALIBRATION,
+                 floor: float = RADIUS_ERROR_FLOOR):
     """Whether per-grain radii resolve the polydispersity:
-    ``cv_true > ratio * calibration * cv_noise``.
+    ``cv_true > ratio * radius_error(cv_noise)``.
 
     Parameters
     ----------
@@ -336,6 +348,8 @@ def assess_radii(cv_true: float, cv_noise: float, ratio: float = RESOLVED_RATIO,
         How many times the radius error the spread must exceed.
     calibration : float
         Actual over stated radius error allowed for (:data:`RADIUS_ERROR_CALIBRATION`).
+    floor : float
+        Relative radius error added in quadrature (:data:`RADIUS_ERROR_FLOOR`).
 
     Returns
     -------
@@ -343,9 +357,10 @@ def assess_radii(cv_true: float, cv_noise: float, ratio: float = RESOLVED_RATIO,
     """
     if not (np.isfinite(cv_true) and np.isfinite(cv_noise)):
         return False, "no radius standard errors"
-    err = calibration * cv_noise
+    err = radius_error(cv_noise, calibration, floor)
     what = (f"radius error {100 * err:.3f} % (stated {100 * cv_noise:.3f} % x {calibration:g}, "
-            f"the largest actual/stated ratio measured against truth)")
+            f"the largest actual/stated ratio measured against truth, and a floor of "
+            f"{100 * floor:.2f} % in quadrature)")
     if cv_true > ratio * err:
         return True, f"estimated true CV {100 * cv_true:.2f} % > {ratio:g} x {what}"
     return False, (f"estimated true CV {100 * cv_true:.2f} % <= {ratio:g} x {what}: the "
@@ -471,12 +486,13 @@ def laguerre_decision(radii_info, requested: bool = True) -> dict:
     -------
     dict
         ``used`` (bool), ``reason``, ``cv_measured``, ``cv_noise`` (median stated relative
-        standard error of one radius), ``cv_error`` (``cv_noise`` times the calibration),
+        standard error of one radius), ``cv_error`` (:func:`radius_error` of it),
         ``cv_true`` (estimated true CV), ``ratio_required``, ``error_calibration``,
         ``globals_region`` (where levels, blur and the radii's common mode were refitted).
     """
     out = {"used": False, "ratio_required": RESOLVED_RATIO,
-           "error_calibration": RADIUS_ERROR_CALIBRATION, "cv_measured": None,
+           "error_calibration": RADIUS_ERROR_CALIBRATION,
+           "error_floor": RADIUS_ERROR_FLOOR, "cv_measured": None,
            "cv_noise": None, "cv_error": None, "cv_true": None, "globals_region": None}
     if radii_info is None:
         out["reason"] = ("no per-grain radius assessment (fit_radius off, or a chunked "
@@ -487,7 +503,7 @@ def laguerre_decision(radii_info, requested: bool = True) -> dict:
         v = radii_info.get(k)
         out[k] = float(v) if v is not None and np.isfinite(v) else None
     if out["cv_noise"] is not None:
-        out["cv_error"] = RADIUS_ERROR_CALIBRATION * out["cv_noise"]
+        out["cv_error"] = radius_error(out["cv_noise"])
     out["globals_region"] = radii_info.get("globals_region")
     if not requested:
         out["reason"] = "Laguerre cells not requested"
