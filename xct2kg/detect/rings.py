@@ -52,7 +52,13 @@ MIN_RING_GAIN = 0.005
 #: (26-38 % masked) had a residual mean of their own, 0.020-0.031 of the contrast, against
 #: a true ring RMS of 0.0078 there; interior annuli are under 1 % masked
 MAX_EXCLUDED = 0.1
-#: the annuli means less their Gaussian average over this many voxels of radius
+#: the annuli means less their Gaussian average over this many voxels of radius: the FBP's
+#: ramp leaves a detector's gain errors mostly at short radial scales, the layers of beads
+#: about the axis are a diameter apart. Chosen on the linearised centre shift that the ring
+#: error left causes at the true beads (d = 12): 2 / 3 / 4 / 6 / 8 voxels gave 0.00058 /
+#: 0.00054 / 0.00052 / 0.00051 / 0.00051 d on the pour in its 17 d tube (0.00066 d without
+#: the correction), 0.00058 / 0.00059 / 0.00062 / 0.00066 / 0.00069 d on the small pour in
+#: its 8 d tube (0.00061 d without: its annuli carry the layers' model errors)
 RADIAL_SCALE = 4.0
 #: radius groups (voxels) with one shrinkage factor each (noise and ring both fall with
 #: the radius, roughly as 1 / radius, so the factor changes slowly)
