@@ -68,7 +68,10 @@ def test_ring_field_recovers_half_rings(split_angle):
           f"shrink {np.round(ring['shrink'][:7], 2)}, gain {ring['gain']:.3f}")
     # most of the pattern is taken: the residual pattern is the estimate's noise (0.05
     # over ~sqrt(pi rho) voxels per half annulus) times the shrinkage
+    # (measured 0.0298 -> 0.0097, a third, at both angles; 0.45 leaves room for the seed)
     assert left < 0.45 * float(rings[sel].std())
+    # the pattern is 0.03 against noise 0.05: about a quarter of the residual's variance
+    # (measured gain 0.2-0.3), far above the applying threshold
     assert ring["gain"] > 20 * MIN_RING_GAIN
     # subtracting and putting back is the identity
     before = norm.copy()
@@ -87,7 +90,9 @@ def test_noise_alone_gives_no_ring_field():
     norm = S + 0.05 * rng.standard_normal(shape).astype(np.float32)
     ring = ring_field(norm, S, (0.0, 1.0), centre_yx=(47.5, 47.5))
     print(f"\nnoise alone: gain {ring['gain']:.5f}, shrink {np.round(ring['shrink'][:7], 2)}")
-    assert ring["gain"] < MIN_RING_GAIN
+    assert ring["gain"] < MIN_RING_GAIN  # measured 0.0029
+    # a fifth of the noise of one annulus mean at radius 2 (about 10 voxels a half): a
+    # field that takes the noise for rings would be several times this
     assert ring["rms"] < 0.2 * 0.05 / math.sqrt(10)
 
 
@@ -102,6 +107,8 @@ def test_excluded_voxels_are_not_measured():
     wall[:, :, :8] = True
     norm += np.where(wall, rng.standard_normal(shape[0])[:, None, None], 0.0).astype(np.float32)
     ring = ring_field(norm, S, (0.0, 1.0), centre_yx=(31.5, 31.5), exclude=wall)
+    # the noise of an annulus mean is ~0.001 here; a leak of the wall's offsets (RMS 1)
+    # into the measured annuli would be 0.1 or more
     assert np.abs(ring["field"]).max() < 0.02
     with_wall = ring_field(norm, S, (0.0, 1.0), centre_yx=(31.5, 31.5))
     assert np.abs(with_wall["field"]).max() > 0.1
@@ -119,7 +126,7 @@ def test_a_model_error_constant_along_z_is_not_a_ring():
     norm = layer[None] + 0.01 * rng.standard_normal(shape).astype(np.float32)
     ring = ring_field(norm, S, (0.0, 1.0), centre_yx=(31.5, 31.5))
     print(f"\nz-constant rings of RMS 0.035: field RMS {ring['rms']:.4f}")
-    assert ring["rms"] < 0.002
+    assert ring["rms"] < 0.002  # under 6 % of the pattern (measured 0.0002)
 
 
 def _ringed_volume(seed=2, amp=0.04):
@@ -166,5 +173,8 @@ def test_detection_takes_the_rings_out_of_a_ct_scan():
     print("\nringed volume: RMS {:.5f} d without, {:.5f} d with the rings taken out; no rings: "
           "{:.5f} / {:.5f} d".format(rms[0.04, "off"], rms[0.04, "auto"], rms[0.0, "off"],
                                     rms[0.0, "auto"]))
+    # measured 0.00311 -> 0.00178 d (0.57x; 0.00115 d without rings); 0.7 leaves room
     assert rms[0.04, "auto"] < 0.7 * rms[0.04, "off"]
+    # without rings nothing is subtracted (measured equal to the last digit); 5 % is a
+    # tenth of the gain above
     assert rms[0.0, "auto"] < 1.05 * rms[0.0, "off"]

@@ -587,8 +587,9 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
 
     fit = final_fit(cen, rad0, fit.s, lev)
     ring = None
+    # measured once and refitted, or again in each beam-hardening pass
     ring_passes = 0 if rings == "off" or (rings == "auto" and outside is None) else \
-        max(1, BEAM_HARDENING_PASSES - 1 if bh_corr is not None else 1)
+        max(1, BEAM_HARDENING_PASSES - 1) if bh_corr is not None else 1
     for k_pass in range(max(BEAM_HARDENING_PASSES - 1, ring_passes)):
         do_bh = bh_corr is not None and k_pass < BEAM_HARDENING_PASSES - 1
         do_ring = k_pass < ring_passes

@@ -67,64 +67,68 @@ _GROUP_EDGES = (0.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0, np
 _MIN_COUNT = 4
 
 
+@njit(cache=True, nogil=True)
+def _plane(n1, n2, cy, cx, inv_w, nsec):
+    """Each voxel's radius about ``(cy, cx)`` in annulus widths, and its sector (the same
+    in every slice: computed once)."""
+    u = np.empty((n1, n2))
+    sec = np.empty((n1, n2), np.int64)
+    tw = nsec / (2.0 * math.pi)
+    for j in range(n1):
+        dy = j - cy
+        for i in range(n2):
+            dx = i - cx
+            u[j, i] = math.sqrt(dy * dy + dx * dx) * inv_w
+            t = int((math.atan2(dy, dx) + math.pi) * tw)
+            sec[j, i] = t if t < nsec else nsec - 1
+    return u, sec
+
+
 @njit(cache=True, nogil=True, parallel=True)
-def _ring_sums(norm, model, b, a, excl, use_excl, cy, cx, inv_w, nbin, nsec):
+def _ring_sums(norm, model, b, a, excl, use_excl, u, sec, nbin, nsec):
     """Per slice, sector and annulus: sum of ``norm - (b + (a - b) model)`` and count; per
-    slice the sum of its squares."""
+    slice the sum of its squares (``u``, ``sec`` from :func:`_plane`)."""
     n0, n1, n2 = norm.shape
     sums = np.zeros((n0, nsec, nbin))
     cnt = np.zeros((n0, nsec, nbin))
     sq = np.zeros(n0)
     c = a - b
-    tw = nsec / (2.0 * math.pi)
     for k in prange(n0):
         for j in range(n1):
-            dy = j - cy
             for i in range(n2):
                 if use_excl and excl[k, j, i]:
                     continue
-                dx = i - cx
-                q = int(math.sqrt(dy * dy + dx * dx) * inv_w)
+                q = int(u[j, i])
                 if q >= nbin:
                     continue
-                sec = int((math.atan2(dy, dx) + math.pi) * tw)
-                if sec >= nsec:
-                    sec = nsec - 1
                 r = norm[k, j, i] - (b + c * model[k, j, i])
-                sums[k, sec, q] += r
-                cnt[k, sec, q] += 1.0
+                sums[k, sec[j, i], q] += r
+                cnt[k, sec[j, i], q] += 1.0
                 sq[k] += r * r
     return sums, cnt, sq
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _ring_subtract(norm, field, skip, use_skip, cy, cx, inv_w, nsec, first, sign):
+def _ring_subtract(norm, field, skip, use_skip, u, sec, nsec, first, sign):
     """``norm -= sign * field`` interpolated linearly between annulus centres; the half of
     a voxel is that of its sector (sectors ``first .. first + nsec / 2 - 1`` are half 0)."""
     n0, n1, n2 = norm.shape
     nbin = field.shape[2]
-    tw = nsec / (2.0 * math.pi)
     half = nsec // 2
     for k in prange(n0):
         for j in range(n1):
-            dy = j - cy
             for i in range(n2):
                 if use_skip and skip[k, j, i]:
                     continue
-                dx = i - cx
-                u = math.sqrt(dy * dy + dx * dx) * inv_w - 0.5
-                if u < 0.0:
-                    u = 0.0
-                q = int(u)
+                v = u[j, i] - 0.5
+                if v < 0.0:
+                    v = 0.0
+                q = int(v)
                 if q >= nbin - 1:
                     continue
-                t = u - q
-                sec = int((math.atan2(dy, dx) + math.pi) * tw)
-                if sec >= nsec:
-                    sec = nsec - 1
-                h = 0 if (sec - first) % nsec < half else 1
-                v = (1.0 - t) * field[k, h, q] + t * field[k, h, q + 1]
-                norm[k, j, i] -= sign * v
+                t = v - q
+                h = 0 if (sec[j, i] - first) % nsec < half else 1
+                norm[k, j, i] -= sign * ((1.0 - t) * field[k, h, q] + t * field[k, h, q + 1])
 
 
 def _halves(sums, cnt, first):
@@ -195,9 +199,10 @@ def ring_field(norm, model, levels, *, centre_yx, exclude=None, radius=None,
     use = exclude is not None
     ex = np.ascontiguousarray(exclude) if use else np.zeros((1, 1, 1), np.bool_)
     b, a = float(levels[0]), float(levels[1])
+    u, sec = _plane(n1, n2, cy, cx, 1.0 / bin_width, int(n_sectors))
     sums, cnt, sq = _ring_sums(np.ascontiguousarray(norm, np.float32),
-                           np.ascontiguousarray(model, np.float32), b, a, ex, use, cy, cx,
-                           1.0 / bin_width, nbin, int(n_sectors))
+                               np.ascontiguousarray(model, np.float32), b, a, ex, use, u, sec,
+                               nbin, int(n_sectors))
     if radial_scale:
         from scipy import ndimage
         # less what varies slowly along the radius (a ring is a detector pixel wide)
@@ -302,6 +307,7 @@ def subtract_ring_field(norm, ring, *, skip=None, sign: float = 1.0) -> None:
     use = skip is not None
     sk = np.ascontiguousarray(skip) if use else np.zeros((1, 1, 1), np.bool_)
     cy, cx = ring["centre_yx"]
-    _ring_subtract(norm, np.ascontiguousarray(ring["field"]), sk, use, float(cy), float(cx),
-                   1.0 / ring["bin_width"], int(ring["n_sectors"]), int(ring["first_sector"]),
-                   float(sign))
+    u, sec = _plane(norm.shape[1], norm.shape[2], float(cy), float(cx),
+                    1.0 / ring["bin_width"], int(ring["n_sectors"]))
+    _ring_subtract(norm, np.ascontiguousarray(ring["field"]), sk, use, u, sec,
+                   int(ring["n_sectors"]), int(ring["first_sector"]), float(sign))
