@@ -334,3 +334,37 @@ def test_coefficients_come_from_the_region(monkeypatch):
     print(f"\ncoefficients: all voxels {got['all']}, interior {got['interior']}")
     assert got["interior"] == pytest.approx(truth, rel=TOL_COEF)
     assert not np.allclose(got["all"], truth, rtol=TOL_COEF)
+
+
+def test_flattening_keeps_the_correction_in_its_units(monkeypatch):
+    """The later beam-hardening passes add the correction back to the volume the level field
+    flattened: in the flattened units. A flattening by a uniform affine map (contrast 1.7,
+    as the first fit of the noise-free an16 rescan had) must leave the detection of a
+    hardened scan as it was. Measured: centres within 0.0002 voxel of the unflattened run,
+    the diameter within 0.0001 voxel; with the correction added back in the unflattened
+    units, 0.069 voxel and the beam-hardening diameter shift 0.006 -> 0.062 voxel."""
+    from xct2kg.detect import pipeline
+
+    d = 10.0
+    vol, truth = _tube(True)
+    ref = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
+    b0, a0 = -0.4, 1.3
+
+    def uniform(norm, model, exclude=None, **kw):
+        one = np.ones((1, 1, 1))
+        return {"void": b0 * one, "grain": a0 * one, "weight": one,
+                "edges": [np.array([0, n]) for n in norm.shape], "mean": (b0, a0),
+                "spread": {"grain": 1.0, "void": 0.0, "contrast": 1.0, "n_blocks": 1}}
+
+    monkeypatch.setattr(pipeline, "level_field", uniform)
+    flat = detect(vol, d, beam_hardening="auto", fbp_filter="hann")
+    assert flat.info.get("levels_flattened") and flat.info["beam_hardening"]["applied"]
+    assert flat.centres.shape == ref.centres.shape
+    dc = float(np.abs(flat.centres - ref.centres).max())
+    sh = (ref.info["beam_hardening"]["diameter_shift"],
+          flat.info["beam_hardening"]["diameter_shift"])
+    print(f"\nuniform flattening: centres moved <= {dc:.5f} voxel, diameter "
+          f"{ref.diameter:.5f} -> {flat.diameter:.5f}, shift {sh[0]:+.4f} -> {sh[1]:+.4f}")
+    assert dc < 0.005
+    assert abs(flat.diameter - ref.diameter) < 0.001
+    assert abs(sh[1] - sh[0]) < 0.005

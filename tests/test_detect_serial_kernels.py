@@ -151,6 +151,33 @@ def test_apply_level_field_bit_identical():
     np.testing.assert_array_equal(a, b)
 
 
+def test_apply_level_field_without_shift_is_the_scale():
+    """``shift=False`` brings a difference image to the flattened units: flattening ``x +
+    c`` equals flattening ``x`` plus ``c`` flattened without the shift (float32 rounding),
+    in both the numba kernel and the numpy loop; outside voxels are left alone."""
+    from xct2kg.detect.levels import apply_level_field
+
+    rng = np.random.default_rng(11)
+    shape = (40, 33, 29)
+    x = rng.normal(0.5, 0.3, shape).astype(np.float32)
+    c = rng.normal(0.0, 0.2, shape).astype(np.float32)
+    model = (rng.random(shape) > 0.5).astype(np.float32)
+    field = level_field(x, model, block=8.0)
+    field["grain"] = field["grain"] + 0.5 + 0.3 * rng.random(field["grain"].shape)
+    outside = np.zeros(shape, bool)
+    outside[:, :3] = True
+    c[outside] = 0.0
+    whole = apply_level_field(x + c, field, outside)
+    part = apply_level_field(x.copy(), field, outside)
+    cc = apply_level_field(c.copy(), field, outside, shift=False)
+    np.testing.assert_allclose(part[~outside] + cc[~outside], whole[~outside], atol=2e-6)
+    assert not cc[outside].any()
+    big = np.zeros(shape + (2,), np.float32)
+    big[..., 0] = c
+    np.testing.assert_array_equal(apply_level_field(big[..., 0], field, shift=False),
+                                  apply_level_field(c.copy(), field, shift=False))
+
+
 @pytest.mark.parametrize("frac", [0.0, 0.01, 0.2, 0.7])
 @pytest.mark.parametrize("shape", [(1, 1, 1), (3, 5, 7), (20, 31, 17)])
 def test_globals_region_equals_scipy_edt(frac, shape):

@@ -1249,8 +1249,9 @@ def _gauss_nearest_f32(a, fw):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _apply_levels(norm, Wz, tb, ta):
+def _apply_levels(norm, Wz, tb, ta, shift):
     """In place, per z: ``norm[z] = (norm[z] - b_z) * float32(1 / max(a_z - b_z, 1e-3))``
+    (without ``- b_z`` where not ``shift``: an image of differences, e.g. a correction)
     with ``b_z = sum_j Wz[z, j] tb[j]`` (and ``a_z`` from ``ta``) over the j where ``Wz[z, j]
     != 0``, in j order, float64, rounded to float32 as
     :func:`~xct2kg.detect.levels.apply_level_field`'s numpy loop did (the same bits);
@@ -1271,7 +1272,10 @@ def _apply_levels(norm, Wz, tb, ta):
                 if not (d >= 1e-3 or d != d):  # np.maximum(d, 1e-3): NaN stays NaN
                     d = 1e-3
                 inv = np.float32(1.0 / d)
-                norm[k, j, i] = (norm[k, j, i] - np.float32(bz)) * inv
+                if shift:
+                    norm[k, j, i] = (norm[k, j, i] - np.float32(bz)) * inv
+                else:
+                    norm[k, j, i] = norm[k, j, i] * inv
     return norm
 
 

@@ -572,8 +572,13 @@ def _block_volumes(edges):
     return dz[:, None, None] * dy[None, :, None] * dx[None, None, :]
 
 
-def apply_level_field(norm, field, outside=None):
+def apply_level_field(norm, field, outside=None, *, shift: bool = True):
     """Flatten ``norm`` in place by a :func:`level_field`: ``(norm - b(x)) / (a(x) - b(x))``.
+
+    With ``shift=False`` only the scale, ``norm / (a(x) - b(x))``: an image of differences
+    in the volume's grey units (a correction subtracted from it) brought to the flattened
+    volume's units, so that adding it back to the flattened volume gives the flattened
+    uncorrected one.
 
     The coarse grids are interpolated linearly between block centres (constant beyond the
     outer ones), slab by slab. Voxels ``outside`` the field of view are reset to the new
@@ -589,15 +594,16 @@ def apply_level_field(norm, field, outside=None):
         from ._kernels import _apply_levels
 
         _apply_levels(norm, np.ascontiguousarray(Wz), np.ascontiguousarray(tb),
-                      np.ascontiguousarray(ta))
+                      np.ascontiguousarray(ta), bool(shift))
     else:
         for z in range(nz):
             nzw = np.flatnonzero(Wz[z])
             bz = sum(Wz[z, j] * tb[j] for j in nzw)
             az = sum(Wz[z, j] * ta[j] for j in nzw)
             inv = (1.0 / np.maximum(az - bz, 1e-3)).astype(np.float32)
-            norm[z] -= bz.astype(np.float32)
+            if shift:
+                norm[z] -= bz.astype(np.float32)
             norm[z] *= inv
-    if outside is not None and outside.any():
+    if shift and outside is not None and outside.any():
         norm[outside] = np.float32(norm[~outside].mean(dtype=np.float64))
     return norm

@@ -559,6 +559,13 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                 log("grey levels drift by {grain:.3f} (grain), {void:.3f} (void) of the "
                     "contrast: flattened".format(**field["spread"]))
                 apply_level_field(norm, field, outside)
+                if bh_corr is not None:
+                    # the passes below add the correction back to the flattened volume:
+                    # in its units (a correction drawn at the unflattened contrast left
+                    # 1 - 1 / (a - b) of itself in: on the noise-free an16 rescan, where
+                    # the first fit's contrast was 1.74, the diameter climbed pass by pass
+                    # to +1.8 %)
+                    apply_level_field(bh_corr, field, outside, shift=False)
                 info["levels_flattened"] = True
                 flat_b, flat_a = field["mean"]
     del bad, bad_c, S
