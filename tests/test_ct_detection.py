@@ -199,3 +199,51 @@ def test_fan_beam_d20_scan():
     # (FLAG_UNMODELLED), whose error the quoted one lacks (measured 1.43x); on the
     # 2195-bead fan_d20 scan measured / quoted is 1.02
     assert abs(_rms(err) / _rms(qs) - 1.0) < TOL_STD_WALL
+
+
+def test_per_grain_radii_on_a_hardened_scan_of_a_polydisperse_tube():
+    """Dense beads (the reference LS packing cut to a tube of 8 d, 6 d high), radii 1 - 0.1 U
+    (CV 2.9 %), in a PMMA tube through a two-energy beam, Hann FBP: ``fit_radius=True``
+    recovers each grain's radius. The per-grain globals come from the common fit's interior
+    region (clear of the tube wall and the field of view's edge), and the beam hardening is
+    corrected again from the grains' own radii. Measured: bias +0.009 %, scatter 0.43 %,
+    radius CV 2.84 % against a true 2.87 %, centres 0.0038 d (288 beads; without the region
+    the bias was -0.065 %). Tolerances: the bias's standard error is 0.43 % / sqrt(288) =
+    0.025 %, so 0.1 % is 4 of them; the CV within 5 %."""
+    from synthetic import render as R
+    from synthetic import scanner as S
+    from xct2kg.packing import Cylinder, Packing, read_xyzd
+
+    from ._common import REFERENCE_XYZD
+
+    vpd, Rt, H = 12.0, 4.0, 6.0
+    p = np.asarray(read_xyzd(REFERENCE_XYZD, diameter=1.0).positions)
+    L = 20.0823593086113  # the reference box's edge (bead diameters)
+    keep = (np.hypot(p[:, 0] - L / 2, p[:, 1] - L / 2) < Rt - 0.5) & (p[:, 2] > 2) & \
+        (p[:, 2] < 2 + H)
+    pos = p[keep] - np.r_[L / 2, L / 2, 1.5]
+    rad = 0.5 * (1 - 0.1 * np.random.default_rng(3).random(len(pos)))
+    pk = Packing(pos, rad, Cylinder((0.0, 0.0), Rt, 0.0, H + 1.0), units="mm", diameter=1.0)
+    plan = R.plan_render(pk, vpd, wall_thickness=0.3, margin=1.0)
+    sc = S.Scanner(S.Beam.two_energy(0.03, 3.5), flux=2e3, gain_error=0.003,
+                   detector_blur=0.5, filter="hann")
+    vol = S.scan(plan, sc, seed=5)
+    truth = np.asarray(plan.truth_xyz)[:, ::-1]
+    rt = np.asarray(plan.truth_radii)
+    det = detect(vol, vpd, fit_radius=True, beam_hardening="auto", fbp_filter="hann")
+    c, r = det.centres[det.inside], det.radii[det.inside]
+    dist, idx = cKDTree(c).query(truth)
+    face = np.minimum(truth + 0.5, np.array(vol.shape) - 0.5 - truth).min(axis=1)
+    m = (dist < 0.25 * vpd) & (face >= 0.5 * vpd)
+    rel = r[idx][m] / rt[m] - 1.0
+    cv, cv_true = (float(np.std(x) / np.mean(x)) for x in (r[idx][m], rt[m]))
+    rms = float(np.sqrt(((c[idx] - truth)[m] ** 2).sum(axis=1).mean()) / vpd)
+    print(f"\n{m.sum()} of {len(truth)} beads: radius bias {100 * rel.mean():+.3f} %, "
+          f"scatter {100 * rel.std():.3f} %, CV {100 * cv:.2f} % (true {100 * cv_true:.2f} "
+          f"%), centres {rms:.5f} d, globals {det.info['radii']['globals_region']}")
+    assert m.sum() == len(truth)
+    assert det.info["beam_hardening"]["applied"]
+    assert det.info["radii"]["globals_region"] == "region"
+    assert abs(rel.mean()) < 1e-3
+    assert abs(cv / cv_true - 1.0) < 0.05
+    assert rms < 0.005

@@ -238,6 +238,36 @@ def _masked_fraction(ex, centres, radius, blur) -> np.ndarray:
     return f[tuple(idx.T)]
 
 
+def _region_weights(globals_region, exclude, centres, radius, blur,
+                    max_masked: float = MAX_MASKED_GLOBALS):
+    """The voxels and grains the global parameters are fitted on, from a
+    :func:`globals_region`: the grains whose shell lies in it and that the mask does not cut
+    (:data:`MAX_MASKED_GLOBALS`), and the region's voxels not excluded and clear of the other
+    grains' models (:data:`OTHER_TAIL`: cut, near a face, a masked wall or the edge of the
+    field of view, their misfit must not reach the globals). Returns ``(weights, grains)``
+    (uint8 voxel weights, bool per grain), or None when fewer than 20 grains qualify."""
+    region = np.asarray(globals_region, dtype=bool)
+    gmask = _clear_grains(~region, centres, radius, blur)
+    if gmask is not None and exclude is not None:
+        # grains that the mask cuts (a wall, a floor) are left out; a few masked voxels
+        # (ring artefacts near the axis) are not a cut
+        gmask &= _masked_fraction(exclude, centres, radius, blur) < max_masked
+        if gmask.sum() < 20:
+            gmask = None
+    if gmask is None:
+        return None
+    if exclude is not None:
+        region = region & ~np.asarray(exclude, dtype=bool)
+    c0 = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
+    r0 = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(c0),))
+    from .model import render_model
+
+    other = render_model(region.shape, c0[~gmask], r0[~gmask], model_width(blur))
+    gw = np.ascontiguousarray(region & (other < OTHER_TAIL)).view(np.uint8)
+    del other
+    return gw, gmask
+
+
 def globals_region(shape, exclude, margin: float) -> np.ndarray:
     """Voxels at least ``margin`` (voxels) from every volume face and from every voxel of
     ``exclude`` (outside the field of view, a masked wall or floor): where the sphere model
@@ -354,28 +384,11 @@ def refine(norm, centres, radius, *, blur: float = 1.0, fit_radius: bool = False
     gmask = np.ones(npart0, np.bool_)
     gw = wmask
     if globals_region is not None:
-        region = np.asarray(globals_region, dtype=bool)
-        gmask = _clear_grains(~region, centres, radius, blur)
-        if gmask is not None and exclude is not None:
-            # grains that the mask cuts (a wall, a floor) are left out; a few masked voxels
-            # (ring artefacts near the axis) are not a cut
-            gmask &= _masked_fraction(exclude, centres, radius, blur) < MAX_MASKED_GLOBALS
-            if gmask.sum() < 20:
-                gmask = None
-        if gmask is not None:
-            if exclude is not None:
-                region = region & ~np.asarray(exclude, dtype=bool)
-            # and clear of the other grains' models (cut, near a face, a masked wall or the
-            # edge of the field of view: their misfit must not reach the globals)
-            c0 = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
-            r0 = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(c0),))
-            from .model import render_model
-
-            other = render_model(region.shape, c0[~gmask], r0[~gmask], model_width(blur))
-            gw = np.ascontiguousarray(region & (other < OTHER_TAIL)).view(np.uint8)
-            del other
-        else:  # too few grains in it: every voxel, as without a region
+        got = _region_weights(globals_region, exclude, centres, radius, blur)
+        if got is None:  # too few grains in it: every voxel, as without a region
             globals_region = None
+        else:
+            gw, gmask = got
     if globals_region is None:
         # the common radius and blur from grains clear of the masked voxels only: a mask
         # chosen from the residual would bias the ones it cuts

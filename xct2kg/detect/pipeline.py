@@ -620,7 +620,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             break
         fit = final_fit(fit.centres, fit.radii if fit_radius else
                         float(np.median(fit.radii[fit.alive])), fit.s, (fit.void, fit.grain))
-    del excl_c
+    if not (per_grain and bh_corr is not None):
+        del excl_c
     if bh_corr is not None:
         # the diameter's dependence on the correction (a model systematic the jackknife
         # cannot see: the correction also takes part of the point-spread mismatch): the
@@ -634,7 +635,8 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
                      radius_bounds=r_bounds, blur_bounds=b_bounds, max_moving=0.01,
                      fit_blur=False, quality=False, globals_region=greg)
         norm -= bh_corr
-        del bh_corr
+        if not per_grain:
+            del bh_corr
         shift = None
         if _fit_holds(f_u) and not f_u.at_bounds:
             shift = 2.0 * float(np.median(fit.radii[fit.alive]) - np.median(f_u.radii[f_u.alive]))
@@ -682,7 +684,26 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             fallbacks.append(f"psf {psf} failed ({_why(fit)}): Gaussian kept")
             fit = gauss
     if per_grain:
-        fit, radius_std, info["radii"] = per_grain_radii(norm, fit, exclude=excl)
+        fit, radius_std, info["radii"] = per_grain_radii(norm, fit, exclude=excl,
+                                                         globals_region=greg)
+        if bh_corr is not None and _fit_holds(fit):
+            # the correction's path lengths from the grains' own radii, and the radii
+            # again: the common radius's paths are too long through the smaller grains
+            # and too short through the larger. Measured on the hardened polydisperse CT
+            # proxy (d = 12, CV 3 %): radius CV 3.18 -> 2.98 % (true 2.99 %), bias -0.25
+            # -> -0.20 % noise-free; at flux 1000 CV 3.21 -> 2.97 %, bias -0.44 ->
+            # -0.36 %, its centres' z error 0.00293 -> 0.00318 d; one more FBP per slice
+            from .beamhardening import recorrect_beam_hardening
+
+            norm += bh_corr
+            del bh_corr
+            S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
+            info["beam_hardening"], bh_corr = recorrect_beam_hardening(
+                norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter,
+                log=log, progress=progress, region=bh_region)
+            del S, bh_corr, excl_c
+            fit, radius_std, info["radii"] = per_grain_radii(norm, fit, exclude=excl,
+                                                             globals_region=greg)
     times["refine"] = time.perf_counter() - t0
     cstd = fit.centre_std
     if fit.alive.any():

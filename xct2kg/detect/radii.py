@@ -154,6 +154,13 @@ GLOBAL_MARGIN_S = 3.0
 MIN_INTERIOR_FRACTION = 0.1
 
 
+#: With a ``globals_region`` (:func:`fit_radii`): the grains the globals come from may have
+#: up to this fraction of their near voxels masked (the common fit allows
+#: :data:`~xct2kg.detect.fit.MAX_MASKED_GLOBALS`, 2 %). On the hardened polydisperse CT
+#: proxy (d = 12, CV 3 %, loose in the middle) the unmodelled mask of the first fit takes
+#: 17 % of the interior's voxels, in the large pores, and 2 % or 5 % left fewer than 20
+#: grains (the region unused); 10 % and 30 % gave the same radii (bias -0.25 / -0.23 %)
+REGION_MAX_MASKED = 0.1
 #: Least number of grains with their whole shell in that interior for the common radius
 #: shift (otherwise the whole volume is used).
 MIN_DEEP_GRAINS = 20
@@ -174,7 +181,7 @@ def _interior_weights(shape, margin, exclude):
 
 def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter: int = 40,
               tol: float = 2e-3, omega: float = 0.85, fit_globals: bool = True,
-              blur_bounds=(0.0, 6.0)):
+              blur_bounds=(0.0, 6.0), globals_region=None):
     """Per-grain radii (and centres) from a converged common-radius fit.
 
     Each iteration is two Gauss-Newton steps in turn: (1) the globals -- grey levels, model
@@ -208,13 +215,24 @@ def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter
         Refit the levels, the width and the common radius (False holds them).
     blur_bounds : (lo, hi)
         PSF sigma bounds (voxels) of the refitted width.
+    globals_region : (nz, ny, nx) bool, optional
+        The globals from these voxels and the grains whose shell lies in them, as the
+        common fit's (:func:`~xct2kg.detect.fit.globals_region`: clear of the faces and of
+        ``exclude``, the field of view's edge and a masked wall, by a grain's reach; the
+        detector passes the one its common fit used). Default: the voxels
+        :data:`GLOBAL_MARGIN_S` widths of a grain's reach from the faces and not excluded,
+        and the grains whose shell lies there, its voxels next to a masked tube wall and
+        the field of view's edge included. Measured on the hardened polydisperse CT proxy
+        (d = 12, CV 3 %, Hann FBP, tube): radius bias noise-free -0.60 % -> -0.25 %, at
+        flux 1000 -0.72 % -> -0.44 %; its monochromatic noise-free twin -0.17 % -> -0.02 %.
 
     Returns
     -------
     centres : (N, 3), radii : (N,), std : (N,) float64, n_iter : int, converged : bool,
     globals : dict
         ``std`` is :func:`radius_errors` at the result; ``globals`` holds ``s``, ``void``,
-        ``grain`` and ``region`` (``"interior"``, ``"whole volume"`` or ``"held"``).
+        ``grain`` and ``region`` (``"interior"``, ``"region"`` (``globals_region``),
+        ``"whole volume"`` or ``"held"``).
     """
     from ._kernels import _TAB_STEP, _gn_kernel, _model_kernel, _model_sums_kernel, _nslab, \
         _table_for
@@ -238,7 +256,18 @@ def fit_radii(norm, centres, radius, s, levels, noise, *, exclude=None, max_iter
     # centred outside (3 voxels out at d = 12) has too little information to stop moving
     inside = np.all((cen >= -0.5) & (cen <= np.asarray(img.shape) - 0.5), axis=1)
     region = "held"
-    if fit_globals:
+    got = None
+    if fit_globals and globals_region is not None:
+        from .fit import _region_weights
+        from .model import psf_sigma
+
+        got = _region_weights(globals_region, exclude, cen, rad, psf_sigma(s),
+                              max_masked=REGION_MAX_MASKED)
+    if got is not None:
+        gw, gmask = got
+        gmask = np.ascontiguousarray(gmask)
+        region = "region"
+    elif fit_globals:
         reach = r_med + GLOBAL_MARGIN_S * s
         gw = _interior_weights(img.shape, reach, exclude)
         n_fit = img.size if exclude is None else int(wmask.sum())
@@ -420,7 +449,7 @@ def shrink_radii(radii, std, *, use=None, ratio: float = RESOLVED_RATIO) -> Radi
     return RadiusEstimate(post, post_std, raw, sd, mu, math.sqrt(tau2), info)
 
 
-def per_grain_radii(norm, fit, *, exclude=None):
+def per_grain_radii(norm, fit, *, exclude=None, globals_region=None):
     """The per-grain radii stage of :func:`~xct2kg.detect.detect` (``fit_radius=True``).
 
     From a converged common-radius :class:`~xct2kg.detect.fit.Fit`: :func:`fit_radii` (the
@@ -445,7 +474,7 @@ def per_grain_radii(norm, fit, *, exclude=None):
     al = np.asarray(fit.alive)
     cen, rad, sd, it, conv, glob = fit_radii(norm, fit.centres[al], fit.radii[al], fit.s,
                                              (fit.void, fit.grain), fit.noise,
-                                             exclude=exclude)
+                                             exclude=exclude, globals_region=globals_region)
     n = np.asarray(norm.shape, dtype=np.float64)
     face = np.minimum(cen + 0.5, n - 0.5 - cen).min(axis=1)
     near = face < 2.0 * rad
