@@ -368,3 +368,27 @@ def test_flattening_keeps_the_correction_in_its_units(monkeypatch):
     assert dc < 0.005
     assert abs(flat.diameter - ref.diameter) < 0.001
     assert abs(sh[1] - sh[0]) < 0.005
+
+
+def test_uncorrected_scan_says_it_shows_hardening(monkeypatch):
+    """Left uncorrected (the default), a CT scan's residual is still looked at on a few
+    slices (the decision of ``"auto"``): the hardened tube gets a warning naming the option,
+    the monochromatic one none, and the centres are those of a detection without the look."""
+    import xct2kg.detect.beamhardening as bhm
+
+    d = 10.0
+    vol, _ = _tube(True)
+    det = detect(vol, d)
+    chk = det.info["beam_hardening"]
+    print(f"\nhardened: streaks {chk['rms_streaks']:.4f} on {chk['slices']} slices, "
+          f"significance {chk['significance']}; warnings {det.info['quality']['warnings']}")
+    assert chk["detected"] and not chk["applied"] and chk["rms_streaks"] > 2 * MIN_STREAKS
+    assert any("--beam-hardening auto" in w for w in det.info["quality"]["warnings"])
+    vol, _ = _tube(False)
+    mono = detect(vol, d)
+    chk = mono.info["beam_hardening"]
+    print(f"monochromatic: streaks {chk['rms_streaks']:.4f}")
+    assert not chk["detected"] and mono.info["quality"]["warnings"] == []
+    monkeypatch.setattr(bhm, "check_beam_hardening",
+                        lambda *a, **k: bhm.BeamHardening(detected=False))
+    assert np.array_equal(detect(vol, d).centres, mono.centres)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from .detect import add_common
 
 
@@ -46,6 +48,8 @@ def run(args) -> int:
     write_report(args.out, command=getattr(args, "command_line", None))
     det, summary = res.detection, res.summary
     print(summary_line(det))
+    for w in det.info.get("quality", {}).get("warnings", []):
+        print(f"xct2kg analyse: warning: {w}", file=sys.stderr)
     keys = ("n_cells", "n_used", "diameter", "phi", "k", "k_ci95", "k_mle", "dk_dlnd")
     line = {k: summary.get(k) for k in keys}
     # the diameter's own uncertainty, propagated to k through dk/dln(d)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 
@@ -176,5 +177,7 @@ def run(args) -> int:
     if cache is not None and cache.exists():  # the table is written: the slabs have served
         shutil.rmtree(cache, ignore_errors=True)
     print(summary_line(det))
+    for w in det.info.get("quality", {}).get("warnings", []):
+        print(f"xct2kg detect: warning: {w}", file=sys.stderr)
     print(f"wrote {args.out} and its .json sidecar ({pk.n} grains, {pk.units} units)")
     return 0

@@ -34,7 +34,7 @@ import numpy as np
 
 __all__ = ["FILTERS", "MIN_SIGNIFICANCE", "MIN_STREAKS", "BeamHardening", "basis_images",
            "fit_beam_hardening", "correction_image", "correct_beam_hardening",
-           "recorrect_beam_hardening"]
+           "recorrect_beam_hardening", "check_beam_hardening"]
 
 #: FBP filters, named as the CLI names them -> astra-toolbox's names
 FILTERS = {"ramp": "ram-lak", "shepp-logan": "shepp-logan", "hann": "hann"}
@@ -88,6 +88,9 @@ CORE = 0.98
 #: from the masked phase) made it worse (alone 0.00111 -> 0.00117 d, with the rows' term
 #: 0.00090 -> 0.00093 d), so neither is in the basis. One more FBP per slice
 DETECTOR_ROWS = True
+#: slices :func:`check_beam_hardening` looks at (evenly spaced): the decision's two powers
+#: on them cost ~1 % of a plain detection of the pour of issue 12 (307 slices)
+CHECK_SLICES = 24
 
 
 class BeamHardening(dict):
@@ -481,3 +484,39 @@ def recorrect_beam_hardening(norm, model, fit, exclude, outside, previous, *,
         log("beam hardening again on the refitted model: scale {:.4f}{}, residual RMS "
             "{:.4f}".format(lam[0], f", rows {lam[1]:.4f}" if rows else "", res["rms_fit"]))
     return out, corr
+
+
+def check_beam_hardening(norm, model, fit, exclude, outside, *, filt: str = "ramp",
+                         region=None, n_slices: int = CHECK_SLICES):
+    """Whether a scan left uncorrected (``beam_hardening="off"``) shows beam hardening: the
+    decision of ``"auto"`` (:data:`MIN_SIGNIFICANCE`, :data:`MIN_STREAKS`, the first
+    :data:`DECISION_POWERS` powers) on ``n_slices`` evenly spaced slices, without the
+    correction. ``norm`` is not changed.
+
+    Parameters
+    ----------
+    norm, model, fit, exclude, outside, filt, region
+        As :func:`correct_beam_hardening`.
+    n_slices : int
+        Slices to look at (all of them when the volume has fewer).
+
+    Returns
+    -------
+    BeamHardening
+        The low-order fit on those slices, with ``detected`` (the decision ``"auto"`` would
+        take), ``slices``, ``applied`` False and ``mode`` ``"off"``.
+    """
+    nz = norm.shape[0]
+    zs = np.unique(np.linspace(0, nz - 1, min(nz, int(n_slices))).round().astype(int))
+    m, ex, out, reg = (None if a is None else np.ascontiguousarray(a[zs])
+                       for a in (model, exclude, outside, region))
+    powers = POWERS[:DECISION_POWERS]
+    basis = basis_images(m, out, filt=filt, powers=powers)
+    res = fit_beam_hardening(np.ascontiguousarray(norm[zs]), m, (fit.void, fit.grain), basis,
+                             _fit_voxels(m, ex, reg), n_blocks=min(8, len(zs)))
+    res["detected"] = bool(max(res["significance"]) >= MIN_SIGNIFICANCE and
+                           res["rms_streaks"] >= MIN_STREAKS)
+    res.update(slices=int(len(zs)), applied=False, mode="off", filter=filt,
+               powers=list(powers), min_significance=MIN_SIGNIFICANCE,
+               min_streaks=MIN_STREAKS)
+    return res

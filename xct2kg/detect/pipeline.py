@@ -426,6 +426,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     R0 = 0.5 * d0
     b_bounds = (0.0, max(6.0, 0.25 * d0))
     fallbacks = []
+    warnings = []  # what the user should know about a result that holds (quality["warnings"])
     t0 = time.perf_counter()
     cen, sc, thr = locate(norm, d0, blur=blur0, threshold=threshold, backend=backend)
     times["correlate_peaks"] = time.perf_counter() - t0
@@ -547,6 +548,22 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             norm, S, fit, excl_c, outside, mode=beam_hardening,
             filt=fbp_filter, log=log, progress=progress, region=bh_region)
         times["beam_hardening"] = time.perf_counter() - t0b
+    elif outside is not None and S is not None and not fit.diverged:
+        # left uncorrected (the default: the correction costs ~12x a plain detection): say
+        # so when the scan shows it. Measured, plain analyse of the pour of issue 12 at flux
+        # 1000: k +2.95 % from the interior truth, with --beam-hardening auto +1.40 %
+        from .beamhardening import check_beam_hardening
+
+        info["beam_hardening"] = chk = check_beam_hardening(
+            norm, S, fit, excl_c, outside, filt=fbp_filter,
+            region=_interior(norm.shape, outside, float(np.median(fit.radii[fit.alive])),
+                             fit.s, {}))
+        if chk["detected"]:
+            warnings.append(
+                "the scan shows beam hardening (streaks {:.1%} of the contrast, "
+                "significance {:.0f}): --beam-hardening auto corrects it (slower)".format(
+                    chk["rms_streaks"], max(chk["significance"])))
+            log(warnings[-1])
     if level_drift and fit.alive.any() and not fit.diverged:
         field = level_field(norm, S, excl_c, suspect=bad_c, block=max(16.0, 4.0 * float(
             np.median(fit.radii[fit.alive]))))
@@ -768,6 +785,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         "diameter_std_grains": 2.0 * fit.radius_std_grains,
         "diameter_std_jackknife": 2.0 * fit.radius_std_jackknife,
         "at_bounds": list(fit.at_bounds),
+        "warnings": list(warnings),
     })
     info.update({
         "n_iter": fit.n_iter, "converged": fit.converged, "n_found": int(len(c)),
