@@ -457,6 +457,7 @@ def per_grain_radii(norm, fit, *, exclude=None, globals_region=None):
     :func:`shrink_radii` with ``mean`` and ``tau`` set by the grains centred a diameter or
     more inside the volume (at least 20 of them, else those not cut by a face); the errors
     of grains closer to a face are multiplied by :data:`NEAR_FACE_ERROR_FACTOR`.
+    ``exclude`` and ``globals_region`` go to :func:`fit_radii`.
 
     Returns
     -------
