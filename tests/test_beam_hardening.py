@@ -392,3 +392,16 @@ def test_uncorrected_scan_says_it_shows_hardening(monkeypatch):
     monkeypatch.setattr(bhm, "check_beam_hardening",
                         lambda *a, **k: bhm.BeamHardening(detected=False))
     assert np.array_equal(detect(vol, d).centres, mono.centres)
+
+
+def test_chunked_detection_passes_the_slabs_warnings_on():
+    """The z slabs of a chunked detection are checked too: the hardened tube in two slabs
+    warns once, saying how many slabs showed it."""
+    from xct2kg.detect import detect_chunked
+
+    vol, _ = _tube(True)
+    det = detect_chunked(vol, 10.0, chunk_slices=18, scheduler="synchronous")
+    warnings = det.info["quality"]["warnings"]
+    print(f"\n{warnings}")
+    assert len(warnings) == 1 and "--beam-hardening auto" in warnings[0]
+    assert warnings[0].startswith(f"2 of {len(det.info['slabs'])} slabs: ")

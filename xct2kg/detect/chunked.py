@@ -333,12 +333,14 @@ def _empty_part(core, read):
             "info": _part_info(core, read, 0, 0.0)}
 
 
-def _part_info(core, read, n, seconds) -> dict:
+def _part_info(core, read, n, seconds, warnings=()) -> dict:
     """``slab``/``read``: the z ranges; ``tile``/``tile_read``: the y, x ranges of a tile."""
     info = {"slab": list(core[0]), "read": list(read[0]), "n": n, "seconds": seconds}
     if len(core) == 3:
         info["tile"] = [list(core[1]), list(core[2])]
         info["tile_read"] = [list(read[1]), list(read[2])]
+    if warnings:
+        info["warnings"] = list(warnings)
     return info
 
 
@@ -414,7 +416,8 @@ def _detect_slab(source, core, read, shape, diameter, kwargs, cache=None):
                 "centre_std": det.centre_std[own], "diameter": det.diameter,
                 "diameter_std": det.diameter_std, "blur": det.blur, "void": det.void_level,
                 "grain": det.grain_level, "noise": det.noise,
-                "info": _part_info(core, read, int(own.sum()), det.info.get("seconds"))}
+                "info": _part_info(core, read, int(own.sum()), det.info.get("seconds"),
+                                   det.info.get("quality", {}).get("warnings", ()))}
     if cache is not None:
         _save_part(_slab_file(cache, core), part)
     return part
@@ -693,6 +696,10 @@ def detect_chunked(source, diameter, *, chunk_slices: int | str | None = None,
             | face_flags(c, r, (nz, ny, nx)))
     dstd = float(np.sqrt(np.sum((w * np.array([p["diameter_std"] for p in parts])) ** 2))
                  / w.sum())
+    # the slabs' warnings (e.g. beam hardening left in), once, with how many slabs gave one
+    warned = [p["info"]["warnings"] for p in parts if p["info"].get("warnings")]
+    warnings = [] if not warned else \
+        [f"{len(warned)} of {len(parts)} slabs: {w_}" for w_ in warned[0]]
     return Detection(centres=c, radii=r, score=cat["score"], residual=cat["residual"],
                      flag=flag, centre_std=cat["centre_std"], diameter=mean["diameter"],
                      diameter_std=dstd, blur=mean["blur"], void_level=mean["void"],
@@ -703,4 +710,5 @@ def detect_chunked(source, diameter, *, chunk_slices: int | str | None = None,
                            "scheduler": used, "seconds": time.perf_counter() - t_start,
                            "slabs": [p["info"] for p in parts],
                            "slabs_from_cache": from_cache,
-                           "n_inside": int(np.sum((flag & FLAG_OUTSIDE) == 0))})
+                           "n_inside": int(np.sum((flag & FLAG_OUTSIDE) == 0)),
+                           **({"quality": {"warnings": warnings}} if warnings else {})})
