@@ -242,7 +242,8 @@ def _region_weights(globals_region, exclude, centres, radius, blur,
                     max_masked: float = MAX_MASKED_GLOBALS):
     """The voxels and grains the global parameters are fitted on, from a
     :func:`globals_region`: the grains whose shell lies in it and that the mask does not cut
-    (:data:`MAX_MASKED_GLOBALS`), and the region's voxels not excluded and clear of the other
+    (under ``max_masked`` of their near voxels masked; the common fit's
+    :data:`MAX_MASKED_GLOBALS`), and the region's voxels not excluded and clear of the other
     grains' models (:data:`OTHER_TAIL`: cut, near a face, a masked wall or the edge of the
     field of view, their misfit must not reach the globals). Returns ``(weights, grains)``
     (uint8 voxel weights, bool per grain), or None when fewer than 20 grains qualify."""

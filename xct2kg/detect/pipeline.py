@@ -516,9 +516,19 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
     # spread applied after the reconstruction reflects there) and of the field of view's
     # edge (the circle's own blur), as the final fits' globals
     bh_region = None
-    if beam_hardening != "off" and outside is not None and fit.alive.any():
+    if outside is not None and fit.alive.any():  # for the correction, or the check when off
         bh_region = _interior(norm.shape, outside, float(np.median(fit.radii[fit.alive])),
                               fit.s, {})
+
+    def recorrect(S_, fit_):
+        """The beam hardening again from the paths of ``fit_``'s model ``S_`` (``norm``
+        uncorrected; corrected in place); returns the new correction image."""
+        from .beamhardening import recorrect_beam_hardening
+
+        info["beam_hardening"], corr = recorrect_beam_hardening(
+            norm, S_, fit_, excl_c, outside, info["beam_hardening"], filt=fbp_filter,
+            log=log, progress=progress, region=bh_region)
+        return corr
     excl = outside
     # the fit's model, drawn once for the unmodelled mask, the beam hardening and the levels
     # (without the latter two the mask draws it slab by slab: no full-volume model)
@@ -555,9 +565,7 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         from .beamhardening import check_beam_hardening
 
         info["beam_hardening"] = chk = check_beam_hardening(
-            norm, S, fit, excl_c, outside, filt=fbp_filter,
-            region=_interior(norm.shape, outside, float(np.median(fit.radii[fit.alive])),
-                             fit.s, {}))
+            norm, S, fit, excl_c, outside, filt=fbp_filter, region=bh_region)
         if chk["detected"]:
             warnings.append(
                 "the scan shows beam hardening (streaks {:.1%} of the contrast, "
@@ -623,13 +631,9 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
         if do_bh:
             # the correction's path lengths came from the fit on the uncorrected volume,
             # whose radii the hardening biases: again from the fit on the corrected one
-            from .beamhardening import recorrect_beam_hardening
-
             norm += bh_corr
             del bh_corr
-            info["beam_hardening"], bh_corr = recorrect_beam_hardening(
-                norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter,
-                log=log, progress=progress, region=bh_region)
+            bh_corr = recorrect(S, fit)
         if do_ring:
             ring = _correct_rings(norm, S, fit, excl_c, outside, ring, rings, info, log)
         del S
@@ -710,15 +714,11 @@ def detect(volume, diameter, *, blur: float | None = None, fit_radius: bool = Fa
             # proxy (d = 12, CV 3 %): radius CV 3.18 -> 2.98 % (true 2.99 %), bias -0.25
             # -> -0.20 % noise-free; at flux 1000 CV 3.21 -> 2.97 %, bias -0.44 ->
             # -0.36 %, its centres' z error 0.00293 -> 0.00318 d; one more FBP per slice
-            from .beamhardening import recorrect_beam_hardening
-
             norm += bh_corr
             del bh_corr
             S = render_model(norm.shape, fit.centres[fit.alive], fit.radii[fit.alive], fit.s)
-            info["beam_hardening"], bh_corr = recorrect_beam_hardening(
-                norm, S, fit, excl_c, outside, info["beam_hardening"], filt=fbp_filter,
-                log=log, progress=progress, region=bh_region)
-            del S, bh_corr, excl_c
+            recorrect(S, fit)
+            del S, excl_c
             fit, radius_std, info["radii"] = per_grain_radii(norm, fit, exclude=excl,
                                                              globals_region=greg)
     times["refine"] = time.perf_counter() - t0
